@@ -1,0 +1,46 @@
+"""Construction-time checks shared by the configuration pytrees.
+
+The checks run only on concrete values: inside `jit`, `vmap` or `grad` the leaves are tracers
+(or whatever a tree utility puts there), and a pytree must unflatten without complaint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def concrete(value) -> np.ndarray | None:
+    """`value` as a NumPy array when it holds concrete numbers, else None (a tracer, a sentinel)."""
+    if isinstance(value, bool) or value is None:
+        return None
+    try:
+        arr = np.asarray(value)
+    except Exception:  # tracers refuse conversion; that is the point
+        return None
+    if arr.dtype.kind not in "fiu":
+        return None
+    return arr
+
+
+def check(name: str, value, *, shape=None, positive=False, nonnegative=False, finite=True):
+    """Raise ValueError naming `name` if a concrete `value` breaks a stated rule."""
+    arr = concrete(value)
+    if arr is None:
+        return
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: must be finite, got {arr.tolist()}")
+    if positive and not np.all(arr > 0):
+        raise ValueError(f"{name}: must be > 0, got {arr.tolist()}")
+    if nonnegative and not np.all(arr >= 0):
+        raise ValueError(f"{name}: must be >= 0, got {arr.tolist()}")
+
+
+def as_array(value):
+    """Lists, tuples and Python numbers become float arrays; anything else passes unchanged."""
+    import jax.numpy as jnp
+
+    if isinstance(value, (list, tuple, float, int)) and not isinstance(value, bool):
+        return jnp.asarray(value, dtype=jnp.result_type(float))
+    return value

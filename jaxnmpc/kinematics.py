@@ -1,0 +1,70 @@
+"""Forward kinematics of the 4-DOF arm (paper eq. 1).
+
+Joint 1 turns the arm about the vertical axis; joints 2-4 are parallel horizontal axes, so links
+2-4 move in the vertical plane at azimuth q_1. The shoulder (joint 2) is the origin; link 1 is the
+column from (0, 0, -l_1) up to it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxnmpc.params import ArmParams
+
+
+def joint_positions(params: ArmParams, q: jax.Array) -> jax.Array:
+    """Shoulder, elbow, wrist and tip positions.
+
+    Args:
+      params: arm parameters.
+      q: (4,) joint angles [rad].
+
+    Returns:
+      (4, 3) positions [m]; row 3 (the tip) is exactly eq. (1).
+    """
+    l = params.lengths
+    c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
+    # absolute angles of links 2-4 from the horizontal; explicit sums, since cumsum lowers to a
+    # reduce-window that is slow on CPU once nested inside autodiff
+    phi2 = q[1]
+    phi3 = phi2 + q[2]
+    phi4 = phi3 + q[3]
+    rho1 = l[1] * jnp.cos(phi2)
+    rho2 = rho1 + l[2] * jnp.cos(phi3)
+    rho3 = rho2 + l[3] * jnp.cos(phi4)
+    z1 = l[1] * jnp.sin(phi2)
+    z2 = z1 + l[2] * jnp.sin(phi3)
+    z3 = z2 + l[3] * jnp.sin(phi4)
+    zero = jnp.zeros_like(rho1)
+    rho = jnp.stack([zero, rho1, rho2, rho3])
+    z = jnp.stack([zero, z1, z2, z3])
+    return jnp.stack([c1 * rho, s1 * rho, z], axis=1)
+
+
+def link_segments(params: ArmParams, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Axis segments of the four link capsules.
+
+    Returns:
+      (start (4, 3), end (4, 3)): link 1 runs from (0, 0, -l_1) to the shoulder, links 2-4 join
+      consecutive rows of `joint_positions`.
+    """
+    p = joint_positions(params, q)
+    base = jnp.zeros((1, 3), p.dtype).at[0, 2].set(-params.lengths[0])
+    return jnp.concatenate([base, p[:-1]]), p
+
+
+def forward_kinematics(params: ArmParams, q: jax.Array) -> jax.Array:
+    """End-effector position, eq. (1): (4,) angles -> (3,) [m]."""
+    return joint_positions(params, q)[-1]
+
+
+def jacobian(params: ArmParams, q: jax.Array) -> jax.Array:
+    """End-effector Jacobian d tip / d q, (3, 4), by forward-mode autodiff."""
+    return jax.jacfwd(forward_kinematics, argnums=1)(params, q)
+
+
+def manipulability(params: ArmParams, q: jax.Array) -> jax.Array:
+    """Yoshikawa's measure sqrt(det(J J^T)) (scalar); zero at a singular configuration."""
+    j = jacobian(params, q)
+    return jnp.sqrt(jnp.maximum(jnp.linalg.det(j @ j.T), 0.0))
