@@ -38,9 +38,9 @@ def check(name: str, value, *, shape=None, positive=False, nonnegative=False, fi
 
 
 def as_array(value):
-    """Lists, tuples and Python numbers become float arrays; anything else passes unchanged."""
+    """Lists, tuples, NumPy arrays and Python numbers become float arrays; the rest is unchanged."""
     import jax.numpy as jnp
 
-    if isinstance(value, (list, tuple, float, int)) and not isinstance(value, bool):
+    if isinstance(value, (list, tuple, float, int, np.ndarray)) and not isinstance(value, bool):
         return jnp.asarray(value, dtype=jnp.result_type(float))
     return value

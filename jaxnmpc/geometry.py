@@ -1,0 +1,234 @@
+"""Collision geometry: the arm as capsules, obstacles as spheres and boxes, clearance D_o.
+
+Every pair function is written for one instance and vmapped by its callers; every one has finite
+gradients everywhere (double-`where` norms), including zero-length segments, points on a segment
+and segments inside a box. The arm's clearance counts links 2-4: link 1 is the fixed column below
+the shoulder, which joint 1 only spins about its own axis, so no control can change its distance
+to anything and a constraint on it could only be infeasible (docs/geometry.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc._pytree import pytree_dataclass
+from jaxnmpc._validate import as_array, check
+from jaxnmpc.kinematics import link_segments
+from jaxnmpc.params import ArmParams
+
+# Distance given to an empty (masked) obstacle slot: far beyond any workspace distance, finite so
+# that soft-min and gradients stay finite.
+FAR = 1e3
+GOLDEN_ITERATIONS = 32  # golden-section steps: bracket 0.618^32 = 2e-7 of the segment
+
+
+@pytree_dataclass
+class Sphere:
+    """center: (3,) [m]; radius: () [m] > 0. Batched as (n, 3), (n,) inside `Obstacles`."""
+
+    center: jax.Array
+    radius: jax.Array
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", as_array(self.center))
+        object.__setattr__(self, "radius", as_array(self.radius))
+        check("Sphere.center", self.center, shape=(3,))
+        check("Sphere.radius", self.radius, shape=(), positive=True)
+
+
+@pytree_dataclass
+class Box:
+    """center: (3,) [m]; half_extents: (3,) [m] > 0; rotation: (3, 3) box-to-world, default I."""
+
+    center: jax.Array
+    half_extents: jax.Array
+    rotation: jax.Array = None
+
+    def __post_init__(self):
+        rotation = np.eye(3) if self.rotation is None else self.rotation
+        object.__setattr__(self, "center", as_array(self.center))
+        object.__setattr__(self, "half_extents", as_array(self.half_extents))
+        object.__setattr__(self, "rotation", as_array(rotation))
+        check("Box.center", self.center, shape=(3,))
+        check("Box.half_extents", self.half_extents, shape=(3,), positive=True)
+        check("Box.rotation", self.rotation, shape=(3, 3))
+        r = np.asarray(self.rotation)
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0:
+            raise ValueError("Box.rotation: must be a proper rotation matrix (R^T R = I, det 1)")
+
+
+@pytree_dataclass
+class Obstacles:
+    """A fixed number of sphere and box slots with masks, so scenes with different counts vmap.
+
+    Attributes:
+      spheres: Sphere with center (S, 3), radius (S,) (or (T, S, 3) over time in a scenario).
+      sphere_mask: (S,) bool, True for a live slot.
+      boxes: Box with center (K, 3), half_extents (K, 3), rotation (K, 3, 3).
+      box_mask: (K,) bool.
+    """
+
+    spheres: Sphere
+    sphere_mask: jax.Array
+    boxes: Box
+    box_mask: jax.Array
+
+    @classmethod
+    def create(cls, spheres=(), boxes=(), max_spheres: int | None = None,
+               max_boxes: int | None = None) -> Obstacles:
+        """Pack lists of Sphere and Box into padded slots (zero slots of a kind allowed)."""
+        S = len(spheres) if max_spheres is None else max_spheres
+        K = len(boxes) if max_boxes is None else max_boxes
+        if len(spheres) > S or len(boxes) > K:
+            raise ValueError(f"Obstacles: {len(spheres)} spheres / {len(boxes)} boxes exceed "
+                             f"max_spheres={S} / max_boxes={K}")
+        pad_s = [Sphere(np.zeros(3), 1.0)] * (S - len(spheres))
+        pad_b = [Box(np.zeros(3), np.ones(3))] * (K - len(boxes))
+        empty_s = Sphere.__new__(Sphere)
+        object.__setattr__(empty_s, "center", jnp.zeros((0, 3)))
+        object.__setattr__(empty_s, "radius", jnp.zeros((0,)))
+        empty_b = Box.__new__(Box)
+        for name, shape in (("center", (0, 3)), ("half_extents", (0, 3)), ("rotation", (0, 3, 3))):
+            object.__setattr__(empty_b, name, jnp.zeros(shape))
+
+        def stack(items, empty):
+            return jax.tree.map(lambda *x: jnp.stack(x), *items) if items else empty
+
+        return cls(
+            spheres=stack(list(spheres) + pad_s, empty_s),
+            sphere_mask=jnp.arange(S) < len(spheres),
+            boxes=stack(list(boxes) + pad_b, empty_b),
+            box_mask=jnp.arange(K) < len(boxes),
+        )
+
+    @property
+    def count(self) -> int:
+        return self.sphere_mask.shape[-1] + self.box_mask.shape[-1]
+
+
+# The pair functions work on 3-vectors split into their components: under vmap each component is
+# a contiguous (B,) array, and XLA's CPU backend vectorises that far better than (B, 3) arrays
+# reduced over their last axis (about 10x here, benchmarks/bench_geometry.py).
+
+
+def _xyz(v):
+    return v[0], v[1], v[2]
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _safe_sqrt(sq):
+    """sqrt with a zero (not NaN) gradient at 0."""
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+def segment_point_distance(a: jax.Array, b: jax.Array, p: jax.Array) -> jax.Array:
+    """Distance from point p to segment [a, b]; (3,), (3,), (3,) -> scalar. a == b is allowed."""
+    a, b, p = _xyz(a), _xyz(b), _xyz(p)
+    ab = tuple(bi - ai for ai, bi in zip(a, b, strict=True))
+    ap = tuple(pi - ai for ai, pi in zip(a, p, strict=True))
+    denom = _dot(ab, ab)
+    safe = denom > 0
+    t = jnp.clip(jnp.where(safe, _dot(ap, ab) / jnp.where(safe, denom, 1.0), 0.0), 0.0, 1.0)
+    r = tuple(api - t * abi for api, abi in zip(ap, ab, strict=True))
+    return _safe_sqrt(_dot(r, r))
+
+
+def capsule_sphere_distance(a, b, capsule_radius, center, sphere_radius) -> jax.Array:
+    """Surface-to-surface distance, negative when they overlap; scalar [m]."""
+    return segment_point_distance(a, b, center) - capsule_radius - sphere_radius
+
+
+def _box_sdf_local(box: Box, p):
+    """Signed distance of a point given as a component tuple in world coordinates."""
+    d = tuple(pi - ci for pi, ci in zip(p, _xyz(box.center), strict=True))
+    rot, h = box.rotation, box.half_extents
+    local = tuple(rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2] for i in range(3))
+    excess = tuple(jnp.abs(local[i]) - h[i] for i in range(3))
+    pos = tuple(jnp.maximum(e, 0.0) for e in excess)
+    outside = _safe_sqrt(_dot(pos, pos))
+    inside = jnp.minimum(jnp.maximum(jnp.maximum(excess[0], excess[1]), excess[2]), 0.0)
+    return outside + inside
+
+
+def box_signed_distance(box: Box, p: jax.Array) -> jax.Array:
+    """Signed distance from p (3,) to a solid box: positive outside, minus the depth inside."""
+    return _box_sdf_local(box, _xyz(p))
+
+
+def segment_box_distance(a: jax.Array, b: jax.Array, box: Box,
+                         iterations: int = GOLDEN_ITERATIONS) -> jax.Array:
+    """min over s in [0, 1] of the box's signed distance at a + s (b - a): scalar [m].
+
+    Exact up to the golden-section bracket: a box's signed distance is convex, so it is convex
+    along the segment and the search cannot stop at a false minimum. Negative when the segment
+    enters the box (minus the depth of its deepest point). The minimiser is held fixed for the
+    derivative, which by Danskin's theorem is then the derivative of the minimum.
+    """
+    ratio = 0.6180339887498949
+    a3, b3 = _xyz(a), _xyz(b)
+
+    def f(s):
+        return _box_sdf_local(box, tuple(ai + s * (bi - ai) for ai, bi in zip(a3, b3, strict=True)))
+
+    def step(_, state):
+        # one new evaluation per step: the surviving interior point is reused
+        lo, hi, x1, x2, f1, f2 = state
+        left = f1 < f2
+        lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
+        xn = jnp.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
+        fn = f(xn)
+        x1, x2 = jnp.where(left, xn, x2), jnp.where(left, x1, xn)
+        f1, f2 = jnp.where(left, fn, f2), jnp.where(left, f1, fn)
+        return lo, hi, x1, x2, f1, f2
+
+    zero = jnp.zeros((), a.dtype)
+    one = zero + 1.0
+    x1, x2 = one - ratio, zero + ratio
+    init = (zero, one, x1, x2, f(x1), f(x2))
+    lo, hi, *_ = jax.lax.fori_loop(0, iterations, step, init)
+    s = jax.lax.stop_gradient(0.5 * (lo + hi))
+    return jnp.minimum(f(s), jnp.minimum(f(zero), f(one)))
+
+
+def capsule_box_distance(a, b, capsule_radius, box: Box) -> jax.Array:
+    """Capsule-to-box surface distance, negative when they overlap; scalar [m]."""
+    return segment_box_distance(a, b, box) - capsule_radius
+
+
+def link_distances(params: ArmParams, q: jax.Array, obstacles: Obstacles) -> jax.Array:
+    """Distances from each moving link (2-4) to each obstacle slot, (3, S + K) [m].
+
+    Empty slots read FAR.
+    """
+    start, end = link_segments(params, q)
+    a, b, r = start[1:], end[1:], params.radii[1:]
+    sph = obstacles.spheres
+    d_s = jax.vmap(lambda a, b, r: jax.vmap(lambda c, R: capsule_sphere_distance(a, b, r, c, R))(
+        sph.center, sph.radius))(a, b, r)
+    d_b = jax.vmap(lambda a, b, r: jax.vmap(lambda box: capsule_box_distance(a, b, r, box))(
+        obstacles.boxes))(a, b, r)
+    d = jnp.concatenate([d_s, d_b], axis=1)
+    mask = jnp.concatenate([obstacles.sphere_mask, obstacles.box_mask])
+    return jnp.where(mask[None, :], d, FAR)
+
+
+def clearance(params: ArmParams, q: jax.Array, obstacles: Obstacles) -> jax.Array:
+    """D_o: the minimum distance between links 2-4 and all live obstacles, scalar [m]."""
+    return jnp.min(link_distances(params, q, obstacles))
+
+
+def soft_clearance(params: ArmParams, q: jax.Array, obstacles: Obstacles,
+                   temperature) -> jax.Array:
+    """Smooth D_o for the optimiser: -tau log sum exp(-d / tau) over all link-obstacle pairs.
+
+    Never larger than `clearance`, and smaller by at most tau log(n_live_pairs) (docs/geometry.md),
+    so a constraint on it is conservative. Empty slots contribute exp(-FAR / tau) = 0.
+    """
+    d = link_distances(params, q, obstacles)
+    return -temperature * jax.nn.logsumexp(-d / temperature)

@@ -1,0 +1,191 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax.test_util import check_grads
+
+from jaxnmpc import geometry as geo
+from jaxnmpc.kinematics import joint_positions
+
+SETTINGS = settings(max_examples=40, deadline=None)
+coord = st.floats(-1.0, 1.0, allow_nan=False)
+vec3 = st.tuples(coord, coord, coord).map(np.array)
+angle = st.floats(-np.pi, np.pi, allow_nan=False)
+
+seg_point = jax.jit(geo.segment_point_distance)
+seg_box = jax.jit(geo.segment_box_distance)
+box_sdf = jax.jit(geo.box_signed_distance)
+
+
+def rotation(ax, ay, az):
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+boxes = st.builds(lambda c, h, ax, ay, az: geo.Box(c, 0.05 + np.abs(h) * 0.3, rotation(ax, ay, az)),
+                  vec3, vec3, angle, angle, angle)
+
+S = np.linspace(0.0, 1.0, 200_001)[:, None]
+
+
+def np_box_sdf(box, pts):
+    local = (pts - np.asarray(box.center)) @ np.asarray(box.rotation)
+    excess = np.abs(local) - np.asarray(box.half_extents)
+    outside = np.linalg.norm(np.maximum(excess, 0.0), axis=-1)
+    return outside + np.minimum(excess.max(axis=-1), 0.0)
+
+
+@SETTINGS
+@given(vec3, vec3, vec3)
+def test_segment_point_against_dense_sampling(a, b, p):
+    brute = np.min(np.linalg.norm(a + S * (b - a) - p, axis=1))
+    assert abs(float(seg_point(a, b, p)) - brute) < 1e-5
+    assert abs(float(seg_point(b, a, p)) - brute) < 1e-5  # symmetric in the ends
+
+
+@SETTINGS
+@given(vec3, vec3, boxes)
+def test_segment_box_against_dense_sampling(a, b, box):
+    brute = np.min(np_box_sdf(box, a + S * (b - a)))
+    assert abs(float(seg_box(a, b, box)) - brute) < 1e-5
+    assert abs(float(seg_box(b, a, box)) - brute) < 1e-5
+
+
+@SETTINGS
+@given(vec3, boxes)
+def test_box_distance_against_sampled_surface(p, box):
+    """Outside the box the signed distance is the distance to the nearest surface point."""
+    if np_box_sdf(box, p[None])[0] <= 0:
+        return
+    g = np.linspace(-1, 1, 301)
+    u, v = np.meshgrid(g, g)
+    faces = []
+    for axis in range(3):
+        for side in (-1.0, 1.0):
+            pts = np.zeros((u.size, 3))
+            others = [i for i in range(3) if i != axis]
+            pts[:, axis] = side
+            pts[:, others[0]], pts[:, others[1]] = u.ravel(), v.ravel()
+            faces.append(pts)
+    local = np.concatenate(faces) * np.asarray(box.half_extents)
+    world = local @ np.asarray(box.rotation).T + np.asarray(box.center)
+    brute = np.min(np.linalg.norm(world - p, axis=1))
+    # surface sampled at spacing 2 h / 300: the nearest sample is within that of the true point
+    spacing = 2 * float(np.max(box.half_extents)) / 300
+    assert float(box_sdf(box, p)) <= brute + 1e-9
+    assert brute - float(box_sdf(box, p)) < spacing
+
+
+@SETTINGS
+@given(vec3, vec3, boxes, angle, angle, angle, vec3)
+def test_rigid_motion_invariance(a, b, box, ax, ay, az, shift):
+    R = rotation(ax, ay, az)
+    moved = geo.Box(R @ np.asarray(box.center) + shift, box.half_extents,
+                    R @ np.asarray(box.rotation))
+    d0 = float(seg_box(a, b, box))
+    d1 = float(seg_box(R @ a + shift, R @ b + shift, moved))
+    assert abs(d0 - d1) < 1e-9
+    p = np.asarray(box.center)
+    assert abs(float(seg_point(a, b, p)) - float(seg_point(R @ a + shift, R @ b + shift,
+                                                           R @ p + shift))) < 1e-9
+
+
+def test_masked_slots_ignored(paper_params):
+    q = jnp.array([0.0, 0.3, 0.4, -0.2])
+    near = geo.Sphere(jnp.array([0.5, 0.0, 0.3]), 0.05)
+    one = geo.Obstacles.create([near], [], max_spheres=3, max_boxes=2)
+    d = geo.link_distances(paper_params, q, one)
+    assert d.shape == (3, 5)
+    np.testing.assert_allclose(d[:, 1:], geo.FAR)
+    alone = geo.Obstacles.create([near], [])
+    np.testing.assert_allclose(geo.clearance(paper_params, q, one),
+                               geo.clearance(paper_params, q, alone))
+
+
+def test_clearance_hand_computed(paper_params):
+    # Arm straight out along +x: links 2-4 cover x in [0, 1.2] on the x axis.
+    q = jnp.zeros(4)
+    sph = geo.Sphere(jnp.array([0.7, 0.0, 0.5]), 0.1)  # above link 3 (radius 0.03)
+    cube = geo.Box(jnp.array([1.8, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))  # beyond the tip
+    obs = geo.Obstacles.create([sph], [cube])
+    d = geo.link_distances(paper_params, q, obs)
+    np.testing.assert_allclose(d[:, 0], [np.hypot(0.2, 0.5) - 0.04 - 0.1, 0.5 - 0.03 - 0.1,
+                                         np.hypot(0.2, 0.5) - 0.025 - 0.1], atol=1e-9)
+    np.testing.assert_allclose(d[2, 1], 1.8 - 0.1 - 1.2 - 0.025, atol=1e-9)
+    np.testing.assert_allclose(geo.clearance(paper_params, q, obs), 0.5 - 0.13, atol=1e-9)
+    # Elbow up 90 degrees: link 2 vertical, the tip at (0.7, 0, 0.5): inside the sphere.
+    q = jnp.array([0.0, np.pi / 2, -np.pi / 2, 0.0])
+    tip = joint_positions(paper_params, q)[-1]
+    np.testing.assert_allclose(tip, [0.7, 0.0, 0.5], atol=1e-12)
+    assert float(geo.clearance(paper_params, q, obs)) < 0
+
+
+def test_soft_clearance_bounds(paper_params):
+    q = jnp.array([0.2, 0.3, 0.4, -0.2])
+    obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.5, 0.2, 0.3]), 0.05)],
+                               [geo.Box(jnp.array([0.3, -0.4, 0.0]), jnp.array([0.1, 0.1, 0.1]))],
+                               max_spheres=2)
+    hard = float(geo.clearance(paper_params, q, obs))
+    for tau in (0.001, 0.01, 0.05):
+        soft = float(geo.soft_clearance(paper_params, q, obs, tau))
+        assert soft <= hard + 1e-12
+        assert hard - soft <= tau * np.log(3 * 2) + 1e-12  # 3 links x 2 live obstacles
+
+
+def test_check_grads_nondegenerate():
+    a, b = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.6, 0.4, -0.1])
+    p = jnp.array([0.5, 0.5, 0.5])
+    box = geo.Box(jnp.array([0.4, 0.6, 0.2]), jnp.array([0.1, 0.2, 0.15]),
+                  jnp.asarray(rotation(0.3, -0.2, 0.5)))
+    check_grads(seg_point, (a, b, p), order=1, modes=["rev", "fwd"])
+    check_grads(lambda a, b, c: seg_box(a, b, geo.Box(c, box.half_extents, box.rotation)),
+                (a, b, box.center), order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
+
+
+DEGENERATE = {
+    "zero-length segment": (jnp.array([0.1, 0.2, 0.3]), jnp.array([0.1, 0.2, 0.3]),
+                            jnp.array([0.5, 0.0, 0.0])),
+    "point on the segment": (jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.5, 0.0, 0.0])),
+    "coincident points": (jnp.zeros(3), jnp.zeros(3), jnp.zeros(3)),
+    "point at an end": (jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]), jnp.zeros(3)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEGENERATE))
+def test_gradients_finite_at_degenerate_point_cases(case):
+    a, b, p = DEGENERATE[case]
+    grads = jax.grad(lambda a, b, p: geo.capsule_sphere_distance(a, b, 0.03, p, 0.1),
+                     argnums=(0, 1, 2))(a, b, p)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
+
+
+def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
+    box = geo.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
+    inside = jax.grad(lambda a, b: geo.capsule_box_distance(a, b, 0.03, box), argnums=(0, 1))(
+        jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]))
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in inside)
+    assert float(geo.segment_box_distance(jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]),
+                                          box)) == pytest.approx(-0.5)
+    # sphere centre on a link axis, and a whole clearance gradient through the arm
+    q = jnp.zeros(4)
+    obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.3, 0.0, 0.0]), 0.1)],
+                               [geo.Box(jnp.array([0.6, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))])
+    for f in (geo.clearance, lambda p, q, o: geo.soft_clearance(p, q, o, 0.01)):
+        g = jax.grad(f, argnums=(0, 1))(paper_params, q, obs)
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
+
+
+def test_bad_obstacles_name_the_field():
+    with pytest.raises(ValueError, match="Sphere.radius"):
+        geo.Sphere(jnp.zeros(3), -0.1)
+    with pytest.raises(ValueError, match="Box.half_extents"):
+        geo.Box(jnp.zeros(3), jnp.array([0.1, 0.0, 0.1]))
+    with pytest.raises(ValueError, match="Box.rotation"):
+        geo.Box(jnp.zeros(3), jnp.ones(3), 2 * jnp.eye(3))
+    with pytest.raises(ValueError, match="Sphere.center"):
+        geo.Sphere(jnp.array([0.0, float("nan"), 0.0]), 0.1)
