@@ -28,8 +28,8 @@ def main():
     qs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (B, 4)), jnp.float32)
     for n_boxes in (0, 1, 4):
         obs = scene(n_boxes)
-        f = jax.jit(jax.vmap(lambda q: geo.clearance(p, q, obs)))
-        g = jax.jit(jax.vmap(jax.grad(lambda q: geo.soft_clearance(p, q, obs, 0.005))))
+        f = jax.jit(jax.vmap(lambda q, obs=obs: geo.clearance(p, q, obs)))
+        g = jax.jit(jax.vmap(jax.grad(lambda q, obs=obs: geo.soft_clearance(p, q, obs, 0.005))))
         cf, tf = compile_and_time(f, qs)
         cg, tg = compile_and_time(g, qs)
         print(f"3 capsules x ({4 - n_boxes} spheres + {n_boxes} boxes), B={B}, float32: "

@@ -1,10 +1,10 @@
+import appendix_formulas as appendix
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-import appendix_formulas as appendix
 from jaxnmpc import dynamics as dyn
 from jaxnmpc.params import ArmParams
 
