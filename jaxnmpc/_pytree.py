@@ -37,7 +37,15 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
         jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
 
         def replace(self, **changes):
-            return dataclasses.replace(self, **changes)
+            """A copy with some fields changed. Like unflattening it skips validation, so it
+            also serves for batched or time-stacked fields (an Obstacles over a horizon)."""
+            unknown = set(changes) - set(names)
+            if unknown:
+                raise TypeError(f"{cls.__name__}.replace: unknown fields {sorted(unknown)}")
+            obj = object.__new__(cls)
+            for n in names:
+                object.__setattr__(obj, n, changes[n] if n in changes else getattr(self, n))
+            return obj
 
         cls.replace = replace
         return cls

@@ -1,0 +1,213 @@
+"""The neuro-NMPC loop of the paper's Fig. 3 as one jitted `lax.scan`, and its metrics.
+
+At each sampling instant: measure the moving obstacles (and the target) -> update each object's
+online predictor -> predict over N_p -> solve the NMPC warm-started -> apply the first move ->
+advance the plant, integrated more finely than the controller's model and possibly with other
+parameters (`plant_params`), as a real plant would differ.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import dynamics, nmpc
+from jaxnmpc import predictor as pred
+from jaxnmpc.geometry import Obstacles, Sphere, clearance
+from jaxnmpc.kinematics import forward_kinematics, manipulability
+from jaxnmpc.params import ArmParams
+from jaxnmpc.scenarios import Scenario
+
+PLANT_SUBSTEPS = 4  # docs/model.md: 4e-7 m tip error over 20 s
+
+
+class Measurement(NamedTuple):
+    """How the obstacles and the target are measured (all traced, so they sweep).
+
+    noise: std of Gaussian noise on each coordinate [m]; dropout: probability a measurement is
+    missing (NaN); outlier: probability it is replaced by one 1 m away.
+    """
+
+    noise: jax.Array = 0.0
+    dropout: jax.Array = 0.0
+    outlier: jax.Array = 0.0
+
+
+class Trace(NamedTuple):
+    """Per sampling instant k (leading axis K = scenario.steps)."""
+
+    t: jax.Array  # (K,) time [s]
+    q: jax.Array  # (K, 4) joint angles at t_k
+    qd: jax.Array  # (K, 4) joint velocities at t_k
+    V: jax.Array  # (K, 4) voltages applied over [t_k, t_k+1)
+    tip: jax.Array  # (K, 3) end-effector at t_k
+    desired: jax.Array  # (K, 3) path point or true target at t_k
+    spheres: jax.Array  # (K, S, 3) true sphere centres at t_k
+    predicted_spheres: jax.Array  # (K, S, Np, 3) predicted centres at t_k+1..t_k+Np
+    predicted_target: jax.Array  # (K, Np, 3) predicted target (mode "target"; else the path)
+    clearance: jax.Array  # (K,) true D_o at t_k, exact geometry [m]
+    dp: jax.Array  # (K,) |tip - desired| at t_k [m]
+    horizon_error: jax.Array  # (K, S + 1) max over the horizon of |prediction - truth| [m]
+    one_step_error: jax.Array  # (K, S + 1) |one-step prediction - truth| [m]
+    manipulability: jax.Array  # (K,) sqrt(det(J J^T))
+    cost: jax.Array  # (K,) NMPC cost at the solution
+    violation: jax.Array  # (K,) max predicted constraint violation
+    iterations: jax.Array  # (K,) inner iterations used
+    converged: jax.Array  # (K,) bool
+    fallback: jax.Array  # (K,) bool
+    skipped: jax.Array  # (K, S + 1) cumulative missing measurements per object
+    rejected: jax.Array  # (K, S + 1) cumulative outliers rejected per object
+
+
+class LoopState(NamedTuple):
+    x: jax.Array  # (8,) plant state
+    spheres: pred.PredictorState  # batched over S
+    target: pred.PredictorState
+    solve: nmpc.SolveResult
+    key: jax.Array
+
+
+def _measure(key, truth, m: Measurement):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    z = truth + m.noise * jax.random.normal(k1, truth.shape, truth.dtype)
+    direction = jax.random.normal(k4, truth.shape, truth.dtype)
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    z = jnp.where(jax.random.uniform(k3, truth.shape[:-1] + (1,)) < m.outlier, truth + direction, z)
+    return jnp.where(jax.random.uniform(k2, truth.shape[:-1] + (1,)) < m.dropout, jnp.nan, z)
+
+
+def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
+             plant_params: ArmParams | None = None,
+             predictor_config: pred.PredictorConfig | None = None,
+             measurement: Measurement | None = None,
+             plant_substeps: int = PLANT_SUBSTEPS) -> Trace:
+    """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
+
+    Args:
+      scenario: the scene. config: the controller. params: the controller's model.
+      key: PRNG key (predictor initialisation, measurement noise and faults).
+      plant_params: the simulated plant's parameters (default: the model's).
+      predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
+      measurement: noise and faults of the obstacle and target measurements (default: exact).
+      plant_substeps: RK4 substeps of the plant per sampling period (static).
+    """
+    plant = params if plant_params is None else plant_params
+    pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
+    meas = Measurement() if measurement is None else measurement
+    Np = config.Np
+    dtype = jnp.result_type(scenario.desired)
+    S = scenario.sphere_radius.shape[0]
+    tracked = scenario.mode == "target"
+
+    k_init, k_loop = jax.random.split(key)
+    keys = jax.random.split(k_init, S + 1)
+    init = LoopState(
+        x=jnp.concatenate([scenario.q0, scenario.qd0]).astype(dtype),
+        spheres=jax.vmap(lambda k: pred.init(pcfg, k, dtype))(keys[:S]),
+        target=pred.init(pcfg, keys[S], dtype),
+        solve=nmpc.initial_guess(config, dtype), key=k_loop)
+
+    def horizon(arr, k):
+        return jax.lax.dynamic_slice_in_dim(arr, k + 1, Np, axis=0)
+
+    def step(state: LoopState, k):
+        key, k_meas = jax.random.split(state.key)
+        truth_s = scenario.sphere_centers[k]  # (S, 3)
+        truth_t = scenario.desired[k]
+        z = _measure(k_meas, jnp.concatenate([truth_s, truth_t[None]]), meas)
+        one_step = jnp.concatenate([jax.vmap(pred.one_step)(state.spheres),
+                                    pred.one_step(state.target)[None]])
+        spheres = jax.vmap(pred.update)(state.spheres, z[:S])
+        target = pred.update(state.target, z[S]) if tracked else state.target
+        sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(spheres)  # (S, Np, 3)
+        target_path = pred.predict(target, Np) if tracked else horizon(scenario.desired, k)
+        obstacles = Obstacles(
+            spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
+                                                   radius=scenario.sphere_radius),
+            sphere_mask=scenario.sphere_mask, boxes=scenario.boxes, box_mask=scenario.box_mask)
+        result = nmpc.solve(config, params, state.x, target_path, obstacles, state.solve)
+        V = result.U[0]
+        x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
+
+        q = state.x[:4]
+        tip = forward_kinematics(params, q)
+        truth_paths = jnp.concatenate([jnp.swapaxes(horizon(scenario.sphere_centers, k), 0, 1),
+                                       horizon(scenario.desired, k)[None]])  # (S + 1, Np, 3)
+        paths = jnp.concatenate([sphere_paths, target_path[None]])
+        h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
+        live = jnp.concatenate([scenario.sphere_mask, jnp.array([tracked])])
+        rec = Trace(
+            t=k * scenario.T, q=q, qd=state.x[4:], V=V, tip=tip, desired=truth_t,
+            spheres=truth_s, predicted_spheres=sphere_paths, predicted_target=target_path,
+            clearance=clearance(plant, q, scenario.obstacles(k)),
+            dp=jnp.linalg.norm(tip - truth_t),
+            horizon_error=jnp.where(live, h_err, 0.0),
+            one_step_error=jnp.where(live & (k > 0), jnp.linalg.norm(
+                one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),
+            manipulability=manipulability(params, q), cost=result.cost,
+            violation=result.violation, iterations=result.iterations,
+            converged=result.converged, fallback=result.fallback,
+            skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
+            rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
+        return LoopState(x_next, spheres, target, result, key), rec
+
+    return jax.lax.scan(step, init, jnp.arange(scenario.steps))[1]
+
+
+# --- metrics (definitions in docs/metrics.md) -----------------------------------------------------
+
+CAPTURE_RADIUS = 0.02  # [m]
+CAPTURE_HOLD = 5.0  # [s]
+
+
+def capture_time(trace: Trace, radius=CAPTURE_RADIUS, hold=CAPTURE_HOLD) -> float:
+    """First t with D_p <= radius after which D_p stays <= radius for `hold` s (NaN if never)."""
+    dp, t = np.asarray(trace.dp), np.asarray(trace.t)
+    T = float(t[1] - t[0])
+    n_hold = int(round(hold / T))
+    inside = dp <= radius
+    for k in range(len(dp) - n_hold):
+        if inside[k: k + n_hold + 1].all():
+            return float(t[k])
+    return float("nan")
+
+
+def metrics(trace: Trace, config: nmpc.NMPCConfig, mode: str, transient: float = 10.0,
+            wall: dict | None = None) -> dict:
+    """The closed-loop figures of merit as plain floats (docs/metrics.md)."""
+    t = np.asarray(trace.t)
+    dp = np.asarray(trace.dp)
+    after = t >= transient
+    out = {
+        "duration_s": float(t[-1] + (t[1] - t[0])),
+        "transient_s": transient,
+        "rms_tracking_error_m": float(np.sqrt(np.mean(dp[after] ** 2))),
+        "max_tracking_error_m": float(np.max(dp[after])),
+        "min_clearance_m": float(np.min(trace.clearance)),
+        "collision_steps": int(np.sum(np.asarray(trace.clearance) <= 0)),
+        "max_joint_speed_rad_s": np.max(np.abs(trace.qd), axis=0).tolist(),
+        "joint_speed_bound_rad_s": np.asarray(config.qd_max).tolist(),
+        "max_voltage_V": np.max(np.abs(trace.V), axis=0).tolist(),
+        "voltage_bound_V": np.asarray(config.v_max).tolist(),
+        "min_manipulability": float(np.min(trace.manipulability)),
+        "fallback_steps": int(np.sum(trace.fallback)),
+        "converged_fraction": float(np.mean(trace.converged)),
+        "max_predicted_violation": float(np.max(trace.violation)),
+    }
+    h = np.asarray(trace.horizon_error)
+    late = t > 40 * (t[1] - t[0])
+    out["max_nn_horizon_error_after_k40_m"] = (
+        float(np.max(h[late][:, : h.shape[1] - (0 if mode == "target" else 1)]))
+        if late.any() else float("nan"))
+    if mode == "target":
+        tc = capture_time(trace)
+        out["capture_time_s"] = tc
+        post = t >= tc if np.isfinite(tc) else np.zeros_like(t, bool)
+        out["rms_distance_after_capture_m"] = (float(np.sqrt(np.mean(dp[post] ** 2)))
+                                               if post.any() else float("nan"))
+    if wall:
+        out.update(wall)
+    return out

@@ -1,0 +1,279 @@
+"""Online neural predictor of a moving point (paper Sec. 4), with the baselines a user would try.
+
+An MLP 9-10-3 maps the object's last three positions to the next one. At every sample the newest
+input-output pair enters a sliding window of the last N pairs (a ring buffer with a validity mask,
+so the first samples, with fewer than N pairs, jit and vmap like the rest) and a fixed number of
+Levenberg-Marquardt steps minimise the window's sum of squared one-step errors, warm-started from
+the previous weights: the paper's sliding-window recursive least squares, solved by Gauss-Newton.
+Multi-step predictions feed the network's outputs back as inputs. Equations: docs/predictor.md.
+
+API (`config` travels inside the state, so callers pass the state alone):
+    state = init(config, key)
+    state = update(state, measurement)      # (3,), NaN / inf = missing
+    path = predict(state, horizon)          # (horizon, 3)
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+
+from jaxnmpc._pytree import pytree_dataclass
+from jaxnmpc._validate import as_array, check
+
+Kind = Literal["mlp", "cv", "ca"]
+Scaling = Literal["increment", "plain"]
+
+
+@pytree_dataclass(static=("kind", "window", "hidden", "iterations", "scaling"))
+class PredictorConfig:
+    """Predictor settings. Shapes and loop counts are static; the numbers are traced leaves.
+
+    Attributes:
+      kind: "mlp" (the paper's network), "cv" or "ca" (constant velocity / acceleration).
+      window: N, the number of input-output pairs in the training window (paper: 100).
+      hidden: hidden tanh neurons (paper: 10).
+      iterations: Levenberg-Marquardt steps per sample.
+      scaling: "increment": inputs are the centred position and the last two steps, the output is
+        the change of step (the network corrects constant-velocity extrapolation); "plain": the
+        paper's raw coordinates in and out.
+      position_scale: [m] scale of positions in the inputs.
+      step_scale: [m] scale of one sample's displacement in the inputs.
+      output_scale: [m] scale of the output (change of step, or position when plain).
+      damping: initial Levenberg-Marquardt damping (adapted from the measured loss decrease).
+      init_scale: standard deviation of the initial input weights, times 1/sqrt(9).
+      outlier_gate: [m] a measurement farther than this from the one-step prediction is rejected
+        as an outlier, unless `outlier_patience` in a row were (then the object really moved).
+      outlier_patience: consecutive rejections after which a measurement is accepted anyway.
+    """
+
+    kind: str = "mlp"
+    window: int = 100
+    hidden: int = 10
+    iterations: int = 2
+    scaling: str = "increment"
+    position_scale: jax.Array = 0.5
+    step_scale: jax.Array = 0.02
+    output_scale: jax.Array = 0.002
+    damping: jax.Array = 1e-2
+    init_scale: jax.Array = 1.0
+    outlier_gate: jax.Array = 0.25
+    outlier_patience: jax.Array = 3
+
+    def __post_init__(self):
+        if self.kind not in ("mlp", "cv", "ca"):
+            raise ValueError(f"PredictorConfig.kind: expected 'mlp', 'cv' or 'ca', "
+                             f"got {self.kind!r}")
+        if self.scaling not in ("increment", "plain"):
+            raise ValueError(f"PredictorConfig.scaling: expected 'increment' or 'plain', "
+                             f"got {self.scaling!r}")
+        for name in ("window", "hidden", "iterations"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < (0 if name == "iterations" else 1):
+                raise ValueError(f"PredictorConfig.{name}: expected a positive int, got {value!r}")
+        for name in ("position_scale", "step_scale", "output_scale", "damping", "init_scale",
+                     "outlier_gate", "outlier_patience"):
+            object.__setattr__(self, name, as_array(getattr(self, name)))
+            check(f"PredictorConfig.{name}", getattr(self, name), shape=(), positive=True)
+
+    @classmethod
+    def paper(cls, **overrides) -> PredictorConfig:
+        """N = 100, 9-10-3, with this project's scaling (docs/predictor.md)."""
+        return cls(**overrides)
+
+
+class MLP(NamedTuple):
+    W1: jax.Array  # (H, 9)
+    b1: jax.Array  # (H,)
+    W2: jax.Array  # (3, H)
+    b2: jax.Array  # (3,)
+
+
+class PredictorState(NamedTuple):
+    config: PredictorConfig
+    weights: MLP
+    history: jax.Array  # (3, 3) last three positions, newest first (imputed when missing)
+    real: jax.Array  # (3,) bool, whether each history row was measured (not imputed)
+    origin: jax.Array  # (3,) first measurement, the centre of the scaled inputs
+    inputs: jax.Array  # (N, 9) ring buffer of scaled inputs
+    targets: jax.Array  # (N, 3) ring buffer of scaled outputs
+    valid: jax.Array  # (N,) bool
+    head: jax.Array  # () int32, next ring slot
+    damping: jax.Array  # () current Levenberg-Marquardt damping
+    loss: jax.Array  # () window loss after the last update
+    samples: jax.Array  # () int32 measurements accepted
+    skipped: jax.Array  # () int32 measurements skipped as missing (NaN / inf)
+    rejected: jax.Array  # () int32 measurements rejected as outliers
+    streak: jax.Array  # () int32 consecutive rejections
+
+
+def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
+    """Fresh predictor: small random input weights, zero output weights (so an "increment" MLP
+    starts as constant-velocity extrapolation)."""
+    dtype = dtype or jnp.result_type(float)
+    H, N = config.hidden, config.window
+    W1 = config.init_scale / 3.0 * jax.random.normal(key, (H, 9), dtype)
+    weights = MLP(W1, jnp.zeros(H, dtype), jnp.zeros((3, H), dtype), jnp.zeros(3, dtype))
+    zi = jnp.zeros((), jnp.int32)
+    return PredictorState(
+        config=config, weights=weights, history=jnp.zeros((3, 3), dtype),
+        real=jnp.zeros(3, bool), origin=jnp.zeros(3, dtype), inputs=jnp.zeros((N, 9), dtype),
+        targets=jnp.zeros((N, 3), dtype), valid=jnp.zeros(N, bool), head=zi,
+        damping=jnp.asarray(config.damping, dtype), loss=jnp.zeros((), dtype), samples=zi,
+        skipped=zi, rejected=zi, streak=zi)
+
+
+def reset(state: PredictorState, key: jax.Array) -> PredictorState:
+    """Fresh weights and damping, keeping the window and the history."""
+    fresh = init(state.config, key, state.history.dtype)
+    return state._replace(weights=fresh.weights, damping=fresh.damping)
+
+
+def _mlp(w: MLP, x: jax.Array) -> jax.Array:
+    """(9,) -> (3,)."""
+    return w.W2 @ jnp.tanh(w.W1 @ x + w.b1) + w.b2
+
+
+def _features(config: PredictorConfig, history: jax.Array, origin: jax.Array) -> jax.Array:
+    """Scaled network input from three positions, newest first: (3, 3) -> (9,)."""
+    if config.scaling == "plain":
+        return history.reshape(-1)
+    p0, p1, p2 = history
+    return jnp.concatenate([(p0 - origin) / config.position_scale,
+                            (p0 - p1) / config.step_scale, (p1 - p2) / config.step_scale])
+
+
+def _target(config: PredictorConfig, history: jax.Array, nxt: jax.Array) -> jax.Array:
+    """Scaled network output for the next position `nxt` (3,)."""
+    if config.scaling == "plain":
+        return nxt
+    return (nxt - 2 * history[0] + history[1]) / config.output_scale
+
+
+def _decode(config: PredictorConfig, history: jax.Array, out: jax.Array) -> jax.Array:
+    if config.scaling == "plain":
+        return out
+    return 2 * history[0] - history[1] + config.output_scale * out
+
+
+def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Array:
+    """Prediction of the next position from a (3, 3) history (default: the state's): (3,)."""
+    cfg = state.config
+    h = state.history if history is None else history
+    if cfg.kind == "cv":
+        return 2 * h[0] - h[1]
+    if cfg.kind == "ca":
+        return 3 * h[0] - 3 * h[1] + h[2]
+    return _decode(cfg, h, _mlp(state.weights, _features(cfg, h, state.origin)))
+
+
+def predict(state: PredictorState, horizon: int) -> jax.Array:
+    """Recursive multi-step prediction, outputs fed back as inputs: (horizon, 3)."""
+
+    def body(h, _):
+        nxt = one_step(state, h)
+        return jnp.concatenate([nxt[None], h[:2]]), nxt
+
+    return jax.lax.scan(body, state.history, None, length=horizon)[1]
+
+
+def window_loss(weights: MLP, state: PredictorState) -> jax.Array:
+    """Half the sum of squared scaled one-step errors over the valid window pairs."""
+    r = _residuals(weights, state)
+    return 0.5 * jnp.sum(r * r)
+
+
+def _residuals(weights: MLP, state: PredictorState) -> jax.Array:
+    out = jax.vmap(_mlp, (None, 0))(weights, state.inputs)
+    return jnp.where(state.valid[:, None], out - state.targets, 0.0).reshape(-1)
+
+
+def _jacobian(w: MLP, X: jax.Array, valid: jax.Array) -> jax.Array:
+    """d residuals / d flattened weights in closed form, (3N, P), in `ravel_pytree` order.
+
+    Written out rather than by `jacfwd`: the same numbers at a fraction of the compile time once
+    vmapped (tests check it against autodiff).
+    """
+    N, H = X.shape[0], w.b1.shape[0]
+    h = jnp.tanh(X @ w.W1.T + w.b1)  # (N, H)
+    a = w.W2[None, :, :] * (1 - h * h)[:, None, :]  # (N, 3, H): d y_o / d z_j
+    eye = jnp.eye(3, dtype=X.dtype)
+    J = jnp.concatenate([
+        (a[:, :, :, None] * X[:, None, None, :]).reshape(N, 3, H * 9),  # W1
+        a,  # b1
+        (eye[None, :, :, None] * h[:, None, None, :]).reshape(N, 3, 3 * H),  # W2
+        jnp.broadcast_to(eye, (N, 3, 3)),  # b2
+    ], axis=2)
+    return jnp.where(valid[:, None, None], J, 0.0).reshape(3 * N, -1)
+
+
+def lm_step(state: PredictorState) -> PredictorState:
+    """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
+    finite) is rejected, keeping the weights and raising the damping."""
+    flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
+    r = _residuals(state.weights, state)
+    J = _jacobian(state.weights, state.inputs, state.valid)
+    JtJ = J.T @ J
+    g = J.T @ r
+    lam = state.damping
+    # Marquardt scaling plus a unit ridge, so parameters no pair excites yet stay put.
+    A = JtJ + lam * (jnp.diag(jnp.diag(JtJ)) + jnp.eye(flat.size, dtype=flat.dtype))
+    chol = jnp.linalg.cholesky(A)
+    step = -jax.scipy.linalg.cho_solve((chol, True), g)
+    old = 0.5 * jnp.sum(r * r)
+    r_new = _residuals(unravel(flat + step), state)
+    new = 0.5 * jnp.sum(r_new * r_new)
+    accept = jnp.isfinite(new) & (new < old) & jnp.all(jnp.isfinite(step))
+    theta = jnp.where(accept, flat + step, flat)
+    lam = jnp.clip(jnp.where(accept, lam / 3.0, lam * 4.0), 1e-9, 1e6)
+    return state._replace(weights=unravel(theta), damping=lam, loss=jnp.where(accept, new, old))
+
+
+def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
+    """Take one measurement (3,) [m]; NaN or inf means missing.
+
+    A missing measurement, or an outlier (farther than `outlier_gate` from the one-step
+    prediction), is skipped: the history rolls on with the model's prediction, the weights and the
+    window are untouched, and a counter records it. A pair enters the window only when its three
+    inputs and its target were all measured.
+    """
+    cfg = state.config
+    measurement = jnp.asarray(measurement, state.history.dtype)
+    first = state.samples == 0
+    finite = jnp.all(jnp.isfinite(measurement))
+    pred = one_step(state)
+    safe_meas = jnp.where(finite, measurement, pred)
+    jump = jnp.sqrt(jnp.sum((safe_meas - pred) ** 2))
+    far = jump > cfg.outlier_gate
+    outlier = finite & ~first & far & (state.streak + 1 < cfg.outlier_patience)
+    accept = finite & ~outlier
+    # After `outlier_patience` rejections in a row the object really moved: restart the history.
+    restart = accept & (first | (state.streak > 0) & far)
+    origin = jnp.where(first & accept, safe_meas, state.origin)
+
+    # training pair: inputs from the current history, target = this measurement
+    pair_ok = accept & ~restart & jnp.all(state.real)
+    x = _features(cfg, state.history, origin)
+    y = _target(cfg, state.history, safe_meas)
+    slot = state.head
+    inputs = jnp.where(pair_ok, state.inputs.at[slot].set(x), state.inputs)
+    targets = jnp.where(pair_ok, state.targets.at[slot].set(y), state.targets)
+    valid = jnp.where(pair_ok, state.valid.at[slot].set(True), state.valid)
+    head = jnp.where(pair_ok, (slot + 1) % cfg.window, slot)
+
+    new_row = jnp.where(accept, safe_meas, pred)
+    shifted = jnp.concatenate([new_row[None], state.history[:2]])
+    history = jnp.where(restart, jnp.broadcast_to(safe_meas, (3, 3)), shifted)
+    real = jnp.where(restart, jnp.array([True, False, False]),
+                     jnp.concatenate([accept[None], state.real[:2]]))
+    state = state._replace(
+        history=history, real=real, origin=origin, inputs=inputs, targets=targets, valid=valid,
+        head=head, samples=state.samples + accept, skipped=state.skipped + ~finite,
+        rejected=state.rejected + outlier, streak=jnp.where(outlier, state.streak + 1, 0))
+    if cfg.kind != "mlp" or cfg.iterations == 0:
+        return state
+    trained = jax.lax.fori_loop(0, cfg.iterations, lambda _, s: lm_step(s), state)
+    return jax.tree.map(lambda a, b: jnp.where(pair_ok, a, b), trained, state)

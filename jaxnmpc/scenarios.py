@@ -1,0 +1,178 @@
+"""Scenes for the closed loop: the paper's rectangle path (Fig. 4) and moving target (Fig. 10).
+
+A `Scenario` holds arrays sampled at the sampling instants t_k = k T, k = 0 .. steps + lookahead,
+so randomised scenes with the same shapes vmap together; `Scenario.from_functions` samples
+jnp-traceable functions of time. The sizes and positions that the paper leaves open are chosen
+and justified in docs/scenarios.md.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc._pytree import pytree_dataclass
+from jaxnmpc._validate import check, concrete
+from jaxnmpc.geometry import Box, Obstacles, Sphere
+
+REACH = 1.2  # l2 + l3 + l4 [m]
+LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <= 40)
+
+
+def paper_obstacle(t):
+    """The moving obstacle of eq. (9): t [s] -> (3,) [m]."""
+    r1 = 0.1 * jnp.cos(0.06 * jnp.pi * t) + 0.5
+    r2 = 0.2 * jnp.cos(0.01 * jnp.pi * t)
+    return jnp.stack([r1 * jnp.cos(0.01 * jnp.pi * t), r1 * jnp.sin(0.01 * jnp.pi * t),
+                      -0.1 + r2 * jnp.sin(0.05 * jnp.pi * t)])
+
+
+def paper_target(t):
+    """The moving target of eq. (10): t [s] -> (3,) [m]."""
+    r3 = 0.2 * jnp.cos(0.06 * jnp.pi * t) + 0.5
+    return jnp.stack([r3 * jnp.cos(0.01 * jnp.pi * t), r3 * jnp.sin(0.01 * jnp.pi * t),
+                      0.5 + 0.2 * jnp.cos(0.01 * jnp.pi * t)])
+
+
+@pytree_dataclass(static=("mode", "steps"))
+class Scenario:
+    """One closed-loop scene. Arrays have a leading time axis of length steps + 1 + LOOKAHEAD.
+
+    Attributes:
+      q0, qd0: (4,) initial joint angles [rad] and velocities [rad/s].
+      desired: (L, 3) the path point, or the true target, at each sampling instant [m].
+      sphere_centers: (L, S, 3) moving sphere obstacles [m].
+      sphere_radius: (S,) [m]. sphere_mask: (S,) bool.
+      boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
+      T: sampling period [s].
+      mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
+      steps: number of control steps.
+    """
+
+    q0: jax.Array
+    qd0: jax.Array
+    desired: jax.Array
+    sphere_centers: jax.Array
+    sphere_radius: jax.Array
+    sphere_mask: jax.Array
+    boxes: Box
+    box_mask: jax.Array
+    T: jax.Array
+    mode: str = "path"
+    steps: int = 0
+
+    def __post_init__(self):
+        if self.mode not in ("path", "target"):
+            raise ValueError(f"Scenario.mode: expected 'path' or 'target', got {self.mode!r}")
+        if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
+            raise ValueError(f"Scenario.steps: expected an int >= 1, got {self.steps!r}")
+        L = self.steps + 1 + LOOKAHEAD
+        S = np.shape(self.sphere_radius)[0] if np.ndim(self.sphere_radius) else None
+        check("Scenario.q0", self.q0, shape=(4,))
+        check("Scenario.qd0", self.qd0, shape=(4,))
+        check("Scenario.desired", self.desired, shape=(L, 3))
+        check("Scenario.sphere_centers", self.sphere_centers, shape=(L, S, 3))
+        check("Scenario.sphere_radius", self.sphere_radius, positive=True)
+        check("Scenario.T", self.T, shape=(), positive=True)
+        d = concrete(self.desired)
+        if d is not None:
+            far = np.linalg.norm(d[: self.steps + 1], axis=1) > REACH
+            if far.any():
+                k = int(np.argmax(far))
+                warnings.warn(f"Scenario.desired: leaves the arm's reach ({REACH} m) first at "
+                              f"t = {k * float(self.T):.1f} s", stacklevel=3)
+
+    @classmethod
+    def from_functions(cls, *, q0, duration, T=0.5, desired, spheres=(), boxes=(), mode="path",
+                       qd0=None, max_spheres=None, max_boxes=None) -> Scenario:
+        """Sample jnp-traceable functions of time at t_k = k T.
+
+        Args:
+          q0: (4,) initial angles. duration: [s] of the run. T: sampling period [s].
+          desired: t -> (3,) path point or target position.
+          spheres: sequence of (center function t -> (3,), radius).
+          boxes: sequence of Box (static).
+        """
+        steps = int(round(duration / T))
+        t = jnp.arange(steps + 1 + LOOKAHEAD) * T
+        sphere_list = [Sphere(np.zeros(3), r) for _, r in spheres]
+        obs = Obstacles.create(sphere_list, list(boxes), max_spheres, max_boxes)
+        S = obs.sphere_mask.shape[0]
+        centers = [jax.vmap(fn)(t) for fn, _ in spheres]
+        centers += [jnp.full((t.shape[0], 3), 10.0)] * (S - len(spheres))  # far-away padding
+        centers = jnp.stack(centers, axis=1) if centers else jnp.zeros((t.shape[0], 0, 3))
+        return cls(q0=jnp.asarray(q0, float), qd0=jnp.zeros(4) if qd0 is None else qd0,
+                   desired=jax.vmap(desired)(t), sphere_centers=centers,
+                   sphere_radius=obs.spheres.radius, sphere_mask=obs.sphere_mask,
+                   boxes=obs.boxes, box_mask=obs.box_mask, T=jnp.asarray(T, float), mode=mode,
+                   steps=steps)
+
+    def obstacles(self, k) -> Obstacles:
+        """The true obstacles at sample k."""
+        return Obstacles(spheres=Sphere.__new__(Sphere).replace(
+            center=self.sphere_centers[k], radius=self.sphere_radius),
+            sphere_mask=self.sphere_mask, boxes=self.boxes, box_mask=self.box_mask)
+
+    @property
+    def duration(self) -> float:
+        return self.steps * float(self.T)
+
+
+# --- the paper's scenes (choices in docs/scenarios.md) -------------------------------------------
+
+SPHERE_RADIUS = 0.1
+RECT_AZIMUTH = np.deg2rad(30.0)
+RECT_RADIUS = 0.75
+RECT_WIDTH, RECT_HEIGHT = 0.30, 0.20
+RECT_CENTER_Z = 0.0
+
+
+def rectangle_path(t, period=60.0):
+    """A closed rectangle traversed at constant speed once per `period`: t -> (3,).
+
+    It lies in the vertical plane at 0.75 m from the base axis, facing azimuth 30 deg, where the
+    sphere of eq. (9) crosses the arm near t = 17 s.
+    """
+    w, h = RECT_WIDTH, RECT_HEIGHT
+    perimeter = 2 * (w + h)
+    s = jnp.mod(t / period, 1.0) * perimeter
+    # corners in (tangential u, vertical v), counter-clockwise from the lower left
+    u = jnp.where(s < w, -w / 2 + s,
+                  jnp.where(s < w + h, w / 2,
+                            jnp.where(s < 2 * w + h, w / 2 - (s - w - h), -w / 2)))
+    v = jnp.where(s < w, -h / 2,
+                  jnp.where(s < w + h, -h / 2 + (s - w),
+                            jnp.where(s < 2 * w + h, h / 2, h / 2 - (s - 2 * w - h))))
+    radial = jnp.array([np.cos(RECT_AZIMUTH), np.sin(RECT_AZIMUTH), 0.0])
+    tangential = jnp.array([-np.sin(RECT_AZIMUTH), np.cos(RECT_AZIMUTH), 0.0])
+    centre = RECT_RADIUS * radial + jnp.array([0.0, 0.0, RECT_CENTER_Z])
+    return centre + u * tangential + v * jnp.array([0.0, 0.0, 1.0])
+
+
+def paper_cube_rectangle() -> Box:
+    return Box(np.array([0.303, 0.175, 0.52]), np.full(3, 0.07))
+
+
+def paper_cube_target() -> Box:
+    return Box(np.array([0.35, 0.40, 0.05]), np.full(3, 0.07))
+
+
+RECTANGLE_Q0 = (0.35, 0.45, -1.2, 0.55)
+TARGET_Q0 = (-0.3, -0.5, 0.3, 0.2)
+
+
+def rectangle(duration: float = 90.0, T: float = 0.5) -> Scenario:
+    """Fig. 4: the rectangle path with the static cube and the moving sphere of eq. (9)."""
+    return Scenario.from_functions(
+        q0=RECTANGLE_Q0, duration=duration, T=T, desired=rectangle_path,
+        spheres=[(paper_obstacle, SPHERE_RADIUS)], boxes=[paper_cube_rectangle()], mode="path")
+
+
+def moving_target(duration: float = 60.0, T: float = 0.5) -> Scenario:
+    """Fig. 10: the target of eq. (10), the static cube and the moving sphere of eq. (9)."""
+    return Scenario.from_functions(
+        q0=TARGET_Q0, duration=duration, T=T, desired=paper_target,
+        spheres=[(paper_obstacle, SPHERE_RADIUS)], boxes=[paper_cube_target()], mode="target")
