@@ -1,0 +1,346 @@
+"""Command-line interface: `jaxnmpc paper | simulate | predictor`.
+
+Plotting, timing and file output live here, outside every jitted function.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def write_json(path: Path, data) -> None:
+    """Write atomically: a half-written file never replaces a good one."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2, default=float)
+    os.replace(tmp, path)
+
+
+def _out_dir(value: str) -> Path:
+    path = Path(value)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"--out {value}: not writable ({e.strerror})") from e
+    return path
+
+
+def _positive(kind):
+    def parse(value):
+        try:
+            x = kind(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {value!r}") from None
+        if not np.isfinite(x) or x <= 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+        return x
+
+    return parse
+
+
+def _nonneg_float(value):
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
+    if not np.isfinite(x) or x < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return x
+
+
+def _log(msg):
+    print(msg, flush=True)
+
+
+# --- the paper's experiments --------------------------------------------------------------------
+
+PAPER_WEIGHTS = dict(Q=1.0, R=0.05, clearance_constraint=1.0, d_safe=0.02)
+
+
+def paper_config(**overrides):
+    from jaxnmpc.nmpc import NMPCConfig
+
+    return NMPCConfig.paper(**{**PAPER_WEIGHTS, **overrides})
+
+
+def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
+                   animate: bool = True, progress=_log):
+    """Simulate one scene, write its figures and return its metrics."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnmpc import closed_loop, plotting
+    from jaxnmpc.params import ArmParams
+
+    f32 = lambda tree: jax.tree.map(  # noqa: E731
+        lambda x: jnp.asarray(x, jnp.float32) if getattr(x, "dtype", None) == jnp.float64 else x,
+        tree)
+    params = f32(ArmParams.paper())
+    scenario, config = f32(scenario), f32(config)
+    meas = closed_loop.Measurement(noise=jnp.float32(noise))
+    sim = jax.jit(closed_loop.simulate)
+    key = jax.random.PRNGKey(seed)
+    progress(f"[{name}] compiling the closed loop ({scenario.steps} steps, Np={config.Np}, "
+             f"Nc={config.Nc}) ...")
+    t0 = time.perf_counter()
+    lowered = sim.lower(scenario, config, params, key, measurement=meas).compile()
+    compile_s = time.perf_counter() - t0
+    progress(f"[{name}] compiled in {compile_s:.1f} s; running ...")
+    t0 = time.perf_counter()
+    trace = jax.block_until_ready(lowered(scenario, config, params, key, measurement=meas))
+    run_s = time.perf_counter() - t0
+    progress(f"[{name}] ran {scenario.duration:.0f} s of simulated time in {run_s:.2f} s")
+    trace = jax.tree.map(np.asarray, trace)
+    if not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(trace)
+               if np.issubdtype(x.dtype, np.floating)):
+        progress(f"[{name}] WARNING: non-finite values in the trace")
+    wall = {"compile_s": compile_s, "run_s": run_s,
+            "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
+    m = closed_loop.metrics(trace, config, scenario.mode, wall=wall)
+    write_json(out / f"{name}_metrics.json", m)
+    progress(f"[{name}] writing figures ...")
+    label = "rectangle path" if scenario.mode == "path" else "moving target"
+    plotting.scene(out / f"{name}_scene.png", scenario, trace, params,
+                   f"{label}: scene, desired and actual paths")
+    plotting.coordinates(out / f"{name}_obstacle_coordinates.png", trace.t, trace.spheres[:, 0],
+                         "moving obstacle, eq. (9)")
+    if scenario.mode == "target":
+        plotting.coordinates(out / f"{name}_target_coordinates.png", trace.t, trace.desired,
+                             "moving target, eq. (10)")
+    plotting.tracking(out / f"{name}_tracking.png", trace, f"{label}: desired vs actual")
+    plotting.avoidance(out / f"{name}_clearance.png", trace, float(config.d_safe),
+                       f"{label}: obstacle avoidance")
+    plotting.predictions(out / f"{name}_nn_obstacle.png", trace, scenario, 0,
+                         f"{label}: NN prediction of the moving obstacle")
+    if scenario.mode == "target":
+        plotting.predictions(out / f"{name}_nn_target.png", trace, scenario,
+                             scenario.sphere_radius.shape[0],
+                             f"{label}: NN prediction of the target")
+    plotting.joints(out / f"{name}_joints.png", trace, config, f"{label}: joints")
+    plotting.manipulability(out / f"{name}_manipulability.png", trace,
+                            f"{label}: distance to singularity")
+    if animate:
+        progress(f"[{name}] writing the animation ...")
+        plotting.animate(out / f"{name}.gif", scenario, trace, params, label)
+    return m
+
+
+def _summary(results: dict) -> str:
+    rows = [("", *results)]
+    keys = [("RMS tracking error after 10 s [mm]", "rms_tracking_error_m", 1e3),
+            ("max tracking error after 10 s [mm]", "max_tracking_error_m", 1e3),
+            ("min true clearance [mm]", "min_clearance_m", 1e3),
+            ("steps in collision", "collision_steps", 1),
+            ("capture time [s]", "capture_time_s", 1),
+            ("max NN horizon error after k=40 [mm]", "max_nn_horizon_error_after_k40_m", 1e3),
+            ("max |qd| / bound", None, None), ("max |V| [V]", None, None),
+            ("min manipulability", "min_manipulability", 1),
+            ("ms per closed-loop step", "wall_ms_per_closed_loop_step", 1),
+            ("compile [s]", "compile_s", 1)]
+    for label, key, scale in keys:
+        row = [label]
+        for m in results.values():
+            if key is None and label.startswith("max |qd|"):
+                ratio = np.divide(m["max_joint_speed_rad_s"], m["joint_speed_bound_rad_s"])
+                row.append(f"{max(ratio):.3f}")
+            elif key is None:
+                row.append(f"{max(m['max_voltage_V']):.2f}")
+            elif key in m:
+                row.append(f"{m[key] * scale:.2f}" if isinstance(m[key], float) else str(m[key]))
+            else:
+                row.append("-")
+        rows.append(tuple(row))
+    width = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, width, strict=True)) for r in rows)
+
+
+def cmd_paper(args):
+    from jaxnmpc import scenarios
+
+    out = args.out
+    t0 = time.perf_counter()
+    results = {}
+    config = paper_config(Np=args.Np, Nc=args.Nc)
+    scenes = {"rectangle": scenarios.rectangle(duration=args.duration_rectangle),
+              "moving_target": scenarios.moving_target(duration=args.duration_target)}
+    for name, scene in scenes.items():
+        results[name] = run_experiment(name, scene, config, out, seed=args.seed,
+                                       animate=not args.no_animation)
+    _log("[predictor] Figs. 8-9: predictor accuracy and training time ...")
+    results_pred = run_predictor(out, steps=args.predictor_steps)
+    write_json(out / "metrics.json", {"experiments": results, "predictor": results_pred,
+                                      "settings": {**PAPER_WEIGHTS, "Np": args.Np, "Nc": args.Nc,
+                                                   "T": 0.5, "window": 100}})
+    _log("\n" + _summary(results))
+    _log(f"\nwrote {out}/ in {time.perf_counter() - t0:.0f} s")
+
+
+def cmd_simulate(args):
+    from jaxnmpc import scenarios
+
+    scene = (scenarios.rectangle(duration=args.duration) if args.scenario == "rectangle"
+             else scenarios.moving_target(duration=args.duration))
+    config = paper_config(Np=args.Np, Nc=args.Nc, Q=args.Q, R=args.R, d_safe=args.d_safe,
+                          clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
+    m = run_experiment(args.scenario, scene, config, args.out, seed=args.seed, noise=args.noise,
+                       animate=not args.no_animation)
+    _log("\n" + _summary({args.scenario: m}))
+
+
+# --- the predictor experiment (Figs. 8-9) ---------------------------------------------------------
+
+def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 100):
+    """NN (this project's scaling and the paper's plain form) against constant-velocity and
+    constant-acceleration extrapolation on motions (9) and (10); training time per sample."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnmpc import plotting
+    from jaxnmpc import predictor as pr
+    from jaxnmpc.scenarios import paper_obstacle, paper_target
+
+    T = 0.5
+    t = jnp.arange(steps + horizon + 1) * T
+    motions = {"obstacle_eq9": paper_obstacle, "target_eq10": paper_target}
+    kinds = {"NN (increment scaling)": pr.PredictorConfig(window=window),
+             "NN (paper's plain form)": pr.PredictorConfig(window=window, scaling="plain"),
+             "constant velocity": pr.PredictorConfig(kind="cv"),
+             "constant acceleration": pr.PredictorConfig(kind="ca")}
+    results = {}
+    for mname, fn in motions.items():
+        path = jax.vmap(fn)(t).astype(jnp.float32)
+        errs, times, preds = {}, {}, {}
+        for kname, cfg in kinds.items():
+            update = jax.jit(pr.update)
+            predict = jax.jit(pr.predict, static_argnums=1)
+            s = pr.init(cfg, jax.random.PRNGKey(0), jnp.float32)
+            jax.block_until_ready(update(s, path[0]))  # compile
+            e, ms, p = [], [], []
+            for k in range(steps):
+                t0 = time.perf_counter()
+                s = jax.block_until_ready(update(s, path[k]))
+                ms.append(1e3 * (time.perf_counter() - t0))
+                ph = np.asarray(predict(s, horizon))
+                p.append(ph)
+                e.append(float(np.max(np.linalg.norm(ph - np.asarray(path[k + 1:k + 1 + horizon]),
+                                                     axis=1))))
+            errs[kname], times[kname], preds[kname] = np.array(e), np.array(ms), np.array(p)
+        after = slice(41, None)
+        results[mname] = {k: {"max_horizon_error_after_k40_m": float(np.max(v[after])),
+                              "median_horizon_error_after_k40_m": float(np.median(v[after])),
+                              "median_update_ms": float(np.median(times[k]))}
+                          for k, v in errs.items()}
+        _predictor_figure(out / f"predictor_{mname}.png", np.asarray(path), preds, errs, horizon,
+                          T, f"predictions of {mname.replace('_', ' ')}")
+        plotting.training_time(out / f"predictor_{mname}_training_time.png",
+                               [times[k] for k in kinds if k.startswith("NN")],
+                               [k for k in kinds if k.startswith("NN")],
+                               f"training time per sample, {mname.replace('_', ' ')} "
+                               f"(N = {window})")
+    write_json(out / "predictor.json", results)
+    return results
+
+
+def _predictor_figure(path, truth, preds, errs, horizon, T, title):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    nn = "NN (increment scaling)"
+    for ax, k in zip(axes[:2], (4, 40), strict=True):
+        tk = (k + 1 + np.arange(horizon)) * T
+        for i, name in enumerate("xyz"):
+            ax.plot(tk, truth[k + 1:k + 1 + horizon, i], "-", color=f"C{i}", label=f"{name} true")
+            ax.plot(tk, preds[nn][k, :, i], "o--", color=f"C{i}", label=f"{name} NN")
+        ax.set_title(f"NN prediction at k = {k}")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("position [m]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    for name, e in errs.items():
+        axes[2].semilogy(np.arange(len(e)), np.maximum(e, 1e-7), label=name)
+    axes[2].set_xlabel("sample k")
+    axes[2].set_ylabel("max error over the horizon [m]")
+    axes[2].legend(fontsize=7)
+    axes[2].grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def cmd_predictor(args):
+    results = run_predictor(args.out, steps=args.steps)
+    for motion, rows in results.items():
+        _log(f"\n{motion}: max 5-step error after k = 40")
+        for name, r in rows.items():
+            _log(f"  {name:26s} {1e3 * r['max_horizon_error_after_k40_m']:8.2f} mm   "
+                 f"update {r['median_update_ms']:.3f} ms")
+
+
+# --- entry point --------------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """One line saying what is wrong, exit status 2, no traceback."""
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jaxnmpc", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")
+    paper.add_argument("--out", type=_out_dir, default=Path("paper_out"))
+    paper.add_argument("--Np", type=_positive(int), default=5)
+    paper.add_argument("--Nc", type=_positive(int), default=2)
+    paper.add_argument("--seed", type=int, default=0)
+    paper.add_argument("--duration-rectangle", type=_positive(float), default=90.0)
+    paper.add_argument("--duration-target", type=_positive(float), default=60.0)
+    paper.add_argument("--predictor-steps", type=_positive(int), default=200)
+    paper.add_argument("--no-animation", action="store_true")
+    paper.set_defaults(func=cmd_paper)
+
+    sim = sub.add_parser("simulate", help="run one closed-loop scene")
+    sim.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
+    sim.add_argument("--Np", type=_positive(int), default=5)
+    sim.add_argument("--Nc", type=_positive(int), default=2)
+    sim.add_argument("--Q", type=_nonneg_float, default=PAPER_WEIGHTS["Q"])
+    sim.add_argument("--R", type=_nonneg_float, default=PAPER_WEIGHTS["R"])
+    sim.add_argument("--d-safe", type=_nonneg_float, default=PAPER_WEIGHTS["d_safe"])
+    sim.add_argument("--no-clearance-constraint", action="store_true")
+    sim.add_argument("--noise", type=_nonneg_float, default=0.0, help="measurement noise std [m]")
+    sim.add_argument("--duration", type=_positive(float), default=60.0)
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--out", type=_out_dir, default=Path("out"))
+    sim.add_argument("--no-animation", action="store_true")
+    sim.set_defaults(func=cmd_simulate)
+
+    prd = sub.add_parser("predictor", help="predictor accuracy and training time (Figs. 8-9)")
+    prd.add_argument("--steps", type=_positive(int), default=200)
+    prd.add_argument("--out", type=_out_dir, default=Path("out"))
+    prd.set_defaults(func=cmd_predictor)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
+        print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
+        return 2
+    args.func(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
