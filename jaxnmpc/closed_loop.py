@@ -100,6 +100,8 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     Np = config.Np
     dtype = jnp.result_type(scenario.desired)
     S = scenario.sphere_radius.shape[0]
+    # one dtype throughout: the predictor's scales follow the scenario's precision
+    pcfg = jax.tree.map(lambda x: jnp.asarray(x, dtype), pcfg)
     tracked = scenario.mode == "target"
 
     k_init, k_loop = jax.random.split(key)
@@ -184,8 +186,11 @@ def metrics(trace: Trace, config: nmpc.NMPCConfig, mode: str, transient: float =
     out = {
         "duration_s": float(t[-1] + (t[1] - t[0])),
         "transient_s": transient,
-        "rms_tracking_error_m": float(np.sqrt(np.mean(dp[after] ** 2))),
-        "max_tracking_error_m": float(np.max(dp[after])),
+        # NaN when the run is no longer than the transient
+        "rms_tracking_error_m": float(np.sqrt(np.mean(dp[after] ** 2))) if after.any() else np.nan,
+        "max_tracking_error_m": float(np.max(dp[after])) if after.any() else np.nan,
+        "final_tracking_error_m": float(dp[-1]),
+        "initial_tracking_error_m": float(dp[0]),
         "min_clearance_m": float(np.min(trace.clearance)),
         "collision_steps": int(np.sum(np.asarray(trace.clearance) <= 0)),
         "max_joint_speed_rad_s": np.max(np.abs(trace.qd), axis=0).tolist(),

@@ -177,7 +177,7 @@ def constraints(config: NMPCConfig, pred: Prediction) -> jax.Array:
     """c(U) <= 0: velocity bounds (8) on every predicted state and the optional clearance bound;
     (Np, 9) in rad/s and m. A disabled clearance constraint reads -1 (never active)."""
     qd = pred.states[:, 4:]
-    vel = jnp.concatenate([qd - config.qd_max, config.qd_min - qd], axis=1)
+    vel = jnp.concatenate([qd - config.qd_max[None, :], config.qd_min[None, :] - qd], axis=1)
     clr = jnp.where(config.clearance_constraint > 0, config.d_safe - pred.do, -1.0)
     return jnp.concatenate([vel, clr[:, None]], axis=1)
 
@@ -257,7 +257,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
         H = jax.hessian(objective)(U, lam, rho).reshape(n, n)
         w, v = jnp.linalg.eigh(0.5 * (H + H.T))
         w = jnp.maximum(jnp.abs(w), 1e-6 * jnp.max(jnp.abs(w)) + 1e-12)
-        return (v * w) @ v.T
+        return (v * w[None, :]) @ v.T
 
     def direction(H, U, grad):
         """Newton direction on the free voltages; a diagonal step on those held at a bound by a

@@ -143,6 +143,8 @@ def predictions(path, trace, scenario, obj, title, steps=(4, 40)):
     pred_paths = _np(trace.predicted_spheres)[:, obj] if obj < S else _np(trace.predicted_target)
     truth = _np(scenario.sphere_centers)[:, obj] if obj < S else _np(scenario.desired)
     Np = pred_paths.shape[1]
+    K = pred_paths.shape[0]
+    steps = tuple(min(k, K - 1) for k in steps)  # a short run shows its last instant
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, k in zip(axes[:2], steps, strict=True):
         tk = (k + 1 + np.arange(Np)) * T

@@ -198,7 +198,7 @@ def _jacobian(w: MLP, X: jax.Array, valid: jax.Array) -> jax.Array:
     vmapped (tests check it against autodiff).
     """
     N, H = X.shape[0], w.b1.shape[0]
-    h = jnp.tanh(X @ w.W1.T + w.b1)  # (N, H)
+    h = jnp.tanh(X @ w.W1.T + w.b1[None, :])  # (N, H)
     a = w.W2[None, :, :] * (1 - h * h)[:, None, :]  # (N, 3, H): d y_o / d z_j
     eye = jnp.eye(3, dtype=X.dtype)
     J = jnp.concatenate([
@@ -256,8 +256,9 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
 
     # training pair: inputs from the current history, target = this measurement
     pair_ok = accept & ~restart & jnp.all(state.real)
-    x = _features(cfg, state.history, origin)
-    y = _target(cfg, state.history, safe_meas)
+    dtype = state.history.dtype
+    x = _features(cfg, state.history, origin).astype(dtype)
+    y = _target(cfg, state.history, safe_meas).astype(dtype)
     slot = state.head
     inputs = jnp.where(pair_ok, state.inputs.at[slot].set(x), state.inputs)
     targets = jnp.where(pair_ok, state.targets.at[slot].set(y), state.targets)

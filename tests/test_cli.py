@@ -1,0 +1,57 @@
+"""The command line end to end, and a short closed-loop run through it (small settings)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxnmpc import cli
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    code = cli.main(["simulate", "--scenario", "rectangle", "--duration", "6", "--no-animation",
+                     "--out", str(out)])
+    assert code == 0
+    return out
+
+
+def test_simulate_writes_figures_and_metrics(short_run):
+    for name in ("rectangle_metrics.json", "rectangle_scene.png", "rectangle_tracking.png",
+                 "rectangle_clearance.png", "rectangle_joints.png", "rectangle_nn_obstacle.png"):
+        assert (short_run / name).stat().st_size > 0, name
+
+
+def test_short_closed_loop_holds_bounds_and_converges(short_run):
+    m = json.loads((short_run / "rectangle_metrics.json").read_text())
+    assert m["fallback_steps"] == 0
+    assert max(m["max_voltage_V"]) <= 24.0 + 1e-4
+    assert np.all(np.array(m["max_joint_speed_rad_s"]) <= np.array(m["joint_speed_bound_rad_s"]))
+    assert m["min_clearance_m"] > 0
+    # started 27 cm off the path: the tracking error shrinks from the displaced start
+    assert m["duration_s"] == pytest.approx(6.0)
+    assert m["initial_tracking_error_m"] > 0.2
+    assert m["final_tracking_error_m"] < 0.02
+
+
+def test_bad_flag_is_one_line_and_status_2():
+    r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "simulate", "--Q", "-1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "--Q" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_unwritable_out_is_reported_before_computing(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "paper", "--out",
+                        str(blocker / "sub")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--out" in r.stderr and "compiling" not in r.stdout
+
+
+def test_nc_above_np_rejected():
+    assert cli.main(["simulate", "--Np", "2", "--Nc", "3"]) == 2
