@@ -96,6 +96,8 @@ class Scenario:
           spheres: sequence of (center function t -> (3,), radius).
           boxes: sequence of Box (static).
         """
+        check("Scenario.T", T, shape=(), positive=True)
+        check("Scenario.duration", duration, shape=(), positive=True)
         steps = int(round(duration / T))
         t = jnp.arange(steps + 1 + LOOKAHEAD) * T
         sphere_list = [Sphere(np.zeros(3), r) for _, r in spheres]

@@ -110,7 +110,7 @@ def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve):
     for i, p in enumerate(problems):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
     size = single._cache_size()
-    single(config.replace(Q=jnp.asarray(2.0), R=jnp.asarray(0.3)), P, *problems[0])
+    single(nmpc.NMPCConfig.paper(Q=2.0, R=0.3), P, *problems[0])
     assert single._cache_size() == size
 
 

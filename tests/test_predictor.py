@@ -37,7 +37,7 @@ def obstacle_path():
 
 def test_learns_straight_line():
     t = jnp.arange(40)[:, None] * T
-    path = jnp.array([0.3, -0.2, 0.1]) + t * jnp.array([0.02, 0.01, -0.015])
+    path = jnp.array([[0.3, -0.2, 0.1]]) + t * jnp.array([[0.02, 0.01, -0.015]])
     _, err = run(CFG, path)
     assert float(jnp.max(err[10:])) < 1e-4
 
@@ -101,10 +101,11 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path):
     s = pr.init(CFG, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
-    s1 = update(s, obstacle_path[20] + jnp.array([1.0, 0.0, 0.0]))
+    jump = jnp.array([[1.0, 0.0, 0.0]])
+    s1 = update(s, obstacle_path[20] + jump[0])
     assert int(s1.rejected) == 1 and int(s1.samples) == int(s.samples)
     # the object really is 1 m away now: after `outlier_patience` tries it is believed
-    moved = obstacle_path[21:30] + jnp.array([1.0, 0.0, 0.0])
+    moved = obstacle_path[21:30] + jump
     for p in moved:
         s1 = update(s1, p)
     assert float(jnp.linalg.norm(s1.history[0] - moved[-1])) < 1e-12
@@ -140,7 +141,7 @@ def test_vmap_equals_loop_and_is_deterministic(obstacle_path):
 
 def test_baselines_are_exact_on_their_own_motions():
     t = jnp.arange(12)[:, None] * T
-    quad = 0.1 + 0.02 * t + 0.003 * t**2 * jnp.ones(3)
+    quad = (0.1 + 0.02 * t + 0.003 * t**2) * jnp.ones((1, 3))
     _, err = run(pr.PredictorConfig(kind="ca", window=8), quad)
     assert float(jnp.max(err[4:])) < 1e-12
 
