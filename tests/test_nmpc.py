@@ -35,27 +35,40 @@ def stack(items):
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
+def _cons(config, u, x0, desired, obstacles):
+    pred = nmpc.predict(config, P, u.reshape(config.Nc, 4), x0, desired, obstacles)
+    return -nmpc.constraints(config, pred).reshape(-1)
+
+
+def _flat_cost(config, u, x0, desired, obstacles):
+    return nmpc.cost(config, P, u.reshape(config.Nc, 4), x0, desired, obstacles)
+
+
+# compiled once for every instance: the problem data are arguments, not captured constants
+_f = jax.jit(_flat_cost)
+_g = jax.jit(jax.grad(_flat_cost, argnums=1))
+_c = jax.jit(_cons)
+_cj = jax.jit(jax.jacfwd(_cons, argnums=1))
+
+
 def slsqp(config, x0, desired, obstacles, starts):
-    f = jax.jit(lambda u: nmpc.cost(config, P, u.reshape(config.Nc, 4), x0, desired, obstacles))
-    g = jax.jit(jax.grad(lambda u: nmpc.cost(config, P, u.reshape(config.Nc, 4), x0, desired,
-                                             obstacles)))
-
-    def cons(u):
-        pred = nmpc.predict(config, P, u.reshape(config.Nc, 4), x0, desired, obstacles)
-        return -nmpc.constraints(config, pred).reshape(-1)
-
-    c, cj = jax.jit(cons), jax.jit(jax.jacfwd(cons))
+    data = (x0, desired, obstacles)
     best = None
     for u0 in starts:
-        r = so.minimize(lambda u: float(f(u)), u0, jac=lambda u: np.asarray(g(u)),
+        r = so.minimize(lambda u: float(_f(config, u, *data)), u0,
+                        jac=lambda u: np.asarray(_g(config, u, *data)),
                         method="SLSQP", bounds=[(-24.0, 24.0)] * (4 * config.Nc),
-                        constraints=[{"type": "ineq", "fun": lambda u: np.asarray(c(u)),
-                                      "jac": lambda u: np.asarray(cj(u))}],
+                        constraints=[{"type": "ineq",
+                                      "fun": lambda u: np.asarray(_c(config, u, *data)),
+                                      "jac": lambda u: np.asarray(_cj(config, u, *data))}],
                         options={"maxiter": 200, "ftol": 1e-12})
-        feasible = np.all(np.asarray(c(r.x)) >= -1e-6)
+        feasible = np.all(np.asarray(_c(config, r.x, *data)) >= -1e-6)
         if feasible and (best is None or r.fun < best.fun):
             best = r
     return best
+
+
+N_TEST = 6  # instances per batch: one compiled batched solve serves every test
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +82,7 @@ def against_slsqp(batched_solve):
     (relative cost gap to SLSQP, max violation, fallback, bound active) per instance."""
     rows = []
     # fewer than the 20 + 10 of the target, to keep the suite quick
-    for tight, n in ((False, 6),):
+    for tight, n in ((False, N_TEST),):
         config = nmpc.NMPCConfig.paper(**(TIGHT if tight else {}))
         problems = [instance(seed, tight) for seed in range(n)]
         res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
@@ -97,17 +110,17 @@ def test_against_slsqp_feasible_and_mostly_optimal(against_slsqp):
                    strict=False)
 def test_tightened_velocity_bound_held(batched_solve):
     config = nmpc.NMPCConfig.paper(**TIGHT)
-    problems = [instance(seed, True) for seed in range(10)]
+    problems = [instance(seed, True) for seed in range(N_TEST)]
     res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
     assert float(jnp.max(res.violation)) <= 1e-3
 
 
 def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve):
     config = nmpc.NMPCConfig.paper()
-    problems = [instance(seed) for seed in range(3)]
+    problems = [instance(seed) for seed in range(N_TEST)]
     single = jax.jit(nmpc.solve)
     res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
-    for i, p in enumerate(problems):
+    for i, p in enumerate(problems[:3]):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
     size = single._cache_size()
     single(nmpc.NMPCConfig.paper(Q=2.0, R=0.3), P, *problems[0])
