@@ -126,7 +126,7 @@ class SolveResult(NamedTuple):
     multipliers: jax.Array  # (Np, 9) velocity (8) and clearance (1) multipliers
     pg_norm: jax.Array  # () norm of the last scaled projected-gradient step
     iterations: jax.Array  # () int32 inner iterations that changed U
-    converged: jax.Array  # () bool: pg_norm <= tol and violation <= tol
+    converged: jax.Array  # () bool: pg_norm <= max(tol, 1e-4) and violation <= 1e-3
     fallback: jax.Array  # () bool: non-finite input or result, U is the shifted warm start
     penalty: jax.Array  # () final augmented-Lagrangian penalty rho
 
