@@ -44,3 +44,9 @@ def as_array(value):
     if isinstance(value, (list, tuple, float, int, np.ndarray)) and not isinstance(value, bool):
         return jnp.asarray(value, dtype=jnp.result_type(float))
     return value
+
+
+def check_int(name: str, value, minimum: int) -> None:
+    """Raise ValueError naming `name` unless `value` is an int >= minimum (a static field)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")

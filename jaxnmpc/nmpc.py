@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxnmpc import dynamics
 from jaxnmpc._pytree import pytree_dataclass
-from jaxnmpc._validate import as_array, check
+from jaxnmpc._validate import as_array, check, check_int, concrete
 from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
@@ -80,10 +80,8 @@ class NMPCConfig:
     tol: jax.Array = 1e-6
 
     def __post_init__(self):
-        for name in ("Np", "Nc", "outer_iterations", "inner_iterations", "substeps"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"NMPCConfig.{name}: expected an int >= 1, got {value!r}")
+        for name in _STATIC:
+            check_int(f"NMPCConfig.{name}", getattr(self, name), 1)
         if self.Nc > self.Np:
             raise ValueError(f"NMPCConfig.Nc: must be <= Np = {self.Np}, got {self.Nc}")
         for name in _SCALARS + ("v_min", "v_max", "qd_min", "qd_max"):
@@ -97,8 +95,7 @@ class NMPCConfig:
             check(f"NMPCConfig.{name}", getattr(self, name), shape=(4,))
         for lo, hi in (("v_min", "v_max"), ("qd_min", "qd_max"), ("dp_min", "dp_max"),
                        ("do_min", "do_max")):
-            a, b = (np.asarray(getattr(self, n)) if _concrete(getattr(self, n)) else None
-                    for n in (lo, hi))
+            a, b = (concrete(getattr(self, n)) for n in (lo, hi))
             if a is not None and b is not None and not np.all(a < b):
                 raise ValueError(f"NMPCConfig.{lo}: must be < {hi}, got {a.tolist()} >= "
                                  f"{b.tolist()}")
@@ -111,12 +108,6 @@ class NMPCConfig:
 
     def astype(self, dtype) -> NMPCConfig:
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
-
-
-def _concrete(x) -> bool:
-    from jaxnmpc._validate import concrete
-
-    return concrete(x) is not None
 
 
 class SolveResult(NamedTuple):

@@ -51,6 +51,19 @@ def _boxes(scenario):
     return out
 
 
+def _finish(fig, ax, path, xlabel, ylabel, title, legend=True):
+    """Label, grid and save a single-axes figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _axes3d(fig, pos=111):
     ax = fig.add_subplot(pos, projection="3d")
     ax.set_xlabel("x [m]")
@@ -88,14 +101,7 @@ def coordinates(path, t, xyz, title, label="position"):
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for i, name in enumerate("xyz"):
         ax.plot(t, xyz[:, i], label=f"{name}")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel(f"{label} [m]")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, ax, path, "t [s]", f"{label} [m]", title)
 
 
 def tracking(path, trace, title):
@@ -125,14 +131,7 @@ def avoidance(path, trace, d_safe, title):
     ax.plot(t, _np(trace.clearance), label="true clearance D_o")
     ax.axhline(0.0, color="r", linewidth=1, label="contact")
     ax.axhline(d_safe, color="orange", linestyle="--", linewidth=1, label="d_safe")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("clearance [m]")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, ax, path, "t [s]", "clearance [m]", title)
 
 
 def predictions(path, trace, scenario, obj, title, steps=(4, 40)):
@@ -195,13 +194,7 @@ def manipulability(path, trace, title):
     t = _np(trace.t)
     fig, ax = plt.subplots(figsize=(7, 3))
     ax.plot(t, _np(trace.manipulability))
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("sqrt(det(J J^T)) [m^3]")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, ax, path, "t [s]", "sqrt(det(J J^T)) [m^3]", title, legend=False)
 
 
 def training_time(path, times_ms, labels, title):
@@ -211,14 +204,7 @@ def training_time(path, times_ms, labels, title):
         ax.plot(np.arange(len(ms)), ms, label=label)
     ax.axhline(500.0, color="r", linewidth=1, label="sampling period T = 500 ms")
     ax.set_yscale("log")
-    ax.set_xlabel("sample k")
-    ax.set_ylabel("training time per sample [ms]")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(fig, ax, path, "sample k", "training time per sample [ms]", title)
 
 
 def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int = 10):

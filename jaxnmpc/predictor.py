@@ -22,7 +22,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 
 from jaxnmpc._pytree import pytree_dataclass
-from jaxnmpc._validate import as_array, check
+from jaxnmpc._validate import as_array, check, check_int
 
 Kind = Literal["mlp", "cv", "ca"]
 Scaling = Literal["increment", "plain"]
@@ -71,9 +71,8 @@ class PredictorConfig:
             raise ValueError(f"PredictorConfig.scaling: expected 'increment' or 'plain', "
                              f"got {self.scaling!r}")
         for name in ("window", "hidden", "iterations"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < (0 if name == "iterations" else 1):
-                raise ValueError(f"PredictorConfig.{name}: expected a positive int, got {value!r}")
+            check_int(f"PredictorConfig.{name}", getattr(self, name),
+                      0 if name == "iterations" else 1)
         for name in ("position_scale", "step_scale", "output_scale", "damping", "init_scale",
                      "outlier_gate", "outlier_patience"):
             object.__setattr__(self, name, as_array(getattr(self, name)))
