@@ -22,12 +22,13 @@ from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
 _STATIC = ("Np", "Nc", "outer_iterations", "inner_iterations", "substeps")
+DIFFERENTIATION = ("implicit", "unrolled")
 _SCALARS = ("T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "clearance_constraint",
             "move_weight", "terminal_weight", "clearance_temperature", "dp_smoothing", "rho",
             "rho_growth", "rho_max", "tol")
 
 
-@pytree_dataclass(static=_STATIC)
+@pytree_dataclass(static=_STATIC + ("differentiation",))
 class NMPCConfig:
     """Controller settings. Shapes and iteration counts are static (a change recompiles); every
     number a user may sweep or differentiate is a traced leaf (a change does not).
@@ -37,6 +38,9 @@ class NMPCConfig:
       outer_iterations: augmented-Lagrangian multiplier updates.
       inner_iterations: projected-gradient steps per multiplier update.
       substeps: RK4 substeps of the prediction model per sampling period.
+      differentiation: how derivatives pass through `solve`: "implicit" (the implicit-function
+        theorem at the returned solution; cheap to compile and to store) or "unrolled" (through
+        every iteration). docs/nmpc.md.
       T: sampling period [s].
       Q, R: weights of the tracking and obstacle terms of eq. (5).
       dp_min, dp_max, do_min, do_max: normalisation ranges of eq. (5) [m].
@@ -57,6 +61,7 @@ class NMPCConfig:
     outer_iterations: int = 4
     inner_iterations: int = 15
     substeps: int = 1
+    differentiation: str = "implicit"
     T: jax.Array = 0.5
     Q: jax.Array = 1.0
     R: jax.Array = 0.1
@@ -82,6 +87,9 @@ class NMPCConfig:
     def __post_init__(self):
         for name in _STATIC:
             check_int(f"NMPCConfig.{name}", getattr(self, name), 1)
+        if self.differentiation not in DIFFERENTIATION:
+            raise ValueError(f"NMPCConfig.differentiation: expected one of {DIFFERENTIATION}, "
+                             f"got {self.differentiation!r}")
         if self.Nc > self.Np:
             raise ValueError(f"NMPCConfig.Nc: must be <= Np = {self.Np}, got {self.Nc}")
         for name in _SCALARS + ("v_min", "v_max", "qd_min", "qd_max"):
@@ -185,6 +193,53 @@ def cost(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> ja
     return _cost_terms(config, predict(config, params, U, x0, desired, obstacles), U)
 
 
+def _lagrangian(config: NMPCConfig, params: ArmParams, U, args, lam, rho) -> jax.Array:
+    """The PHR augmented Lagrangian of the inequality-constrained problem, scalar."""
+    pred = predict(config, params, U, *args)
+    c = constraints(config, pred)
+    return _cost_terms(config, pred, U) + jnp.sum(
+        jnp.maximum(0.0, lam + rho * c) ** 2 - lam**2) / (2 * rho)
+
+
+def _box(config: NMPCConfig, dtype):
+    lo = jnp.broadcast_to(config.v_min, (config.Nc, 4)).astype(dtype)
+    hi = jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype)
+    return lo, hi
+
+
+@jax.custom_jvp
+def _at_solution(U, data):
+    """The identity on a solution U; its derivative is that of the implicit-function theorem.
+
+    At the returned U the gradient of the last augmented Lagrangian vanishes on the voltages
+    strictly inside the box (7), and those at a bound stay there. So dU = -H_ff^-1 d(grad_f L)
+    on the free voltages and 0 on the bound ones, with H the Lagrangian's Hessian in U and the
+    multipliers and penalty held at their final values (docs/nmpc.md).
+    """
+    return U
+
+
+@_at_solution.defjvp
+def _at_solution_jvp(primals, tangents):
+    U, data = primals
+    _, ddata = tangents
+    config, params, args, lam, rho = data
+
+    def grad_u(data):
+        return jax.grad(_lagrangian, argnums=2)(data[0], data[1], U, *data[2:])
+
+    _, dg = jax.jvp(grad_u, (data,), (ddata,))
+    n = U.size
+    H = jax.hessian(_lagrangian, argnums=2)(config, params, U, args, lam, rho).reshape(n, n)
+    lo, hi = _box(config, U.dtype)
+    u = U.reshape(-1)
+    free = (u > lo.reshape(-1)) & (u < hi.reshape(-1))
+    both = free[:, None] & free[None, :]
+    Hf = jnp.where(both, 0.5 * (H + H.T), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    dU = -jnp.linalg.solve(Hf, jnp.where(free, dg.reshape(-1), 0.0))
+    return U, dU.reshape(U.shape)
+
+
 class _Inner(NamedTuple):
     U: jax.Array
     value: jax.Array
@@ -205,34 +260,39 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
 
     Returns:
       SolveResult. Non-finite inputs or results return the (shifted) warm start with
-      `fallback` set, never NaN.
+      `fallback` set, never NaN. With `config.differentiation == "implicit"` derivatives reach
+      U and cost by the implicit-function theorem, not the multipliers or the counters.
     """
     dtype = jnp.result_type(x0)
-    lo = jnp.broadcast_to(config.v_min, (config.Nc, 4)).astype(dtype)
-    hi = jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype)
     if warm is None:
         warm = initial_guess(config, dtype)
+    implicit = config.differentiation == "implicit"
+    # implicit: the iterations see constants, so autodiff traces nothing through them
+    loop_config, loop_params, x0l, desired_l, obstacles_l, warm = (
+        jax.lax.stop_gradient((config, params, x0, desired, obstacles, warm)) if implicit
+        else (config, params, x0, desired, obstacles, warm))
+    lo, hi = _box(loop_config, dtype)
     U0 = jnp.clip(jnp.concatenate([warm.U[1:], warm.U[-1:]], axis=0), lo, hi)
     lam0 = jnp.concatenate([warm.multipliers[1:], warm.multipliers[-1:]], axis=0)
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(lam0)), lam0, 0.0)
 
+    def finite_or_zero(x, ok):
+        return jnp.where(ok, x, 0.0)
+
     inputs_ok = (jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(desired))
                  & jnp.all(jnp.isfinite(obstacles.spheres.center)))
-    # Run the iterations on safe stand-ins so no NaN is ever produced, then fall back.
-    x0s = jnp.where(inputs_ok, x0, 0.0)
-    desired_s = jnp.where(inputs_ok, desired, 0.0)
-    obstacles_s = obstacles.replace(spheres=obstacles.spheres.replace(
-        center=jnp.where(inputs_ok, obstacles.spheres.center, 0.0)))
-    args = (x0s, desired_s, obstacles_s)
+
+    def safe(x0, desired, obstacles):
+        # Iterate on safe stand-ins so no NaN is ever produced, then fall back.
+        return (finite_or_zero(x0, inputs_ok), finite_or_zero(desired, inputs_ok),
+                obstacles.replace(spheres=obstacles.spheres.replace(
+                    center=finite_or_zero(obstacles.spheres.center, inputs_ok))))
+
+    loop_args = safe(x0l, desired_l, obstacles_l)
 
     def objective(U, lam, rho):
-        pred = predict(config, params, U, *args)
-        f = _cost_terms(config, pred, U)
-        c = constraints(config, pred)
-        # PHR augmented Lagrangian for inequalities
-        al = jnp.sum(jnp.maximum(0.0, lam + rho * c) ** 2 - lam**2) / (2 * rho)
-        return f + al
+        return _lagrangian(loop_config, loop_params, U, loop_args, lam, rho)
 
     value_and_grad = jax.value_and_grad(objective)
     n = config.Nc * 4
@@ -269,7 +329,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
         # Armijo test on the projection arc: accept only a sufficient decrease
         ok = jnp.isfinite(new_value) & (new_value <= value + 1e-4 * jnp.sum(grad * s))
         step_norm = jnp.sqrt(jnp.sum(s * s))
-        done = step_norm <= config.tol
+        done = step_norm <= loop_config.tol
         accept = ok & ~done
         # full steps after a success, halving after a failure
         grown = jnp.minimum(2.0 * alpha, 1.0)
@@ -281,25 +341,28 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
             moved=carry.moved + accept.astype(jnp.int32))
 
     def outer(carry, _):
-        U, lam, rho, alpha, moved, prev_violation, _ = carry
+        U, lam, rho, moved, prev_violation, _ = carry
         value, grad = value_and_grad(U, lam, rho)
         H = metric(U, lam, rho)
         state = _Inner(U, value, grad, jnp.ones((), dtype), jnp.asarray(jnp.inf, dtype), moved)
         state = jax.lax.fori_loop(0, config.inner_iterations,
                                   lambda i, s: inner(s, lam, rho, H), state)
-        c = constraints(config, predict(config, params, state.U, *args))
+        c = constraints(loop_config, predict(loop_config, loop_params, state.U, *loop_args))
         violation = jnp.max(jnp.maximum(c, 0.0))
-        lam = jnp.maximum(0.0, lam + rho * c)
-        rho = jnp.where(violation > 0.25 * prev_violation,
-                        jnp.minimum(rho * config.rho_growth, config.rho_max), rho)
-        return (state.U, lam, rho, state.alpha, state.moved, violation, state.step_norm), None
+        new_lam = jnp.maximum(0.0, lam + rho * c)
+        new_rho = jnp.where(violation > 0.25 * prev_violation,
+                            jnp.minimum(rho * loop_config.rho_growth, loop_config.rho_max), rho)
+        carry = (state.U, new_lam, new_rho, state.moved, violation, state.step_norm)
+        return carry, (lam, rho)  # the multipliers and penalty this U minimised for
 
-    alpha0 = jnp.asarray(1.0, dtype)
-    init = (U0, lam0, jnp.asarray(config.rho, dtype), alpha0, jnp.zeros((), jnp.int32),
-            jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype))
-    (U, lam, rho, _, moved, _, step_norm), _ = jax.lax.scan(
+    inf = jnp.asarray(jnp.inf, dtype)
+    init = (U0, lam0, jnp.asarray(loop_config.rho, dtype), jnp.zeros((), jnp.int32), inf, inf)
+    (U, lam, rho, moved, _, step_norm), (lam_used, rho_used) = jax.lax.scan(
         outer, init, None, length=config.outer_iterations)
 
+    args = safe(x0, desired, obstacles)
+    if implicit:
+        U = _at_solution(U, (config, params, args, lam_used[-1], rho_used[-1]))
     pred = predict(config, params, U, *args)
     J = _cost_terms(config, pred, U)
     violation = jnp.max(jnp.maximum(constraints(config, pred), 0.0))

@@ -77,6 +77,11 @@ def batched_solve():
 
 
 @pytest.fixture(scope="module")
+def single_solve():
+    return jax.jit(nmpc.solve)
+
+
+@pytest.fixture(scope="module")
 def against_slsqp(batched_solve):
     """20 instances at paper settings and 10 with the velocity bound tightened until it binds:
     (relative cost gap to SLSQP, max violation, fallback, bound active) per instance."""
@@ -115,10 +120,10 @@ def test_tightened_velocity_bound_held(batched_solve):
     assert float(jnp.max(res.violation)) <= 1e-3
 
 
-def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve):
+def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_solve):
     config = nmpc.NMPCConfig.paper()
     problems = [instance(seed) for seed in range(N_TEST)]
-    single = jax.jit(nmpc.solve)
+    single = single_solve
     res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
     for i, p in enumerate(problems[:3]):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
@@ -127,10 +132,10 @@ def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve):
     assert single._cache_size() == size
 
 
-def test_non_finite_input_gives_warm_start_and_flag():
+def test_non_finite_input_gives_warm_start_and_flag(single_solve):
     config = nmpc.NMPCConfig.paper()
     x0, d, o = instance(0)
-    solve = jax.jit(nmpc.solve)
+    solve = single_solve
     warm = solve(config, P, x0, d, o)
     bad = o.replace(spheres=o.spheres.replace(center=o.spheres.center.at[2, 0, 1].set(jnp.nan)))
     res = solve(config, P, x0, d, bad, warm)
@@ -139,22 +144,45 @@ def test_non_finite_input_gives_warm_start_and_flag():
     assert bool(jnp.all(jnp.isfinite(res.U))) and bool(jnp.all(jnp.isfinite(res.multipliers)))
 
 
-def test_gradient_through_solve_matches_finite_differences():
-    config = nmpc.NMPCConfig.paper(outer_iterations=2, inner_iterations=6)
-    x0, d, o = instance(4)
+def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
+    """Joint 3 starts at 1.5x its speed bound: the solve brakes it, it ends the horizon inside
+    the bound, and nothing falls back."""
+    config = nmpc.NMPCConfig.paper()
+    x0, d, o = instance(3)
+    bound = float(config.qd_max[2])
+    x0 = x0.at[6].set(1.5 * bound)
+    res = single_solve(config, P, x0, d, o)
+    assert not bool(res.fallback)
+    qd = np.abs(np.asarray(nmpc.predict(config, P, res.U, x0, d, o).states[:, 6]))
+    assert qd[0] < 1.5 * bound and qd[-1] <= bound + 1e-3, qd / bound
+
+
+def gradient_check(config, x0, d, o, rtol):
+    """jax.grad of the optimal cost in Q and x0 against central differences of the solve."""
 
     def optimal_cost(Q, x0):
         return nmpc.solve(config.replace(Q=Q), P, x0, d, o).cost
 
-    f = jax.jit(optimal_cost)
-    gQ, gx = jax.jit(jax.grad(optimal_cost, argnums=(0, 1)))(jnp.asarray(1.0), x0)
+    vg = jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1)))  # its value serves the FD
+
+    def f(Q, x0):
+        return vg(jnp.asarray(Q), x0)[0]
+
+    _, (gQ, gx) = vg(jnp.asarray(1.0), x0)
     eps = 1e-6
     fdQ = (f(1.0 + eps, x0) - f(1.0 - eps, x0)) / (2 * eps)
-    np.testing.assert_allclose(gQ, fdQ, rtol=1e-4)
+    np.testing.assert_allclose(gQ, fdQ, rtol=rtol)
     for i in (0, 2, 5):
         e = jnp.zeros(8).at[i].set(eps)
         fd = (f(1.0, x0 + e) - f(1.0, x0 - e)) / (2 * eps)
-        np.testing.assert_allclose(gx[i], fd, rtol=1e-3, atol=1e-7)
+        np.testing.assert_allclose(gx[i], fd, rtol=rtol, atol=1e-7)
+
+
+def test_implicit_gradient_through_solve_matches_finite_differences():
+    """The implicit-function-theorem derivative is exact at a solution: the solve is given the
+    iterations to converge (the paper budget stops within ~1e-2 V of it on flat problems)."""
+    config = nmpc.NMPCConfig.paper(outer_iterations=8, inner_iterations=40)
+    gradient_check(config, *instance(1), rtol=1e-4)
 
 
 def test_cost_is_eq5():
@@ -173,7 +201,8 @@ def test_cost_is_eq5():
 @pytest.mark.parametrize("kwargs,field", [(dict(Nc=6), "Nc"), (dict(Np=0), "Np"),
                                           (dict(T=0.0), "T"), (dict(Q=-1.0), "Q"),
                                           (dict(v_min=(30.0,) * 4), "v_min"),
-                                          (dict(R=float("nan")), "R")])
+                                          (dict(R=float("nan")), "R"),
+                                          (dict(differentiation="fd"), "differentiation")])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         nmpc.NMPCConfig.paper(**kwargs)
