@@ -83,7 +83,7 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
              plant_params: ArmParams | None = None,
              predictor_config: pred.PredictorConfig | None = None,
              measurement: Measurement | None = None,
-             plant_substeps: int = PLANT_SUBSTEPS) -> Trace:
+             plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False) -> Trace:
     """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
 
     Args:
@@ -93,6 +93,8 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
       predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
       measurement: noise and faults of the obstacle and target measurements (default: exact).
       plant_substeps: RK4 substeps of the plant per sampling period (static).
+      remat: recompute each step in the backward pass (`jax.checkpoint`) instead of storing its
+        intermediates, so reverse-mode memory grows with the steps by the loop state only.
     """
     plant = params if plant_params is None else plant_params
     pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
@@ -100,8 +102,6 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     Np = config.Np
     dtype = jnp.result_type(scenario.desired)
     S = scenario.sphere_radius.shape[0]
-    # one dtype throughout: the predictor's scales follow the scenario's precision
-    pcfg = jax.tree.map(lambda x: jnp.asarray(x, dtype), pcfg)
     tracked = scenario.mode == "target"
 
     k_init, k_loop = jax.random.split(key)
@@ -125,22 +125,30 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
         spheres = jax.vmap(pred.update)(state.spheres, z[:S])
         target = pred.update(state.target, z[S]) if tracked else state.target
         sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(spheres)  # (S, Np, 3)
-        target_path = pred.predict(target, Np) if tracked else horizon(scenario.desired, k)
+        q = state.x[:4]
+        tip = forward_kinematics(params, q)
+        # An object not measured even once has no position to predict from (its predictor would
+        # say the origin): a sphere is left out of the problem, and the arm holds its tip
+        # instead of chasing an unseen target (docs/metrics.md).
+        seen = spheres.samples > 0
+        target_path = (jnp.where(target.samples > 0, pred.predict(target, Np),
+                                 jnp.broadcast_to(tip, (Np, 3))) if tracked
+                       else horizon(scenario.desired, k))
         obstacles = Obstacles(
             spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
                                                    radius=scenario.sphere_radius),
-            sphere_mask=scenario.sphere_mask, boxes=scenario.boxes, box_mask=scenario.box_mask)
+            sphere_mask=scenario.sphere_mask & seen, boxes=scenario.boxes,
+            box_mask=scenario.box_mask)
         result = nmpc.solve(config, params, state.x, target_path, obstacles, state.solve)
         V = result.U[0]
         x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
 
-        q = state.x[:4]
-        tip = forward_kinematics(params, q)
         truth_paths = jnp.concatenate([jnp.swapaxes(horizon(scenario.sphere_centers, k), 0, 1),
                                        horizon(scenario.desired, k)[None]])  # (S + 1, Np, 3)
         paths = jnp.concatenate([sphere_paths, target_path[None]])
         h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
-        live = jnp.concatenate([scenario.sphere_mask, jnp.array([tracked])])
+        live = jnp.concatenate([scenario.sphere_mask & seen,
+                                jnp.array([tracked]) & (target.samples > 0)])
         rec = Trace(
             t=k * scenario.T, q=q, qd=state.x[4:], V=V, tip=tip, desired=truth_t,
             spheres=truth_s, predicted_spheres=sphere_paths, predicted_target=target_path,
@@ -156,7 +164,8 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
             rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
         return LoopState(x_next, spheres, target, result, key), rec
 
-    return jax.lax.scan(step, init, jnp.arange(scenario.steps))[1]
+    return jax.lax.scan(jax.checkpoint(step) if remat else step, init,
+                        jnp.arange(scenario.steps))[1]
 
 
 # --- metrics (definitions in docs/metrics.md) -----------------------------------------------------

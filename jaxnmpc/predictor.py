@@ -113,6 +113,7 @@ def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
     """Fresh predictor: small random input weights, zero output weights (so an "increment" MLP
     starts as constant-velocity extrapolation)."""
     dtype = dtype or jnp.result_type(float)
+    config = jax.tree.map(lambda x: jnp.asarray(x, dtype), config)  # one precision throughout
     H, N = config.hidden, config.window
     W1 = config.init_scale / 3.0 * jax.random.normal(key, (H, 9), dtype)
     weights = MLP(W1, jnp.zeros(H, dtype), jnp.zeros((3, H), dtype), jnp.zeros(3, dtype))
@@ -220,8 +221,9 @@ def lm_step(state: PredictorState) -> PredictorState:
     lam = state.damping
     # Marquardt scaling plus a unit ridge, so parameters no pair excites yet stay put.
     A = JtJ + lam * (jnp.diag(jnp.diag(JtJ)) + jnp.eye(flat.size, dtype=flat.dtype))
-    chol = jnp.linalg.cholesky(A)
-    step = -jax.scipy.linalg.cho_solve((chol, True), g)
+    # LU, not Cholesky: batched Cholesky on several CPU devices sharing the host's thread pool
+    # deadlocks in this XLA (docs/scaling.md); A is positive definite either way
+    step = -jnp.linalg.solve(A, g)
     old = 0.5 * jnp.sum(r * r)
     r_new = _residuals(unravel(flat + step), state)
     new = 0.5 * jnp.sum(r_new * r_new)
