@@ -1,4 +1,5 @@
-"""Command-line interface: `jaxnmpc paper | simulate | predictor`.
+"""Command-line interface: `jaxnmpc paper | simulate | predictor | sweep | sensitivity |
+monte-carlo | tune | bench`.
 
 Plotting, timing and file output live here, outside every jitted function.
 """
@@ -6,22 +7,14 @@ Plotting, timing and file output live here, outside every jitted function.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-
-def write_json(path: Path, data) -> None:
-    """Write atomically: a half-written file never replaces a good one."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, default=float)
-    os.replace(tmp, path)
+from jaxnmpc._io import write_json
+from jaxnmpc.studies import PAPER_WEIGHTS, paper_config
 
 
 def _out_dir(value: str) -> Path:
@@ -64,15 +57,6 @@ def _log(msg):
 
 
 # --- the paper's experiments --------------------------------------------------------------------
-
-PAPER_WEIGHTS = dict(Q=1.0, R=0.05, clearance_constraint=1.0, d_safe=0.02)
-
-
-def paper_config(**overrides):
-    from jaxnmpc.nmpc import NMPCConfig
-
-    return NMPCConfig.paper(**{**PAPER_WEIGHTS, **overrides})
-
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
                    animate: bool = True, progress=_log):
@@ -288,6 +272,96 @@ def cmd_predictor(args):
                  f"update {r['median_update_ms']:.3f} ms")
 
 
+# --- studies (jaxnmpc.studies) -------------------------------------------------------------------
+
+def _floats(value):
+    try:
+        xs = [float(v) for v in value.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {value!r}") from None
+    if not xs or not all(np.isfinite(x) and x >= 0 for x in xs):
+        raise argparse.ArgumentTypeError(f"expected finite numbers >= 0, got {value!r}")
+    return xs
+
+
+def _ints(value):
+    try:
+        xs = [int(v) for v in value.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {value!r}") from None
+    if not all(x >= 1 for x in xs):
+        raise argparse.ArgumentTypeError(f"expected ints >= 1, got {value!r}")
+    return xs
+
+
+def _sections(value):
+    from jaxnmpc.benchmark import SECTIONS
+
+    names = tuple(v.strip() for v in value.split(","))
+    unknown = [n for n in names if n not in SECTIONS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown sections {unknown}; expected {SECTIONS}")
+    return names
+
+
+def _pairs(value):
+    try:
+        pairs = [tuple(int(x) for x in p.split(":")) for p in value.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected Np:Nc,Np:Nc,..., got {value!r}") from None
+    for p in pairs:
+        if len(p) != 2 or p[0] < 1 or not 1 <= p[1] <= p[0]:
+            raise argparse.ArgumentTypeError(f"each pair needs 1 <= Nc <= Np, got {p}")
+    return pairs
+
+
+def _distributed(args):
+    if getattr(args, "distributed", False):
+        from jaxnmpc.batching import initialize_distributed
+
+        initialize_distributed()
+
+
+def cmd_sweep(args):
+    from jaxnmpc import studies
+
+    _distributed(args)
+    if args.kind == "weights":
+        studies.weights(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
+                        log=_log)
+    else:
+        studies.horizons(args.out, args.scenario, args.pairs, args.duration, log=_log)
+
+
+def cmd_sensitivity(args):
+    from jaxnmpc import studies
+
+    studies.sensitivity(args.out, args.scenario, args.duration, args.objective, log=_log)
+
+
+def cmd_monte_carlo(args):
+    from jaxnmpc import studies
+
+    _distributed(args)
+    studies.monte_carlo(args.out, args.scenes, args.duration, args.seed, args.chunk, log=_log)
+
+
+def cmd_tune(args):
+    from jaxnmpc import studies
+
+    _distributed(args)
+    studies.tune(args.out, args.train, args.held_out, args.duration, args.steps,
+                 args.learning_rate, log=_log)
+
+
+def cmd_bench(args):
+    from jaxnmpc import benchmark
+
+    benchmark.run(args.out, quick=args.quick, problems=args.problems, batches=args.batches,
+                  sections=args.sections, log=_log)
+
+
 # --- entry point --------------------------------------------------------------------------------
 
 class _Parser(argparse.ArgumentParser):
@@ -330,6 +404,56 @@ def build_parser() -> argparse.ArgumentParser:
     prd.add_argument("--steps", type=_positive(int), default=200)
     prd.add_argument("--out", type=_out_dir, default=Path("out"))
     prd.set_defaults(func=cmd_predictor)
+
+    swp = sub.add_parser("sweep", help="closed-loop sweep over weights (Q x R) or horizons")
+    swp.add_argument("kind", choices=("weights", "horizons"))
+    swp.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
+    swp.add_argument("--Q", type=_floats, default=None, help="comma-separated Q values")
+    swp.add_argument("--R", type=_floats, default=None, help="comma-separated R values")
+    swp.add_argument("--pairs", type=_pairs, default=None, help="Np:Nc,... (horizons)")
+    swp.add_argument("--duration", type=_positive(float), default=None)
+    swp.add_argument("--chunk", type=_positive(int), default=None, help="points per call")
+    swp.add_argument("--distributed", action="store_true",
+                     help="jax.distributed.initialize() from the environment first")
+    swp.add_argument("--out", type=_out_dir, default=Path("out"))
+    swp.set_defaults(func=cmd_sweep)
+
+    sen = sub.add_parser("sensitivity", help="closed-loop derivatives and elasticities")
+    sen.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
+    sen.add_argument("--objective", default="tracking",
+                     choices=("tracking", "soft_min_clearance", "effort", "safe_tracking"))
+    sen.add_argument("--duration", type=_positive(float), default=20.0)
+    sen.add_argument("--out", type=_out_dir, default=Path("out"))
+    sen.set_defaults(func=cmd_sensitivity)
+
+    mc = sub.add_parser("monte-carlo", help="closed loop on random scenes")
+    mc.add_argument("--scenes", type=_positive(int), default=256)
+    mc.add_argument("--duration", type=_positive(float), default=30.0)
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--chunk", type=_positive(int), default=None)
+    mc.add_argument("--distributed", action="store_true")
+    mc.add_argument("--out", type=_out_dir, default=Path("out"))
+    mc.set_defaults(func=cmd_monte_carlo)
+
+    tun = sub.add_parser("tune", help="tune log Q, log R by Adam on random scenes")
+    tun.add_argument("--train", type=_positive(int), default=8)
+    tun.add_argument("--held-out", type=_positive(int), default=8)
+    tun.add_argument("--duration", type=_positive(float), default=20.0)
+    tun.add_argument("--steps", type=_positive(int), default=10)
+    tun.add_argument("--learning-rate", type=_positive(float), default=0.15)
+    tun.add_argument("--distributed", action="store_true")
+    tun.add_argument("--out", type=_out_dir, default=Path("out"))
+    tun.set_defaults(func=cmd_tune)
+
+    ben = sub.add_parser("bench", help="jaxnmpc against SciPy SLSQP and CasADi + IPOPT")
+    ben.add_argument("--quick", action="store_true", help="a few problems, small batches")
+    ben.add_argument("--problems", type=_positive(int), default=None)
+    ben.add_argument("--batches", type=_ints, default=None, help="jaxnmpc batch sizes, 1,16,...")
+    ben.add_argument("--sections", type=_sections, default=None,
+                     help="comma-separated: compare, loop, predictor, growth, scaleout "
+                          "(default: all, or the quick set)")
+    ben.add_argument("--out", type=_out_dir, default=Path("benchmarks"))
+    ben.set_defaults(func=cmd_bench)
     return p
 
 

@@ -243,3 +243,122 @@ def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int
     anim = animation.FuncAnimation(fig, draw, frames=range(0, K, every), blit=False)
     anim.save(str(path), writer=animation.PillowWriter(fps=fps))
     plt.close(fig)
+
+
+# --- studies: sweeps, sensitivities, tuning, Monte-Carlo ------------------------------------------
+
+def heatmap(path, rows, x, y, value, title, scale=1.0, unit=""):
+    """A grid-sweep metric over two axes (log-spaced values shown as labels)."""
+    xs, ys = sorted({r[x] for r in rows}), sorted({r[y] for r in rows})
+    grid = np.full((len(ys), len(xs)), np.nan)
+    for r in rows:
+        grid[ys.index(r[y]), xs.index(r[x])] = r[value] * scale
+    fig, ax = plt.subplots(figsize=(5.6, 4.4))
+    im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+    ax.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], rotation=45)
+    ax.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys])
+    for (i, j), v in np.ndenumerate(grid):
+        ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=6, color="w")
+    fig.colorbar(im, ax=ax, label=f"{value} {unit}".strip())
+    _finish(fig, ax, path, x, y, title, legend=False)
+
+
+def pareto(path, rows, front, title):
+    """Tracking error against minimum clearance for every grid point, the front highlighted."""
+    e = np.array([r["rms_tracking_error_m"] for r in rows]) * 1e3
+    c = np.array([r["min_clearance_m"] for r in rows]) * 1e3
+    fig, ax = plt.subplots(figsize=(5.6, 4.2))
+    ax.scatter(e, c, s=14, color="0.6", label="grid points")
+    ax.plot(e[front], c[front], "o-", color="C3", label="Pareto front")
+    ax.axhline(0.0, color="k", linewidth=0.8)
+    _finish(fig, ax, path, "RMS tracking error after the transient [mm]",
+            "minimum true clearance [mm]", title)
+
+
+def horizons(path, rows, title):
+    """Tracking error, clearance and time per step against N_p, one line per N_c."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for Nc in sorted({r["Nc"] for r in rows}):
+        sel = sorted((r for r in rows if r["Nc"] == Nc), key=lambda r: r["Np"])
+        Np = [r["Np"] for r in sel]
+        axes[0].plot(Np, [1e3 * r["rms_tracking_error_m"] for r in sel], "o-", label=f"Nc={Nc}")
+        axes[1].plot(Np, [1e3 * r["min_clearance_m"] for r in sel], "o-", label=f"Nc={Nc}")
+        axes[2].plot(Np, [r["ms_per_step"] for r in sel], "o-", label=f"Nc={Nc}")
+    for ax, ylabel in zip(axes, ("RMS tracking error [mm]", "min clearance [mm]",
+                                 "run time per scenario-step [ms]"), strict=True):
+        ax.set_xlabel("N_p")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def elasticities(path, rows, title, top=20):
+    """The largest elasticities d log J / d log p as horizontal bars."""
+    rows = sorted((r for r in rows if r["elasticity"] is not None),
+                  key=lambda r: -abs(r["elasticity"]))[:top][::-1]
+    fig, ax = plt.subplots(figsize=(6.4, 0.28 * len(rows) + 1.2))
+    ax.barh([r["parameter"] for r in rows], [r["elasticity"] for r in rows],
+            color=["C3" if r["elasticity"] > 0 else "C0" for r in rows])
+    ax.tick_params(axis="y", labelsize=7)
+    _finish(fig, ax, path, "elasticity d log J / d log p", "", title, legend=False)
+
+
+def tuning(path, history, title):
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    steps = [h["step"] for h in history]
+    axes[0].plot(steps, [h["train"] for h in history], "o-")
+    axes[0].set_ylabel("mean training objective [m]")
+    axes[1].semilogy(steps, [h["Q"] for h in history], "o-", label="Q")
+    axes[1].semilogy(steps, [h["R"] for h in history], "s-", label="R")
+    axes[1].legend(fontsize=8)
+    axes[1].set_ylabel("weight")
+    for ax in axes:
+        ax.set_xlabel("Adam step")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def distribution(path, values, xlabel, title, bins=30):
+    fig, ax = plt.subplots(figsize=(5.6, 3.8))
+    ax.hist(values, bins=bins, color="C0", alpha=0.8)
+    _finish(fig, ax, path, xlabel, "scenes", title, legend=False)
+
+
+def benchmark(out: Path, res: dict) -> None:
+    """results/solvers.png: time per solve against batch size (log-log) beside the reference
+    solvers, and the distribution of cost gaps to the best solver."""
+    if "compare" not in res:
+        return
+    s = res["compare"]["summary"]
+    j = s["jaxnmpc"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    B = [1] + [int(b) for b in j["amortised_s"]]
+    t = [j["median_s"]] + list(j["amortised_s"].values())
+    axes[0].loglog(B, np.array(t) * 1e3, "o-", label="jaxnmpc (amortised)")
+    for k, label, style in (("slsqp_exact", "SLSQP exact gradients", "--"),
+                            ("slsqp_fd", "SLSQP finite differences", ":"),
+                            ("ipopt", "CasADi + IPOPT", "-.")):
+        axes[0].axhline(s[k]["median_s"] * 1e3, linestyle=style, color="k", label=label)
+    axes[0].set_xlabel("batch size B")
+    axes[0].set_ylabel("time per solve [ms]")
+    axes[0].legend(fontsize=7)
+    axes[0].grid(alpha=0.3, which="both")
+    cost = res["compare"]["per_problem"]["cost"]
+    best = np.min(np.array([cost[k] for k in cost]), axis=0)
+    for k in cost:
+        gap = np.maximum(np.array(cost[k]) / best - 1, 1e-9)
+        axes[1].hist(np.log10(gap), bins=30, alpha=0.5, label=k)
+    axes[1].set_xlabel("log10 (cost / best - 1)")
+    axes[1].set_ylabel("problems")
+    axes[1].legend(fontsize=7)
+    axes[1].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "results" / "solvers.png", dpi=110)
+    plt.close(fig)

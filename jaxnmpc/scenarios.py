@@ -16,18 +16,33 @@ import numpy as np
 
 from jaxnmpc._pytree import pytree_dataclass
 from jaxnmpc._validate import check, concrete
-from jaxnmpc.geometry import Box, Obstacles, Sphere
+from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
+from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.params import ArmParams
 
 REACH = 1.2  # l2 + l3 + l4 [m]
 LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <= 40)
 
 
+# eq. (9) as a family: r1 = a cos(w1 t) + b, r2 = c cos(w2 t), rotating at w2 about the base,
+# height z0 + r2 sin(w3 t); the paper's values below
+EQ9_NAMES = ("a", "w1", "b", "c", "w2", "w3", "z0")
+EQ9 = (0.1, 0.06 * np.pi, 0.5, 0.2, 0.01 * np.pi, 0.05 * np.pi, -0.1)
+
+
+def eq9_family(t, p=EQ9, phase=0.0):
+    """A moving obstacle of the eq. (9) family: t [s], p (7,) as EQ9_NAMES, phase [rad] of the
+    rotation about the base -> (3,) [m]. Differentiable in p."""
+    a, w1, b, c, w2, w3, z0 = (p[i] for i in range(7))
+    r1 = a * jnp.cos(w1 * t) + b
+    r2 = c * jnp.cos(w2 * t)
+    angle = w2 * t + phase
+    return jnp.stack([r1 * jnp.cos(angle), r1 * jnp.sin(angle), z0 + r2 * jnp.sin(w3 * t)])
+
+
 def paper_obstacle(t):
     """The moving obstacle of eq. (9): t [s] -> (3,) [m]."""
-    r1 = 0.1 * jnp.cos(0.06 * jnp.pi * t) + 0.5
-    r2 = 0.2 * jnp.cos(0.01 * jnp.pi * t)
-    return jnp.stack([r1 * jnp.cos(0.01 * jnp.pi * t), r1 * jnp.sin(0.01 * jnp.pi * t),
-                      -0.1 + r2 * jnp.sin(0.05 * jnp.pi * t)])
+    return eq9_family(t)
 
 
 def paper_target(t):
@@ -178,3 +193,66 @@ def moving_target(duration: float = 60.0, T: float = 0.5) -> Scenario:
     return Scenario.from_functions(
         q0=TARGET_Q0, duration=duration, T=T, desired=paper_target,
         spheres=[(paper_obstacle, SPHERE_RADIUS)], boxes=[paper_cube_target()], mode="target")
+
+
+def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
+    """The same scene with the spheres moving `speed` times as fast: centres c(speed * t),
+    linearly interpolated between samples and held at the last one beyond the arrays' end."""
+    t = jnp.arange(scenario.sphere_centers.shape[0]) * scenario.T
+    flat = scenario.sphere_centers.reshape(t.shape[0], -1)
+    scaled = jax.vmap(lambda col: jnp.interp(speed * t, t, col), in_axes=1, out_axes=1)(flat)
+    return scenario.replace(sphere_centers=scaled.reshape(scenario.sphere_centers.shape))
+
+
+def random_scenes(seed: int, n: int, duration: float = 30.0,
+                  T: float = 0.5) -> tuple[Scenario, jax.Array, jax.Array]:
+    """n random path-following scenes, stacked (leaves with a leading axis n); docs/scenarios.md.
+
+    Each: a random reachable start pose; an ellipse through the start tip in a random vertical
+    plane, traversed once in 30-60 s; one sphere of the eq. (9) family (random radius 6-12 cm,
+    rates, phases) timed to cross the path during the run; one static 10 cm cube beside the path.
+
+    Returns:
+      (scenes, eq9 (n, 7) the spheres' `eq9_family` parameters, phase (n,) their phases).
+    """
+    rng = np.random.default_rng(seed)
+    params = ArmParams.paper()
+    fk, clear = jax.jit(forward_kinematics), jax.jit(clearance)  # eager would dispatch op by op
+    steps = int(round(duration / T))
+    t = np.arange(steps + 1 + LOOKAHEAD) * T
+    up = np.array([0.0, 0.0, 1.0])
+    scenes, eq9, phases = [], [], []
+    while len(scenes) < n:
+        q0 = rng.uniform([-np.pi, 0.2, -1.6, -0.2], [np.pi, 0.7, -0.8, 0.8])
+        tip = np.asarray(fk(params, jnp.asarray(q0)))
+        radial = np.hypot(tip[0], tip[1])
+        az = np.arctan2(tip[1], tip[0])
+        tangent = np.array([-np.sin(az), np.cos(az), 0.0])
+        ax_u, ax_v = rng.uniform(0.06, 0.15, 2)
+        phi = rng.choice([-1.0, 1.0]) * 2 * np.pi * t / rng.uniform(30.0, 60.0)
+        path = (tip[None, :] + ax_u * np.sin(phi)[:, None] * tangent[None, :]
+                + ax_v * (1 - np.cos(phi))[:, None] * up[None, :])
+        if not 0.45 <= radial <= 0.9 or np.max(np.linalg.norm(path, axis=1)) > 0.95 * REACH:
+            continue
+        t_cross = rng.uniform(0.3, 0.7) * duration
+        w2 = rng.choice([-1.0, 1.0]) * rng.uniform(0.005, 0.02) * np.pi
+        p = np.array([rng.uniform(0.03, 0.1), rng.uniform(0.02, 0.08) * np.pi,
+                      radial + rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.2), w2,
+                      rng.uniform(0.02, 0.08) * np.pi, tip[2] + ax_v + rng.uniform(-0.1, 0.1)])
+        phase = az - w2 * t_cross
+        centers = np.asarray(eq9_family(t, p, phase)).T
+        side = rng.choice([-1.0, 1.0])
+        cube = Box(tip + side * (ax_u + rng.uniform(0.12, 0.2)) * tangent
+                   + np.array([0.0, 0.0, rng.uniform(-0.05, 0.15)]), np.full(3, 0.05))
+        obs = Obstacles.create([Sphere(centers[0], rng.uniform(0.06, 0.12))], [cube])
+        if float(clear(params, jnp.asarray(q0), obs)) < 0.05:
+            continue  # the arm would start in contact
+        scenes.append(Scenario(
+            q0=jnp.asarray(q0), qd0=jnp.zeros(4), desired=jnp.asarray(path),
+            sphere_centers=jnp.asarray(centers[:, None, :]), sphere_radius=obs.spheres.radius,
+            sphere_mask=obs.sphere_mask, boxes=obs.boxes, box_mask=obs.box_mask,
+            T=jnp.asarray(T, float), mode="path", steps=steps))
+        eq9.append(p)
+        phases.append(phase)
+    return (jax.tree.map(lambda *x: jnp.stack(x), *scenes), jnp.asarray(np.array(eq9)),
+            jnp.asarray(np.array(phases)))

@@ -1,0 +1,10 @@
+"""256 random scenes: collision rate and tracking distribution: experiments/out/monte_carlo.*"""
+
+from pathlib import Path
+
+from jaxnmpc import studies
+
+if __name__ == "__main__":
+    out = Path(__file__).parent / "out"
+    out.mkdir(exist_ok=True)
+    studies.monte_carlo(out)

@@ -1,0 +1,10 @@
+"""Closed-loop elasticities of a 400-step rectangle run: experiments/out/sensitivity.*"""
+
+from pathlib import Path
+
+from jaxnmpc import studies
+
+if __name__ == "__main__":
+    out = Path(__file__).parent / "out"
+    out.mkdir(exist_ok=True)
+    studies.sensitivity(out, duration=200.0)  # 400 steps: the memory target

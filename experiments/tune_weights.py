@@ -1,0 +1,10 @@
+"""Adam on log Q, log R over random scenes, held-out comparison: experiments/out/tune.*"""
+
+from pathlib import Path
+
+from jaxnmpc import studies
+
+if __name__ == "__main__":
+    out = Path(__file__).parent / "out"
+    out.mkdir(exist_ok=True)
+    studies.tune(out)

@@ -1,0 +1,118 @@
+"""Run a per-instance function over a batch: vmapped, chunked, sharded across devices.
+
+Sweeps, Monte-Carlo studies and tuning all map one function over a leading batch axis. Here
+that axis is split across every device of a 1-D `Mesh` ("batch") with `NamedSharding`; a batch
+that does not divide by the device count (or by the chunk) is padded with copies of its last
+instance, and the padding is dropped from the result. Compiled executables are cached by the
+function, the pytree structure and the shapes, so a second sweep with other values reuses them;
+compile time is measured apart from run time. Multi-host use: docs/scaling.md.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+_EXECUTABLES: dict = {}
+
+
+class Timing(NamedTuple):
+    devices: int  # devices the batch axis was split across
+    processes: int  # JAX processes (hosts)
+    batch: int  # instances asked for
+    padded: int  # instances run, padding included
+    chunk: int  # instances per compiled call
+    compile_s: float  # compilation, 0 when a cached executable served
+    run_s: float  # execution and transfer to the host, compilation excluded
+
+
+def initialize_distributed() -> None:
+    """Join a multi-host run configured by the environment (coordinator address, process count
+    and id as `jax.distributed.initialize` reads them); a no-op when already initialised."""
+    if jax.process_count() == 1:
+        jax.distributed.initialize()
+
+
+def batch_size(batch) -> int:
+    """The common leading size of every leaf of `batch`; ValueError if they differ."""
+    sizes = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(batch)}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(f"batch: every leaf needs the same leading axis, got sizes {sizes}")
+    return sizes.pop()
+
+
+def _key(fn, shared, part, mesh):
+    leaves = jax.tree.leaves((shared, part))
+    return (fn, jax.tree.structure((shared, part)),
+            tuple(jax.typeof(x) for x in leaves),  # shapes, dtypes and weak types
+            tuple(d.id for d in mesh.devices.flat))
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
+def _local_map(fn, mesh):
+    """vmap over a device's rows; but a loop (`lax.map`) where several CPU devices share the
+    host's thread pool: there batched linear algebra re-enters the pool from inside a device's
+    program and can wait forever for a worker (docs/scaling.md)."""
+    if mesh.devices.size > 1 and mesh.devices.flat[0].platform == "cpu":
+        return lambda shared, rows: jax.lax.map(lambda row: fn(shared, row), rows)
+    return jax.vmap(fn, in_axes=(None, 0))
+
+
+def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
+                devices=None) -> tuple:
+    """`vmap(fn, in_axes=(None, 0))(shared, batch)`, sharded over devices and chunked.
+
+    Args:
+      fn: a module-level function (it keys the cache) of (shared, one instance of batch).
+      shared: pytree passed whole to every instance (replicated on every device).
+      batch: pytree whose leaves all have the same leading size B.
+      chunk: instances per compiled call (default: all of them); rounded up to a multiple of
+        the device count.
+      devices: the devices to split across (default: all).
+
+    Returns:
+      (outputs as NumPy arrays with leading size B, Timing).
+    """
+    n = batch_size(batch)
+    mesh = Mesh(np.asarray(jax.devices() if devices is None else devices), ("batch",))
+    d = mesh.devices.size
+    if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"chunk: expected an int >= 1, got {chunk!r}")
+    size = math.ceil(min(chunk or n, n) / d) * d
+    total = math.ceil(n / size) * size
+    idx = np.minimum(np.arange(total), n - 1)  # pad with copies of the last instance
+    host = jax.tree.map(lambda x: np.asarray(x)[idx], batch)
+    rows, replicated = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
+    shared = jax.device_put(shared, replicated)
+
+    compile_s = run_s = 0.0
+    outputs = []
+    for start in range(0, total, size):
+        part = jax.device_put(jax.tree.map(lambda x, s=start: x[s: s + size], host), rows)
+        key = _key(fn, shared, part, mesh)
+        if key not in _EXECUTABLES:
+            t0 = time.perf_counter()
+            # shard_map: each device maps its own rows, and no collective is ever inserted
+            local = jax.shard_map(_local_map(fn, mesh), mesh=mesh,
+                                  in_specs=(P(), P("batch")), out_specs=P("batch"), check_vma=False)
+            _EXECUTABLES[key] = jax.jit(local).lower(shared, part).compile()
+            compile_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        outputs.append(_to_host(_EXECUTABLES[key](shared, part)))
+        run_s += time.perf_counter() - t0
+    out = jax.tree.map(lambda *x: np.concatenate(x)[:n], *outputs)
+    return out, Timing(d, jax.process_count(), n, total, size, compile_s, run_s)

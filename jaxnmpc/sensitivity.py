@@ -1,0 +1,220 @@
+"""Closed-loop sensitivities: derivatives of a whole run's figure of merit by `jax.grad`,
+through the plant, the predictors' online training and the NMPC solves (implicitly
+differentiated, docs/nmpc.md), with one `jax.checkpoint` per step to bound memory.
+
+Parameter groups (`wrt`):
+  "Q", "R": the cost weights of eq. (5);
+  "plant": every `ArmParams` leaf of the simulated arm (the controller's model held fixed:
+    how much the run suffers when the real arm differs from the model);
+  "model": every `ArmParams` leaf of the controller's model (the plant held fixed);
+  "q0": the initial joint angles;
+  "obstacle": the eq. (9)-family parameters of sphere 0 (`scenarios.EQ9_NAMES`), rebuilt from
+    `obstacle_params` at the sampling instants.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import closed_loop as cl
+from jaxnmpc import nmpc
+from jaxnmpc.batching import map_batched
+from jaxnmpc.params import ArmParams
+from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family
+
+GROUPS = ("Q", "R", "plant", "model", "q0", "obstacle")
+
+
+# --- differentiable figures of merit of a Trace ----------------------------------------------
+
+def tracking(trace: cl.Trace) -> jax.Array:
+    """RMS distance of the end-effector to the desired point over the run [m]."""
+    return jnp.sqrt(jnp.mean(trace.dp**2))
+
+
+def soft_min_clearance(trace: cl.Trace, temperature: float = 0.01) -> jax.Array:
+    """A smooth lower bound of the run's minimum true clearance [m]:
+    -tau log sum_k exp(-D_k / tau), within tau log K of the minimum."""
+    return -temperature * jax.nn.logsumexp(-trace.clearance / temperature)
+
+
+def effort(trace: cl.Trace) -> jax.Array:
+    """Mean squared voltage relative to the 24 V bound."""
+    return jnp.mean((trace.V / 24.0) ** 2)
+
+
+def safe_tracking(trace: cl.Trace, d_min: float = 0.02, weight: float = 10.0) -> jax.Array:
+    """Tracking plus a price on coming closer than d_min: the tuning objective [m]."""
+    return tracking(trace) + weight * jax.nn.relu(d_min - soft_min_clearance(trace))
+
+
+OBJECTIVES: dict[str, Callable[[cl.Trace], jax.Array]] = {
+    "tracking": tracking, "soft_min_clearance": soft_min_clearance, "effort": effort,
+    "safe_tracking": safe_tracking}
+LOCAL = ("q0", "obstacle")  # one value per scene; the other groups are shared by a batch
+
+
+def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig,
+                          params: ArmParams, key, objective: Callable[[cl.Trace], jax.Array],
+                          obstacle_phase=0.0, **simulate_kwargs) -> jax.Array:
+    """The objective of one closed-loop run with the parameters in `theta` (keys in GROUPS)."""
+    unknown = set(theta) - set(GROUPS)
+    if unknown:
+        raise ValueError(f"wrt: unknown groups {sorted(unknown)}; expected some of {GROUPS}")
+    config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
+    model = theta.get("model", params)
+    plant = theta.get("plant", params)
+    if "q0" in theta:
+        scenario = scenario.replace(q0=theta["q0"])
+    if "obstacle" in theta:
+        t = jnp.arange(scenario.sphere_centers.shape[0]) * scenario.T
+        path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
+        scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
+    trace = cl.simulate(scenario, config, model, key, plant_params=plant, remat=True,
+                        **simulate_kwargs)
+    return objective(trace)
+
+
+def _split(item, theta):
+    local = {k: item[k] for k in LOCAL if k in item}
+    return {**theta, **local}, local
+
+
+def _value(shared, item, objective):
+    theta, config, params, key, pcfg = shared
+    full, _ = _split(item, theta)
+    return closed_loop_objective(full, item["scene"], config, params, key, objective,
+                                 item["phase"], predictor_config=pcfg)
+
+
+def _value_and_grad(shared, item, objective):
+    theta, config, params, key, pcfg = shared
+    _, local = _split(item, theta)
+
+    def f(theta, local):
+        return closed_loop_objective({**theta, **local}, item["scene"], config, params, key,
+                                     objective, item["phase"], predictor_config=pcfg)
+
+    J, (g_shared, g_local) = jax.value_and_grad(f, argnums=(0, 1))(theta, local)
+    return J, {**g_shared, **g_local}
+
+
+# module-level callables: map_batched caches compiled executables by function identity
+VALUE = {n: functools.partial(_value, objective=f) for n, f in OBJECTIVES.items()}
+VALUE_AND_GRAD = {n: functools.partial(_value_and_grad, objective=f) for n, f in OBJECTIVES.items()}
+
+
+def _objective_name(objective: str) -> str:
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective: expected one of {tuple(OBJECTIVES)}, got {objective!r}")
+    return objective
+
+
+def items(scenes: Scenario, obstacle=None, phase=None) -> dict:
+    """The per-scene batch: scenes with a leading axis, their eq. (9) parameters and phases
+    (with "obstacle" a differentiable group) or none."""
+    n = scenes.q0.shape[0]
+    out = {"scene": scenes, "q0": scenes.q0,
+           "phase": jnp.zeros(n) if phase is None else jnp.asarray(phase)}
+    if obstacle is not None:
+        out["obstacle"] = jnp.asarray(obstacle)
+    return out
+
+
+def shared_theta(config: nmpc.NMPCConfig, params: ArmParams) -> dict:
+    """Every shared group. Derivatives are always taken with respect to all of them: reverse
+    mode costs the same for one parameter or many, and one compiled executable then serves
+    every choice of `wrt`."""
+    return {"Q": config.Q, "R": config.R, "plant": params, "model": params}
+
+
+def _check_wrt(wrt: Sequence[str]) -> None:
+    unknown = set(wrt) - set(GROUPS)
+    if unknown:
+        raise ValueError(f"wrt: unknown groups {sorted(unknown)}; expected some of {GROUPS}")
+
+
+def evaluate(scenes: Scenario, config, params, key, objective="tracking", theta=None,
+             obstacle=None, phase=None, predictor_config=None, chunk=None, devices=None):
+    """The objective of each scene's closed-loop run: (n,) NumPy array.
+
+    theta: the shared groups (default `shared_theta(config, params)`); the scenes' own q0 and,
+    when given, their eq. (9) sphere parameters `obstacle` (n, 7) and `phase` (n,).
+    """
+    from jaxnmpc.predictor import PredictorConfig
+
+    name = _objective_name(objective)
+    shared = (theta if theta is not None else shared_theta(config, params),
+              config, params, key, predictor_config or PredictorConfig())
+    out, _ = map_batched(VALUE[name], shared, items(scenes, obstacle, phase), chunk=chunk,
+                         devices=devices)
+    return out
+
+
+def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
+                   wrt: Sequence[str] = ("Q", "R"), obstacle=None, phase=None,
+                   predictor_config=None, chunk=None, devices=None):
+    """Each scene's objective and gradient: ((n,), {group: (n, ...)}) as NumPy arrays, for the
+    groups in `wrt` ("obstacle" needs `obstacle` and `phase`)."""
+    from jaxnmpc.predictor import PredictorConfig
+
+    name = _objective_name(objective)
+    _check_wrt(wrt)
+    if "obstacle" in wrt and obstacle is None:
+        raise ValueError("obstacle: needed with wrt 'obstacle' (eq. (9) parameters per scene)")
+    shared = (shared_theta(config, params), config, params, key,
+              predictor_config or PredictorConfig())
+    (J, grads), _ = map_batched(VALUE_AND_GRAD[name], shared, items(scenes, obstacle, phase),
+                                chunk=chunk, devices=devices)
+    return J, {k: grads[k] for k in wrt}
+
+
+def _names(group: str, leaf) -> list[str]:
+    if group == "obstacle" and np.size(leaf) == len(EQ9_NAMES):
+        return [f"obstacle.{n}" for n in EQ9_NAMES]
+    if np.ndim(leaf) == 0:
+        return [group]
+    return [f"{group}[{i}]" for i in range(np.size(leaf))]
+
+
+def table(theta: dict, value: float, grad: dict) -> list[dict]:
+    """Rows {parameter, value, derivative, elasticity}; elasticity = d log J / d log p (None
+    where p = 0)."""
+    rows = []
+    for group, sub in theta.items():
+        paths = jax.tree_util.tree_flatten_with_path(sub)[0]
+        for (path, leaf), g in zip(paths, jax.tree.leaves(grad[group]), strict=True):
+            name = group + "".join(f".{k.name}" for k in path)
+            for n, p, d in zip(_names(name, leaf), np.ravel(leaf), np.ravel(g), strict=True):
+                rows.append({"parameter": n, "value": float(p), "derivative": float(d),
+                             "elasticity": float(d * p / value) if p != 0 and value != 0
+                             else None})
+    return rows
+
+
+def sensitivity(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
+                objective: str = "tracking",
+                wrt: Sequence[str] = ("Q", "R", "plant", "q0"), obstacle_params=None,
+                obstacle_phase=0.0, predictor_config=None):
+    """The objective of one closed-loop run and its gradient with respect to the `wrt` groups.
+
+    Returns:
+      (J, rows) with one row per scalar parameter: {parameter, value, derivative, elasticity}.
+    """
+    _check_wrt(wrt)
+    if "obstacle" in wrt and obstacle_params is None:
+        raise ValueError("obstacle_params: needed with wrt 'obstacle' (e.g. scenarios.EQ9)")
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], scenario)
+    obstacle = None if obstacle_params is None else jnp.asarray(obstacle_params)[None]
+    J, grads = value_and_grad(one, config, params, key, objective, wrt, obstacle,
+                              jnp.asarray([obstacle_phase]), predictor_config)
+    theta = {**shared_theta(config, params), "q0": scenario.q0}
+    if "obstacle" in wrt:
+        theta["obstacle"] = jnp.asarray(obstacle_params)
+    theta = {k: theta[k] for k in wrt}
+    return float(J[0]), table(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads))

@@ -1,0 +1,173 @@
+"""The studies users run with the library, each writing a table (CSV + JSON) and figures:
+weight and horizon sweeps, closed-loop sensitivities, Monte-Carlo over random scenes, weight
+tuning. Called by `jaxnmpc sweep | sensitivity | monte-carlo | tune` and by experiments/.
+All run in float32 (the library default) unless JAX is set to float64.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import plotting, scenarios
+from jaxnmpc import sensitivity as se
+from jaxnmpc import sweep as sw
+from jaxnmpc._io import write_json
+from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.params import ArmParams
+
+PAPER_WEIGHTS = dict(Q=1.0, R=0.05, clearance_constraint=1.0, d_safe=0.02)
+
+
+def paper_config(**overrides) -> NMPCConfig:
+    """The paper's settings with this project's weights and the hard clearance constraint."""
+    return NMPCConfig.paper(**{**PAPER_WEIGHTS, **overrides})
+
+
+def scene(name: str, duration: float | None = None):
+    if name == "rectangle":
+        return scenarios.rectangle(**({} if duration is None else {"duration": duration}))
+    if name == "moving_target":
+        return scenarios.moving_target(**({} if duration is None else {"duration": duration}))
+    raise ValueError(f"scenario: expected 'rectangle' or 'moving_target', got {name!r}")
+
+
+def _meta(timing, **extra) -> dict:
+    return {"devices": timing.devices, "processes": timing.processes,
+            "backend": jax.default_backend(), "compile_s": timing.compile_s,
+            "run_s": timing.run_s, "batch": timing.batch, "padded": timing.padded, **extra}
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
+            chunk=None, log: Callable[[str], None] = print) -> dict:
+    """A Q x R sweep (default 8 x 8 log-spaced) of a paper scene: table, heatmaps, Pareto."""
+    Q = np.geomspace(0.25, 8.0, 8) if Q is None else np.asarray(Q, float)
+    R = np.geomspace(0.01, 0.32, 8) if R is None else np.asarray(R, float)
+    s = scene(scenario, duration)
+    points = sw.grid(Q=Q, R=R)
+    log(f"[sweep] {len(Q)} x {len(R)} = {len(Q) * len(R)} points of '{scenario}' "
+        f"({s.steps} steps each) ...")
+    traces, timing = sw.sweep(s, paper_config(), points, chunk=chunk)
+    rows = sw.table(traces, paper_config(), s.mode, points)
+    meta = _meta(timing, scenario=scenario, steps=s.steps,
+                 scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
+    sw.write_table(rows, out / "sweep_weights", meta)
+    plotting.heatmap(out / "sweep_weights_tracking.png", rows, "Q", "R", "rms_tracking_error_m",
+                     f"{scenario}: RMS tracking error after 10 s", 1e3, "[mm]")
+    plotting.heatmap(out / "sweep_weights_clearance.png", rows, "Q", "R", "min_clearance_m",
+                     f"{scenario}: minimum true clearance", 1e3, "[mm]")
+    e = np.array([r["rms_tracking_error_m"] for r in rows])
+    c = np.array([r["min_clearance_m"] for r in rows])
+    plotting.pareto(out / "sweep_weights_pareto.png", rows, sw.pareto_front(e, c),
+                    f"{scenario}: tracking against clearance over Q x R")
+    log(f"[sweep] compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s "
+        f"({meta['scenario_steps_per_s']:.0f} scenario-steps/s on {timing.devices} device(s))")
+    return {"rows": rows, "meta": meta}
+
+
+def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
+             log: Callable[[str], None] = print) -> dict:
+    """Metrics and time per step over (N_p, N_c) pairs: one compile per pair."""
+    pairs = pairs or [(3, 2), (5, 2), (8, 2), (12, 2), (5, 1), (5, 4)]
+    s = scene(scenario, duration)
+    rows = sw.horizons(s, paper_config(), pairs, progress=log)
+    for r in rows:
+        r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
+    sw.write_table(rows, out / "sweep_horizons", {"scenario": scenario, "steps": s.steps,
+                                                  "backend": jax.default_backend()})
+    plotting.horizons(out / "sweep_horizons.png", rows, f"{scenario}: horizons")
+    return {"rows": rows}
+
+
+def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
+                objective: str = "tracking", log: Callable[[str], None] = print) -> dict:
+    """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
+    forward time; the XLA memory estimate and this process's peak RSS."""
+    s = scene(scenario, duration)
+    config, params, key = paper_config(), ArmParams.paper(), jax.random.PRNGKey(0)
+    wrt = se.GROUPS
+    log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
+    t0 = time.perf_counter()
+    J, rows = se.sensitivity(s, config, params, key, objective, wrt,
+                             obstacle_params=scenarios.EQ9)
+    first = time.perf_counter() - t0
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
+    kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
+    t0 = time.perf_counter()
+    se.value_and_grad(one, config, params, key, objective, wrt, **kw)
+    grad_s = time.perf_counter() - t0
+    se.evaluate(one, config, params, key, objective, **kw)  # compile
+    t0 = time.perf_counter()
+    se.evaluate(one, config, params, key, objective, **kw)
+    forward_s = time.perf_counter() - t0
+    meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
+            "gradient_s": grad_s, "forward_s": forward_s, "gradient_over_forward": grad_s /
+            forward_s, "first_call_s": first, "peak_rss_GB": _peak_rss_gb(),
+            "backend": jax.default_backend()}
+    sw.write_table(rows, out / "sensitivity", meta)
+    plotting.elasticities(out / "sensitivity.png", rows,
+                          f"{scenario}: elasticities of {objective}")
+    log(f"[sensitivity] J = {J:.4g}; gradient {grad_s:.2f} s = {meta['gradient_over_forward']:.1f}"
+        f" x forward {forward_s:.2f} s; peak RSS {meta['peak_rss_GB']:.2f} GB")
+    return {"rows": rows, "meta": meta}
+
+
+def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
+                log: Callable[[str], None] = print) -> dict:
+    """Closed loop on n random scenes: collision rate and the tracking-error distribution."""
+    t0 = time.perf_counter()
+    scenes, _, _ = scenarios.random_scenes(seed, n, duration)
+    gen_s = time.perf_counter() - t0
+    log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
+    traces, timing = sw.monte_carlo(scenes, paper_config(), chunk=chunk)
+    rows = sw.table(traces, paper_config(), "path", transient=5.0)
+    collided = np.array([r["collision_steps"] > 0 for r in rows])
+    rms = np.array([r["rms_tracking_error_m"] for r in rows])
+    meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
+                 collision_rate=float(collided.mean()),
+                 rms_tracking_m={"median": float(np.median(rms)),
+                                 "p95": float(np.percentile(rms, 95)), "max": float(rms.max())},
+                 total_s=time.perf_counter() - t0,
+                 scenario_steps_per_s=n * int(round(duration / 0.5)) / timing.run_s)
+    sw.write_table(rows, out / "monte_carlo", meta)
+    plotting.distribution(out / "monte_carlo_tracking.png", 1e3 * rms,
+                          "RMS tracking error after 5 s [mm]", f"{n} random scenes")
+    plotting.distribution(out / "monte_carlo_clearance.png",
+                          1e3 * np.array([r["min_clearance_m"] for r in rows]),
+                          "minimum true clearance [mm]", f"{n} random scenes")
+    log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; RMS tracking median "
+        f"{1e3 * np.median(rms):.1f} mm, p95 {1e3 * np.percentile(rms, 95):.1f} mm; "
+        f"compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s, total "
+        f"{meta['total_s']:.1f} s")
+    return {"rows": rows, "meta": meta}
+
+
+def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, steps: int = 10,
+         learning_rate: float = 0.15, log: Callable[[str], None] = print) -> dict:
+    """Adam on log Q, log R over random training scenes; held-out comparison."""
+    from jaxnmpc.tune import tune as run
+
+    train = scenarios.random_scenes(1, n_train, duration)
+    held_out = scenarios.random_scenes(2, n_eval, duration)
+    t0 = time.perf_counter()
+    result = run(train, held_out, paper_config(), steps=steps, learning_rate=learning_rate,
+                 progress=lambda m: log(f"[tune] {m}"))
+    result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
+                      "total_s": time.perf_counter() - t0, "backend": jax.default_backend()}
+    write_json(out / "tune.json", result)
+    plotting.tuning(out / "tune.png", result["history"], "weight tuning on random scenes")
+    for k in ("preset", "grid_best", "tuned"):
+        r = result[k]
+        log(f"[tune] {k:9s} Q={r['Q']:.3g} R={r['R']:.3g}: held-out objective "
+            f"{r['held_out']:.4g}")
+    return result

@@ -1,0 +1,183 @@
+"""Closed-loop sweeps: every point of a grid of traced settings in one compiled, vmapped call;
+horizons (array shapes) one compile per (N_p, N_c) pair, cached.
+
+Grid axes (any subset, one value per grid point):
+  - any traced scalar of `NMPCConfig` (Q, R, d_safe, rho, clearance_constraint, ...);
+  - "noise", "dropout", "outlier": the obstacle and target `Measurement`;
+  - "obstacle_speed": time scale of the sphere trajectories (1 = as given; docs/sweeps.md);
+  - "mass_scale": the plant's link masses times this (model mismatch; the model is unchanged).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import closed_loop as cl
+from jaxnmpc import nmpc
+from jaxnmpc._io import write_csv, write_json
+from jaxnmpc.batching import Timing, map_batched
+from jaxnmpc.params import ArmParams
+from jaxnmpc.predictor import PredictorConfig
+from jaxnmpc.scenarios import Scenario, time_scaled_spheres
+
+MEASUREMENT_AXES = ("noise", "dropout", "outlier")
+SCENE_AXES = ("obstacle_speed", "mass_scale")
+AXES = nmpc._SCALARS + MEASUREMENT_AXES + SCENE_AXES
+
+
+def grid(**axes: Sequence[float]) -> dict[str, np.ndarray]:
+    """The Cartesian product of the given axes: {name: (P,)} with P the product of lengths."""
+    names = list(axes)
+    points = list(itertools.product(*(np.atleast_1d(np.asarray(axes[n], float)) for n in names)))
+    return {n: np.array([p[i] for p in points]) for i, n in enumerate(names)}
+
+
+def check_grid(points: Mapping[str, np.ndarray]) -> int:
+    """Validate the axis names and values; the number of points."""
+    if not points:
+        raise ValueError("grid: needs at least one axis")
+    sizes = set()
+    for name, values in points.items():
+        if name not in AXES:
+            raise ValueError(f"grid: unknown axis {name!r}; expected one of {AXES}")
+        v = np.asarray(values, float)
+        if v.ndim != 1 or not np.all(np.isfinite(v)):
+            raise ValueError(f"grid.{name}: expected a 1-D array of finite numbers, got {values!r}")
+        if name in ("obstacle_speed", "mass_scale") and np.any(v <= 0):
+            raise ValueError(f"grid.{name}: must be > 0")
+        sizes.add(v.shape[0])
+    if len(sizes) != 1:
+        raise ValueError(f"grid: every axis needs one value per point, got lengths {sizes}")
+    return sizes.pop()
+
+
+def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
+                measurement: cl.Measurement, point: Mapping[str, jax.Array]):
+    """Set one grid point's values: (scenario, config, plant_params, measurement)."""
+    cfg = config.replace(**{k: jnp.asarray(v, config.Q.dtype) for k, v in point.items()
+                            if k in nmpc._SCALARS})
+    meas = measurement._replace(**{k: v for k, v in point.items() if k in MEASUREMENT_AXES})
+    plant = params
+    if "mass_scale" in point:
+        plant = params.replace(masses=params.masses * point["mass_scale"])
+    if "obstacle_speed" in point:
+        scenario = time_scaled_spheres(scenario, point["obstacle_speed"])
+    return scenario, cfg, plant, meas
+
+
+def _run(shared, item) -> cl.Trace:
+    config, params, key, pcfg, measurement = shared
+    point = {k: v for k, v in item.items() if k != "scene"}
+    scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
+    return cl.simulate(scenario, cfg, params, key, plant_params=plant, predictor_config=pcfg,
+                       measurement=meas)
+
+
+def _shared(config, params, key, predictor_config, measurement, dtype):
+    params = ArmParams.paper() if params is None else params
+    return (config.astype(dtype), params.astype(dtype),
+            jax.random.PRNGKey(0) if key is None else key,
+            PredictorConfig() if predictor_config is None else predictor_config,
+            cl.Measurement() if measurement is None else measurement)
+
+
+def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray], *,
+          params: ArmParams | None = None, key=None, predictor_config=None, measurement=None,
+          chunk: int | None = None, devices=None) -> tuple[cl.Trace, Timing]:
+    """Simulate the scenario at every grid point, vmapped (and sharded) in compiled chunks.
+
+    Returns:
+      (Trace with a leading grid axis P, as NumPy arrays; Timing).
+    """
+    n = check_grid(points)
+    scenes = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), scenario)
+    return monte_carlo(scenes, config, points, params=params, key=key,
+                       predictor_config=predictor_config, measurement=measurement, chunk=chunk,
+                       devices=devices)
+
+
+def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
+                points: Mapping[str, np.ndarray] | None = None, *, params=None, key=None,
+                predictor_config=None, measurement=None, chunk=None,
+                devices=None) -> tuple[cl.Trace, Timing]:
+    """Simulate a batch of scenarios (a Scenario whose leaves have a leading axis B), each at
+    its own grid point when `points` (B values per axis) is given.
+
+    Returns:
+      (Trace with a leading axis B, as NumPy arrays; Timing).
+    """
+    dtype = jnp.result_type(scenarios.desired)
+    if points:
+        check_grid(points)
+    batch = {"scene": scenarios, **{k: np.asarray(v, dtype) for k, v in (points or {}).items()}}
+    shared = _shared(config, params, key, predictor_config, measurement, dtype)
+    return map_batched(_run, shared, batch, chunk=chunk, devices=devices)
+
+
+def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
+             pairs: Sequence[tuple[int, int]], points: Mapping[str, np.ndarray] | None = None,
+             progress: Callable[[str], None] | None = None, **kwargs) -> list[dict]:
+    """Sweep (N_p, N_c) pairs (one compile each, cached), each over `points` (default: the
+    config's own weights). Returns one row per pair and point, with compile and run times."""
+    points = points or {"Q": np.array([float(config.Q)])}
+    rows = []
+    for i, (Np, Nc) in enumerate(pairs):
+        cfg = dataclasses.replace(config, Np=int(Np), Nc=int(Nc))  # validates, unlike .replace
+        t0 = time.perf_counter()
+        trace, timing = sweep(scenario, cfg, points, **kwargs)
+        if progress:
+            progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: compile {timing.compile_s:.1f} s, "
+                     f"run {timing.run_s:.1f} s ({time.perf_counter() - t0:.1f} s)")
+        for row in table(trace, cfg, scenario.mode, points):
+            rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
+                         "run_s": timing.run_s})
+    return rows
+
+
+SCALAR_METRICS = ("rms_tracking_error_m", "max_tracking_error_m", "final_tracking_error_m",
+                  "min_clearance_m", "collision_steps", "min_manipulability", "fallback_steps",
+                  "converged_fraction", "max_predicted_violation",
+                  "max_nn_horizon_error_after_k40_m", "capture_time_s",
+                  "rms_distance_after_capture_m")
+
+
+def table(traces: cl.Trace, config: nmpc.NMPCConfig, mode: str,
+          points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0) -> list[dict]:
+    """One tidy row per batch element: the grid values and the closed-loop metrics."""
+    n = traces.t.shape[0]
+    rows = []
+    for i in range(n):
+        tr = jax.tree.map(lambda x, i=i: x[i], traces)
+        m = cl.metrics(tr, config, mode, transient)
+        row = {k: float(v[i]) for k, v in (points or {}).items()}
+        row.update({k: m[k] for k in SCALAR_METRICS if k in m})
+        row["max_joint_speed_ratio"] = float(np.max(np.asarray(m["max_joint_speed_rad_s"])
+                                                    / np.asarray(m["joint_speed_bound_rad_s"])))
+        row["max_voltage_V"] = float(np.max(m["max_voltage_V"]))
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: list[dict], stem: Path, meta: dict | None = None) -> None:
+    """`stem`.csv (one row per point) and `stem`.json ({"meta": ..., "rows": [...]}), atomic."""
+    write_csv(stem.with_suffix(".csv"), rows)
+    write_json(stem.with_suffix(".json"), {"meta": meta or {}, "rows": rows})
+
+
+def pareto_front(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Indices of the points not dominated when minimising x and maximising y, sorted by x."""
+    order = np.lexsort((-y, x))
+    front, best = [], -np.inf
+    for i in order:
+        if y[i] > best:
+            front.append(i)
+            best = y[i]
+    return np.array(front, int)

@@ -1,0 +1,118 @@
+"""Closed-loop sensitivities against central finite differences, and weight tuning.
+
+Both share two compiled executables (the batched objective and its gradient over a batch of
+one 2-s scene): tuning and the finite differences reuse what the sensitivity compiled.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnmpc import nmpc, scenarios
+from jaxnmpc import predictor as pr
+from jaxnmpc import sensitivity as se
+from jaxnmpc.params import ArmParams
+from jaxnmpc.tune import tune
+
+P = ArmParams.paper()
+# a converged solve: finite differences see the solution, not an iteration budget's rounding
+CONFIG = nmpc.NMPCConfig.paper(R=0.05, outer_iterations=8, inner_iterations=40)
+PCFG = pr.PredictorConfig(window=10)
+KEY = jax.random.PRNGKey(0)
+SCENE = scenarios.rectangle(duration=2.0)
+EQ9 = jnp.asarray(scenarios.EQ9)
+
+
+@pytest.fixture(scope="module")
+def gradient():
+    return se.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=se.GROUPS,
+                          obstacle_params=EQ9, predictor_config=PCFG)
+
+
+def objective(theta=None, q0=None, obstacle=None):
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], SCENE)
+    if q0 is not None:
+        one = one.replace(q0=q0[None])
+    return float(se.evaluate(one, CONFIG, P, KEY, "safe_tracking", theta=theta,
+                             obstacle=(EQ9 if obstacle is None else obstacle)[None],
+                             phase=jnp.zeros(1), predictor_config=PCFG)[0])
+
+
+def directional_fd(move, h=1e-6):
+    return (objective(**move(h)) - objective(**move(-h))) / (2 * h)
+
+
+def test_value_matches_forward_run(gradient):
+    J, _ = gradient
+    np.testing.assert_allclose(J, objective(), rtol=1e-12)
+
+
+PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
+                "motor": ("R_a", "K_T", "K_E", "J_m", "B_m", "gear")}
+
+
+@pytest.mark.parametrize("group", ["Q", "R", "plant", "model", "q0", "obstacle"])
+def test_gradient_matches_central_differences(gradient, group):
+    """Per group, relative perturbations p (1 + h s) along random signs s: the derivative
+    sum_i dJ/dp_i p_i s_i against the central difference, to 1e-3 relative."""
+    J, rows = gradient
+    rng = np.random.default_rng(len(group))
+    base = se.shared_theta(CONFIG, P)
+    if group in ("plant", "model"):
+        cases = {f"{group}.{k}": fields for k, fields in PARAM_GROUPS.items()}
+    elif group == "obstacle":
+        cases = {group: tuple(scenarios.EQ9_NAMES)}
+    else:
+        cases = {group: ()}
+    for label, fields in cases.items():
+        names = {label} if not fields else {f"{group}.{f}" for f in fields}
+        picked = [r for r in rows if r["parameter"].split("[")[0] in names]
+        assert picked, label
+        signs = rng.choice([-1.0, 1.0], len(picked))
+        analytic = sum(s * r["derivative"] * r["value"]
+                       for s, r in zip(signs, picked, strict=True))
+
+        def move(h, picked=picked, signs=signs, fields=fields):
+            scale = {r["parameter"]: 1 + h * s for r, s in zip(picked, signs, strict=True)}
+            if group in ("Q", "R"):
+                return {"theta": {**base, group: base[group] * scale[group]}}
+            if group == "q0":
+                return {"q0": SCENE.q0 * jnp.asarray([scale[f"q0[{i}]"] for i in range(4)])}
+            if group == "obstacle":
+                return {"obstacle": EQ9 * jnp.asarray([scale[f"obstacle.{n}"]
+                                                       for n in scenarios.EQ9_NAMES])}
+            arm = base[group]
+            changed = {}
+            for f in fields:
+                leaf = getattr(arm, f)
+                names = [f"{group}.{f}"] if np.ndim(leaf) == 0 else [
+                    f"{group}.{f}[{i}]" for i in range(np.size(leaf))]
+                changed[f] = leaf * jnp.asarray([scale[n] for n in names]).reshape(
+                    np.shape(leaf))
+            return {"theta": {**base, group: arm.replace(**changed)}}
+
+        fd = directional_fd(move)
+        assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10, (label, analytic, fd)
+
+
+def test_tune_takes_a_descent_step_and_reports_baselines():
+    train = scenarios.random_scenes(0, 1, duration=2.0)
+    held_out = scenarios.random_scenes(1, 1, duration=2.0)
+    out = tune(train, held_out, CONFIG, P, KEY, steps=1, learning_rate=0.05,
+               grid=(np.array([0.5, 2.0]), np.array([0.05])), predictor_config=PCFG)
+    h = out["history"]
+    assert h[1]["train"] < h[0]["train"]
+    assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
+    for k in ("tuned", "preset", "grid_best"):
+        assert np.isfinite(out[k]["held_out"])
+    assert out["grid_best"]["Q"] in (0.5, 2.0)
+
+
+def test_bad_names_are_reported():
+    with pytest.raises(ValueError, match="wrt"):
+        se.sensitivity(SCENE, CONFIG, P, KEY, wrt=("mass",))
+    with pytest.raises(ValueError, match="objective"):
+        se.sensitivity(SCENE, CONFIG, P, KEY, objective="speed")
+    with pytest.raises(ValueError, match="obstacle_params"):
+        se.sensitivity(SCENE, CONFIG, P, KEY, wrt=("obstacle",))
