@@ -2,26 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import platform
 import statistics
 import time
 
 import jax
 
-
-def machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "python": platform.python_version()}
+from jaxnmpc.benchmark import machine  # noqa: F401  (re-exported for the scripts)
 
 
 def compile_and_time(fn, *args, repeats: int = 5, number: int = 10):
