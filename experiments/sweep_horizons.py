@@ -7,4 +7,4 @@ from jaxnmpc import studies
 if __name__ == "__main__":
     out = Path(__file__).parent / "out"
     out.mkdir(exist_ok=True)
-    studies.horizons(out, duration=40.0)
+    studies.horizons(out, duration=30.0)

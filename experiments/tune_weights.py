@@ -7,4 +7,4 @@ from jaxnmpc import studies
 if __name__ == "__main__":
     out = Path(__file__).parent / "out"
     out.mkdir(exist_ok=True)
-    studies.tune(out)
+    studies.tune(out, n_train=6, n_eval=6, duration=20.0, steps=6)

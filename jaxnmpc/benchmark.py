@@ -401,9 +401,9 @@ SECTIONS = ("compare", "loop", "predictor", "growth", "scaleout")
 QUICK = dict(problems=20, batches=(1, 16), windows=(25, 100), iterations=(2,),
              sections=("compare", "predictor"))
 FULL = dict(problems=200, batches=(1, 16, 256, 1024, 4096),
-            loop_batches={"float32": (1, 64, 1024), "float64": (1, 64)},
+            loop_batches={"float32": (1, 256), "float64": (1,)},
             windows=(25, 50, 100, 200, 400), iterations=(1, 2, 4),
-            pairs=((10, 2), (20, 2), (40, 2), (10, 1), (10, 5), (10, 10)), devices=(1, 2, 4),
+            pairs=((10, 2), (20, 2), (40, 2), (10, 5)), devices=(1, 2, 4),
             sections=SECTIONS)
 
 

@@ -78,7 +78,7 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
 def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
              log: Callable[[str], None] = print) -> dict:
     """Metrics and time per step over (N_p, N_c) pairs: one compile per pair."""
-    pairs = pairs or [(3, 2), (5, 2), (8, 2), (12, 2), (5, 1), (5, 4)]
+    pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
     rows = sw.horizons(s, paper_config(), pairs, progress=log)
     for r in rows:
