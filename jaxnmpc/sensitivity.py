@@ -63,9 +63,7 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
                           params: ArmParams, key, objective: Callable[[cl.Trace], jax.Array],
                           obstacle_phase=0.0, **simulate_kwargs) -> jax.Array:
     """The objective of one closed-loop run with the parameters in `theta` (keys in GROUPS)."""
-    unknown = set(theta) - set(GROUPS)
-    if unknown:
-        raise ValueError(f"wrt: unknown groups {sorted(unknown)}; expected some of {GROUPS}")
+    _check_wrt(theta)
     config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
     model = theta.get("model", params)
     plant = theta.get("plant", params)
