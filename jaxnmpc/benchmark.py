@@ -117,7 +117,7 @@ def _referee(config: nmpc.NMPCConfig):
     @jax.jit
     def judge(U, x0, desired, obstacles):
         pred = nmpc.predict(cfg, params, U, x0, desired, obstacles)
-        return (nmpc._cost_terms(cfg, pred, U),
+        return (nmpc.prediction_cost(cfg, pred, U),
                 jnp.max(jnp.maximum(nmpc.constraints(cfg, pred), 0.0)))
 
     return judge

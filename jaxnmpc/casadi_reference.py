@@ -16,7 +16,6 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from jaxnmpc.geometry import GOLDEN_ITERATIONS
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -84,6 +83,9 @@ def _box_sdf(point, center, half, rot):
     outside = ca.sqrt(ca.dot(pos, pos) + 1e-18)  # the 1e-9 m keeps the derivative finite
     inside = ca.fmin(ca.mmax(excess), 0.0)
     return outside + inside
+
+
+GOLDEN_ITERATIONS = 32  # golden-section steps: bracket 0.618^32 = 2e-7 of the segment
 
 
 def _segment_box(a, b, center, half, rot, iterations=GOLDEN_ITERATIONS):

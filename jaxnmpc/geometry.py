@@ -21,7 +21,6 @@ from jaxnmpc.params import ArmParams
 # Distance given to an empty (masked) obstacle slot: far beyond any workspace distance, finite so
 # that soft-min and gradients stay finite.
 FAR = 1e3
-GOLDEN_ITERATIONS = 32  # golden-section steps: bracket 0.618^32 = 2e-7 of the segment
 
 
 @pytree_dataclass
@@ -144,11 +143,15 @@ def capsule_sphere_distance(a, b, capsule_radius, center, sphere_radius) -> jax.
     return segment_point_distance(a, b, center) - capsule_radius - sphere_radius
 
 
-def _box_sdf_local(box: Box, p):
-    """Signed distance of a point given as a component tuple in world coordinates."""
+def _box_local(box: Box, p):
+    """A world point (component tuple) in the box's frame, relative to its centre."""
     d = tuple(pi - ci for pi, ci in zip(p, _xyz(box.center), strict=True))
-    rot, h = box.rotation, box.half_extents
-    local = tuple(rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2] for i in range(3))
+    rot = box.rotation
+    return tuple(rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2] for i in range(3))
+
+
+def _local_sdf(local, h):
+    """Signed distance of a point in box coordinates (component tuple) to the box [-h, h]."""
     excess = tuple(jnp.abs(local[i]) - h[i] for i in range(3))
     pos = tuple(jnp.maximum(e, 0.0) for e in excess)
     outside = _safe_sqrt(_dot(pos, pos))
@@ -156,44 +159,88 @@ def _box_sdf_local(box: Box, p):
     return outside + inside
 
 
+def _box_sdf_local(box: Box, p):
+    """Signed distance of a point given as a component tuple in world coordinates."""
+    return _local_sdf(_box_local(box, p), box.half_extents)
+
+
 def box_signed_distance(box: Box, p: jax.Array) -> jax.Array:
     """Signed distance from p (3,) to a solid box: positive outside, minus the depth inside."""
     return _box_sdf_local(box, _xyz(p))
 
 
-def segment_box_distance(a: jax.Array, b: jax.Array, box: Box,
-                         iterations: int = GOLDEN_ITERATIONS) -> jax.Array:
+def _box_candidates(a, d, h):
+    """Every point of [0, 1] where the box's signed distance along a + s d can be smallest.
+
+    In box coordinates (a, d, h: (3,) each) the signed distance f(s) is convex and made of
+    pieces: outside the box it is the root of sum_i max(|x_i(s)| - h_i, 0)^2, a convex piecewise
+    quadratic whose pieces change where x_i(s) = +-h_i; inside it is max_i |x_i(s)| - h_i, a
+    maximum of six lines. So its minimiser over [0, 1] is an end, a breakpoint x_i = +-h_i, the
+    stationary point of the quadratic piece just after s = 0 or a breakpoint, or a crossing of
+    two of the six lines. Returns (C,) candidates, C = 2 + 6 + 7 + 36, each clipped to [0, 1].
+    """
+
+    def ratio(num, den):
+        ok = jnp.abs(den) > 0
+        return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+    # the six lines sigma x_i(s) - h_i, sigma = +-1: offsets c and slopes m, (6,)
+    c = jnp.concatenate([a - h, -a - h])
+    m = jnp.concatenate([d, -d])
+    breaks = ratio(-c, m)  # where sigma x_i = h_i
+    starts = jnp.concatenate([jnp.zeros(1, a.dtype), breaks])  # (7,)
+    # the quadratic piece just after each start: the lines above zero there (a line on its own
+    # breakpoint counts when it rises)
+    value = c[None, :] + m[None, :] * starts[:, None]  # (7, 6)
+    own = jnp.eye(7, 6, -1, dtype=bool)
+    live = jnp.where(own, m[None, :] > 0, (value > 0) | ((value == 0) & (m[None, :] > 0)))
+    stationary = ratio(-jnp.sum(jnp.where(live, c * m, 0.0), axis=1),
+                       jnp.sum(jnp.where(live, m * m, 0.0), axis=1))
+    crossings = ratio(c[None, :] - c[:, None], m[:, None] - m[None, :]).reshape(-1)
+    ends = jnp.array([0.0, 1.0], a.dtype)
+    return jnp.clip(jnp.concatenate([ends, breaks, stationary, crossings]), 0.0, 1.0)
+
+
+def segment_box_distance(a: jax.Array, b: jax.Array, box: Box) -> jax.Array:
     """min over s in [0, 1] of the box's signed distance at a + s (b - a): scalar [m].
 
-    Exact up to the golden-section bracket: a box's signed distance is convex, so it is convex
-    along the segment and the search cannot stop at a false minimum. Negative when the segment
-    enters the box (minus the depth of its deepest point). The minimiser is held fixed for the
-    derivative, which by Danskin's theorem is then the derivative of the minimum.
+    Exact and loop-free: the signed distance of a box is convex and piecewise simple along a
+    segment, so its minimum is at one of 30 candidate points found in closed form
+    (`_box_candidates`). Negative when the segment enters the box (minus the depth of its deepest
+    point). The minimiser is held fixed for the derivative, which by Danskin's theorem is then
+    the derivative of the minimum.
     """
-    ratio = 0.6180339887498949
     a3, b3 = _xyz(a), _xyz(b)
+    sg = jax.lax.stop_gradient
+    la = jnp.stack(_box_local(sg(box), sg(a3)))
+    ld = jnp.stack(_box_local(sg(box), sg(b3))) - la
+    h = sg(box.half_extents)
+    s = _box_candidates(la, ld, h)
+    x = la[:, None] + ld[:, None] * s[None, :]  # (3, C)
+    values = _local_sdf(tuple(x), h)
+    # the candidate attaining the minimum, by two plain reductions (cheaper than argmin + gather)
+    best = jnp.max(jnp.where(values <= jnp.min(values), s, 0.0))
+    best = _newton_refined(box, a3, b3, best)
+    return _box_sdf_local(box, tuple(ai + best * (bi - ai) for ai, bi in zip(a3, b3, strict=True)))
 
-    def f(s):
-        return _box_sdf_local(box, tuple(ai + s * (bi - ai) for ai, bi in zip(a3, b3, strict=True)))
 
-    def step(_, state):
-        # one new evaluation per step: the surviving interior point is reused
-        lo, hi, x1, x2, f1, f2 = state
-        left = f1 < f2
-        lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
-        xn = jnp.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
-        fn = f(xn)
-        x1, x2 = jnp.where(left, xn, x2), jnp.where(left, x1, xn)
-        f1, f2 = jnp.where(left, fn, f2), jnp.where(left, f1, fn)
-        return lo, hi, x1, x2, f1, f2
+def _newton_refined(box: Box, a3, b3, s0):
+    """The minimiser s0 (a constant) as a differentiable function of the segment and the box.
 
-    zero = jnp.zeros((), a.dtype)
-    one = zero + 1.0
-    x1, x2 = one - ratio, zero + ratio
-    init = (zero, one, x1, x2, f(x1), f(x2))
-    lo, hi, *_ = jax.lax.fori_loop(0, iterations, step, init)
-    s = jax.lax.stop_gradient(0.5 * (lo + hi))
-    return jnp.minimum(f(s), jnp.minimum(f(zero), f(one)))
+    At a smooth interior minimum outside the box, one Newton step on the squared distance
+    s1 = s0 - (D^2)' / (D^2)'' leaves the value at s0 but carries the minimiser's own derivative
+    -f_sU / f_ss, so the second derivative of the distance is exact too (holding s fixed gives
+    only the first, by Danskin's theorem). At an end or inside the box the minimiser stays put.
+    """
+    la = _box_local(box, a3)
+    ld = tuple(bi - ai for ai, bi in zip(la, _box_local(box, b3), strict=True))
+    h = box.half_extents
+    x = tuple(ai + s0 * di for ai, di in zip(la, ld, strict=True))
+    pos = tuple(jnp.maximum(jnp.abs(x[i]) - h[i], 0.0) for i in range(3))
+    slope = sum(pos[i] * jnp.sign(x[i]) * ld[i] for i in range(3))
+    curvature = sum(jnp.where(pos[i] > 0, ld[i] * ld[i], 0.0) for i in range(3))
+    smooth = (s0 > 0) & (s0 < 1) & (curvature > 0)
+    return jnp.where(smooth, s0 - slope / jnp.where(smooth, curvature, 1.0), s0)
 
 
 def capsule_box_distance(a, b, capsule_radius, box: Box) -> jax.Array:

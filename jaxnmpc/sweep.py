@@ -30,7 +30,7 @@ from jaxnmpc.scenarios import Scenario, time_scaled_spheres
 
 MEASUREMENT_AXES = ("noise", "dropout", "outlier")
 SCENE_AXES = ("obstacle_speed", "mass_scale")
-AXES = nmpc._SCALARS + MEASUREMENT_AXES + SCENE_AXES
+AXES = nmpc.SCALARS + MEASUREMENT_AXES + SCENE_AXES
 
 
 def grid(**axes: Sequence[float]) -> dict[str, np.ndarray]:
@@ -63,7 +63,7 @@ def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
                 measurement: cl.Measurement, point: Mapping[str, jax.Array]):
     """Set one grid point's values: (scenario, config, plant_params, measurement)."""
     cfg = config.replace(**{k: jnp.asarray(v, config.Q.dtype) for k, v in point.items()
-                            if k in nmpc._SCALARS})
+                            if k in nmpc.SCALARS})
     meas = measurement._replace(**{k: v for k, v in point.items() if k in MEASUREMENT_AXES})
     plant = params
     if "mass_scale" in point:

@@ -56,6 +56,51 @@ def test_segment_box_against_dense_sampling(a, b, box):
     assert abs(float(seg_box(b, a, box)) - brute) < 1e-5
 
 
+GOLDEN = 0.6180339887498949
+
+
+def golden_section_box_distance(a, b, box, iterations=60):
+    """An independent reference: golden-section search of the convex signed distance along the
+    segment (a bracket of 0.618^60 of its length), plus both ends."""
+
+    def f(s):
+        return geo.box_signed_distance(box, a + s * (b - a))
+
+    def step(_, state):
+        lo, hi, x1, x2, f1, f2 = state
+        left = f1 < f2
+        lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
+        xn = jnp.where(left, hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo))
+        fn = f(xn)
+        return (lo, hi, jnp.where(left, xn, x2), jnp.where(left, x1, xn),
+                jnp.where(left, fn, f2), jnp.where(left, f1, fn))
+
+    z = jnp.zeros(())
+    lo, hi, *_ = jax.lax.fori_loop(0, iterations, step,
+                                   (z, z + 1, 1 - GOLDEN + z, GOLDEN + z, f(1 - GOLDEN), f(GOLDEN)))
+    return jnp.minimum(f(0.5 * (lo + hi)), jnp.minimum(f(0.0), f(1.0)))
+
+
+def test_loop_free_box_distance_equals_golden_section():
+    """The closed-form candidates against a 60-step golden-section search on 4,000 random
+    segment-box pairs: long, short, axis-parallel and penetrating ones."""
+    r = np.random.default_rng(0)
+    B = 4000
+    a = r.uniform(-1, 1, (B, 3))
+    b = r.uniform(-1, 1, (B, 3))
+    b[:500] = a[:500] + r.uniform(-0.05, 0.05, (500, 3))  # short
+    b[500:1000, 1:] = a[500:1000, 1:]  # parallel to the x axis
+    rot = np.stack([rotation(*r.uniform(-np.pi, np.pi, 3)) for _ in range(B)])
+    rot[:1000] = np.eye(3)
+    box = geo.Box.__new__(geo.Box).replace(
+        center=jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
+        half_extents=jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), rotation=jnp.asarray(rot))
+    ours = jax.jit(jax.vmap(geo.segment_box_distance))(a, b, box)
+    ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
+    assert float(jnp.mean(ours < 0)) > 0.03  # penetrating pairs are covered
+    np.testing.assert_allclose(ours, ref, atol=1e-9)
+
+
 @SETTINGS
 @given(vec3, boxes)
 def test_box_distance_against_sampled_surface(p, box):

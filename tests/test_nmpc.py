@@ -68,7 +68,7 @@ def slsqp(config, x0, desired, obstacles, starts):
     return best
 
 
-N_TEST = 6  # instances per batch: one compiled batched solve serves every test
+N_TEST = 8  # instances per batch: one compiled batched solve serves every test
 
 
 @pytest.fixture(scope="module")
@@ -81,50 +81,54 @@ def single_solve():
     return jax.jit(nmpc.solve)
 
 
-@pytest.fixture(scope="module")
-def against_slsqp(batched_solve):
-    """20 instances at paper settings and 10 with the velocity bound tightened until it binds:
-    (relative cost gap to SLSQP, max violation, fallback, bound active) per instance."""
+def batch(problems):
+    return [stack([p[i] for p in problems]) for i in range(3)]
+
+
+def against_slsqp(batched_solve, config, problems):
+    """Cold-started solves against multi-start SLSQP on the same cost and constraints: per
+    instance the relative gap to the best SLSQP, the gain of SLSQP started from our solution,
+    the max violation, the fallback flag and whether a velocity bound is active."""
+    res = batched_solve(config, P, *batch(problems))
     rows = []
-    # fewer than the 20 + 10 of the target, to keep the suite quick
-    for tight, n in ((False, N_TEST),):
-        config = nmpc.NMPCConfig.paper(**(TIGHT if tight else {}))
-        problems = [instance(seed, tight) for seed in range(n)]
-        res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
-        for i, (x0, d, o) in enumerate(problems):
-            ref = slsqp(config, x0, d, o, [np.zeros(8), np.asarray(res.U[i]).ravel()])
-            pred = nmpc.predict(config, P, res.U[i], x0, d, o)
-            active = bool(np.any(np.abs(np.asarray(pred.states[:, 4:]))
-                                 >= 0.999 * np.asarray(config.qd_max)[None, :]))
-            rows.append(dict(tight=tight, gap=(float(res.cost[i]) - 1e-6) / ref.fun - 1,
-                             violation=float(res.violation[i]), fallback=bool(res.fallback[i]),
-                             active=active))
+    for i, (x0, d, o) in enumerate(problems):
+        ours = np.asarray(res.U[i]).ravel()
+        polish = slsqp(config, x0, d, o, [ours])
+        best = slsqp(config, x0, d, o, [np.zeros(8), np.full(8, 12.0), np.full(8, -12.0), ours])
+        qd = np.abs(np.asarray(nmpc.predict(config, P, res.U[i], x0, d, o).states[:, 4:]))
+        rows.append(dict(gap=float(res.cost[i]) / best.fun - 1,
+                         local_gain=float(res.cost[i]) / polish.fun - 1,
+                         violation=float(res.violation[i]), fallback=bool(res.fallback[i]),
+                         active=bool(np.any(qd >= 0.999 * np.asarray(config.qd_max)[None, :]))))
     return rows
 
 
-def test_against_slsqp_feasible_and_mostly_optimal(against_slsqp):
-    """What the solver achieves (docs/nmpc.md): always feasible, optimal in the median."""
-    assert all(r["violation"] <= 1e-3 and not r["fallback"] for r in against_slsqp), against_slsqp
-    gaps = np.array([r["gap"] for r in against_slsqp])
-    assert np.median(gaps) <= 1e-3
-    assert np.mean(gaps <= 1e-3) >= 0.75
+def test_cold_start_against_slsqp_paper_settings(batched_solve):
+    """Cold start at the default budget: optimal, or at a local minimum that SLSQP started
+    from our solution cannot improve (docs/nmpc.md has the measured rates)."""
+    config = nmpc.NMPCConfig.paper()
+    rows = against_slsqp(batched_solve, config, [instance(seed) for seed in range(N_TEST)])
+    assert all(r["violation"] <= 1e-6 and not r["fallback"] for r in rows), rows
+    gaps = np.array([r["gap"] for r in rows])
+    assert np.mean(gaps <= 1e-3) >= 0.85, rows
+    assert all(r["local_gain"] <= 1e-3 for r in rows), rows
 
 
-@pytest.mark.xfail(reason="target not met: with the velocity bound tightened until it binds, some "
-                          "solves end with violations above 1e-3 rad/s (docs/nmpc.md)",
-                   strict=False)
-def test_tightened_velocity_bound_held(batched_solve):
+def test_tightened_velocity_bound_held_and_optimal(batched_solve):
+    """The velocity bound tightened until it binds: held to 1e-4 rad/s, and optimal."""
     config = nmpc.NMPCConfig.paper(**TIGHT)
-    problems = [instance(seed, True) for seed in range(N_TEST)]
-    res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
-    assert float(jnp.max(res.violation)) <= 1e-3
+    rows = against_slsqp(batched_solve, config, [instance(seed, True) for seed in range(N_TEST)])
+    assert sum(r["active"] for r in rows) >= N_TEST // 2, rows  # the bound really binds
+    assert all(r["violation"] <= 1e-4 and not r["fallback"] for r in rows), rows
+    assert all(r["gap"] <= 1e-3 or r["local_gain"] <= 1e-3 for r in rows), rows
+    assert np.mean([r["gap"] <= 1e-3 for r in rows]) >= 0.85, rows
 
 
 def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_solve):
     config = nmpc.NMPCConfig.paper()
     problems = [instance(seed) for seed in range(N_TEST)]
     single = single_solve
-    res = batched_solve(config, P, *(stack([p[i] for p in problems]) for i in range(3)))
+    res = batched_solve(config, P, *batch(problems))
     for i, p in enumerate(problems[:3]):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
     size = single._cache_size()
@@ -157,32 +161,69 @@ def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
     assert qd[0] < 1.5 * bound and qd[-1] <= bound + 1e-3, qd / bound
 
 
-def gradient_check(config, x0, d, o, rtol):
-    """jax.grad of the optimal cost in Q and x0 against central differences of the solve."""
+W = jnp.asarray(np.random.default_rng(7).normal(size=(2, 4)))
 
-    def optimal_cost(Q, x0):
-        return nmpc.solve(config.replace(Q=Q), P, x0, d, o).cost
 
-    vg = jax.jit(jax.value_and_grad(optimal_cost, argnums=(0, 1)))  # its value serves the FD
+def _optimum(config, Q, x0, d, o):
+    """(optimal cost, W . U*): the second tests the solution's own derivative, which the
+    optimal cost's hides wherever no constraint is active (envelope theorem)."""
+    res = nmpc.solve(config.replace(Q=Q), P, x0, d, o)
+    return jnp.stack([res.cost, jnp.sum(W * res.U)])
 
-    def f(Q, x0):
-        return vg(jnp.asarray(Q), x0)[0]
 
-    _, (gQ, gx) = vg(jnp.asarray(1.0), x0)
-    eps = 1e-6
-    fdQ = (f(1.0 + eps, x0) - f(1.0 - eps, x0)) / (2 * eps)
-    np.testing.assert_allclose(gQ, fdQ, rtol=rtol)
+# compiled once for every gradient test of one config structure
+_value = jax.jit(_optimum)
+_jacobian = jax.jit(jax.jacfwd(_optimum, argnums=(1, 2)))
+
+
+def gradient_check(config, x0, d, o, rtol, eps=1e-5, value=_value, jacobian=_jacobian):
+    """Derivatives of the optimum in Q and x0 against central differences of the solve. The
+    solve leaves ~1e-8 V (free problems) to ~1e-6 V (active bounds) of noise in U: eps is
+    chosen large enough that the differences do not see it."""
+    Q = jnp.asarray(1.0)
+    dQ, dx = jacobian(config, Q, x0, d, o)
+    fd = (value(config, Q + eps, x0, d, o) - value(config, Q - eps, x0, d, o)) / (2 * eps)
+    np.testing.assert_allclose(dQ, fd, rtol=rtol, atol=1e-7)
     for i in (0, 2, 5):
         e = jnp.zeros(8).at[i].set(eps)
-        fd = (f(1.0, x0 + e) - f(1.0, x0 - e)) / (2 * eps)
-        np.testing.assert_allclose(gx[i], fd, rtol=rtol, atol=1e-7)
+        fd = (value(config, Q, x0 + e, d, o) - value(config, Q, x0 - e, d, o)) / (2 * eps)
+        np.testing.assert_allclose(dx[:, i], fd, rtol=rtol, atol=1e-7)
+
+
+# a converged solve: the finite differences then see the solution, not an iteration budget
+# (with an active bound the Gauss-Newton steps converge linearly: ~100 iterations to 1e-7 V)
+CONVERGED = dict(iterations=200, qp_iterations=20, tol=1e-14)
+# With a bound active the reduced Hessian of these problems can have eigenvalues near 1e-5, so
+# the solution itself is known to ~1e-4 V: a small move weight conditions the reduced problem,
+# so that finite differences can judge the derivative.
+ACTIVE = dict(CONVERGED, move_weight=0.1)
+# finite differences of a solve known to ~1e-6 V with steps small enough to keep the active
+# set: agreement to a few 1e-3 is what they can show (the Q derivatives agree to 2e-4)
+ACTIVE_RTOL, ACTIVE_EPS = 5e-3, 1e-3
 
 
 def test_implicit_gradient_through_solve_matches_finite_differences():
-    """The implicit-function-theorem derivative is exact at a solution: the solve is given the
-    iterations to converge (the paper budget stops within ~1e-2 V of it on flat problems)."""
-    config = nmpc.NMPCConfig.paper(outer_iterations=8, inner_iterations=40)
-    gradient_check(config, *instance(1), rtol=1e-4)
+    gradient_check(nmpc.NMPCConfig.paper(**CONVERGED), *instance(1), rtol=1e-4)
+
+
+def test_implicit_gradient_with_active_velocity_bound():
+    config = nmpc.NMPCConfig.paper(**ACTIVE, **TIGHT)
+    x0, d, o = instance(5, True)
+    res = nmpc.solve(config, P, x0, d, o)
+    assert float(jnp.max(res.multipliers[:, :8])) > 1e-3  # a velocity bound is active
+    gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
+
+
+def test_implicit_gradient_with_active_clearance_bound():
+    """The clearance bound set 1 cm above the unconstrained solution's clearance: it binds."""
+    x0, d, o = instance(2)
+    free = nmpc.NMPCConfig.paper(**ACTIVE)
+    do = nmpc.predict(free, P, nmpc.solve(free, P, x0, d, o).U, x0, d, o).do
+    config = free.replace(clearance_constraint=jnp.asarray(1.0),
+                          d_safe=jnp.asarray(float(jnp.min(do)) + 0.01))
+    res = nmpc.solve(config, P, x0, d, o)
+    assert float(jnp.max(res.multipliers[:, 8])) > 1e-3 and float(res.violation) <= 1e-9
+    gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
 
 
 def test_cost_is_eq5():
@@ -202,7 +243,9 @@ def test_cost_is_eq5():
                                           (dict(T=0.0), "T"), (dict(Q=-1.0), "Q"),
                                           (dict(v_min=(30.0,) * 4), "v_min"),
                                           (dict(R=float("nan")), "R"),
-                                          (dict(differentiation="fd"), "differentiation")])
+                                          (dict(differentiation="fd"), "differentiation"),
+                                          (dict(iterations=0), "iterations"),
+                                          (dict(merit_penalty=0.0), "merit_penalty")])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         nmpc.NMPCConfig.paper(**kwargs)

@@ -1,0 +1,158 @@
+"""A small dense QP with box bounds and elastic (l1-penalised) linear inequalities, solved by a
+primal-dual interior-point method in a fixed number of iterations.
+
+    minimise    1/2 x^T H x + g^T x + nu^T t
+    subject to  G x - t <= h,   t >= 0,   lo <= x <= hi
+
+For a feasible problem and multipliers below nu this is the QP with the hard constraints G x <= h
+(t = 0); when they cannot all hold (a joint already faster than its bound) it minimises their
+weighted violation instead of failing, as the elastic mode of SQP codes does. The elastic slacks
+t are eliminated from every Newton system, so each iteration factors one n x n matrix.
+
+Written for one problem (vmap outside); every loop has a static count, so a batch stays uniform.
+Mehrotra's predictor-corrector: two solves with one Cholesky factor per iteration. Design and
+measurements: docs/nmpc.md.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
+_TINY = 1e-30
+
+
+class QPSolution(NamedTuple):
+    x: jax.Array  # (n,) minimiser
+    z: jax.Array  # (m,) multipliers of G x - t <= h (0 <= z <= nu)
+    t: jax.Array  # (m,) elastic slacks: violation of G x <= h at x
+    gap: jax.Array  # () final mean complementarity (the duality measure)
+
+
+class _Iterate(NamedTuple):
+    x: jax.Array  # (n,) primal
+    t: jax.Array  # (m,) elastic slacks
+    s: jax.Array  # (m,) slacks of G x - t <= h
+    a: jax.Array  # (n,) slacks of x <= hi
+    b: jax.Array  # (n,) slacks of x >= lo
+    z: jax.Array  # (m,) multipliers of G x - t <= h
+    w: jax.Array  # (m,) multipliers of t >= 0
+    p: jax.Array  # (n,) multipliers of x <= hi
+    q: jax.Array  # (n,) multipliers of x >= lo
+
+
+class _Problem(NamedTuple):
+    H: jax.Array  # (n, n)
+    g: jax.Array  # (n,)
+    G: jax.Array  # (m, n)
+    h: jax.Array  # (m,)
+    lo: jax.Array  # (n,)
+    hi: jax.Array  # (n,)
+    nu: jax.Array  # (m,)
+
+
+def _residuals(P: _Problem, v: _Iterate):
+    """Dual and primal residuals (r_x, r_t, r_s, r_a, r_b)."""
+    r_x = P.H @ v.x + P.g + P.G.T @ v.z + v.p - v.q
+    r_t = P.nu - v.z - v.w
+    r_s = P.G @ v.x - v.t + v.s - P.h
+    r_a = v.x + v.a - P.hi
+    r_b = -v.x + v.b + P.lo
+    return r_x, r_t, r_s, r_a, r_b
+
+
+def _direction(P: _Problem, v: _Iterate, chol, res, comp) -> _Iterate:
+    """The Newton direction for complementarity targets comp = (c_sz, c_tw, c_ap, c_bq), with
+    t, s and the box slacks eliminated: (H + G^T E G + D_box) dx = rhs."""
+    r_x, r_t, r_s, r_a, r_b = res
+    c_sz, c_tw, c_ap, c_bq = comp
+    dz_s, dw_t = v.z / v.s, v.w / v.t
+    rho_t = r_t + c_sz / v.s - dz_s * r_s + c_tw / v.t
+    rhs = (-r_x - P.G.T @ (-c_sz / v.s + dz_s * r_s + dz_s * rho_t / (dz_s + dw_t))
+           + c_ap / v.a - v.p / v.a * r_a - c_bq / v.b + v.q / v.b * r_b)
+    dx = jax.scipy.linalg.cho_solve(chol, rhs)
+    Gdx = P.G @ dx
+    dt = (dz_s * Gdx - rho_t) / (dz_s + dw_t)
+    ds = -r_s - Gdx + dt
+    da = -r_a - dx
+    db = -r_b + dx
+    return _Iterate(
+        x=dx, t=dt, s=ds, a=da, b=db,
+        z=(-c_sz - v.z * ds) / v.s, w=(-c_tw - v.w * dt) / v.t,
+        p=(-c_ap - v.p * da) / v.a, q=(-c_bq - v.q * db) / v.b)
+
+
+def _max_step(v: _Iterate, d: _Iterate):
+    """The largest step in [0, 1] keeping every slack and multiplier positive."""
+    ratios = [jnp.min(jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), 1.0))
+              for x, dx in zip(v[1:], d[1:], strict=True)]  # every field but x
+    return jnp.minimum(1.0, jnp.min(jnp.stack(ratios)))
+
+
+def _pairs(v: _Iterate):
+    return v.s * v.z, v.t * v.w, v.a * v.p, v.b * v.q
+
+
+def _mean_gap(v: _Iterate):
+    return sum(jnp.sum(c) for c in _pairs(v)) / (2 * (v.s.size + v.a.size))
+
+
+def _ip_step(P: _Problem, v: _Iterate) -> _Iterate:
+    """One Mehrotra predictor-corrector iteration."""
+    res = _residuals(P, v)
+    E = (v.z / v.s) * (v.w / v.t) / (v.z / v.s + v.w / v.t)
+    K = P.H + P.G.T @ (E[:, None] * P.G) + jnp.diag(v.p / v.a + v.q / v.b)
+    chol = jax.scipy.linalg.cho_factor(K, lower=True)
+    pairs = _pairs(v)
+    mu = _mean_gap(v)
+    affine = _direction(P, v, chol, res, pairs)
+    alpha = _max_step(v, affine)
+    trial = jax.tree.map(lambda x, d: x + alpha * d, v, affine)
+    sigma = (_mean_gap(trial) / jnp.maximum(mu, _TINY)) ** 3
+    cross = (affine.s * affine.z, affine.t * affine.w, affine.a * affine.p, affine.b * affine.q)
+    comp = tuple(c + dc - sigma * mu for c, dc in zip(pairs, cross, strict=True))
+    d = _direction(P, v, chol, res, comp)
+    alpha = STEP_TO_BOUNDARY * _max_step(v, d)
+    new = jax.tree.map(lambda x, dx: x + alpha * dx, v, d)
+    # converged to roundoff: the next factorisation would divide 0 by 0, so hold the iterate
+    ok = (mu > jnp.finfo(mu.dtype).tiny) & jnp.all(jnp.stack(
+        [jnp.all(jnp.isfinite(x)) for x in new]))
+    return jax.tree.map(lambda x, y: jnp.where(ok, y, x), v, new)
+
+
+def _start(P: _Problem) -> _Iterate:
+    """A strictly feasible start: the box's centre, elastic slacks making every row hold by 1."""
+    x = 0.5 * (P.lo + P.hi)
+    t = jnp.maximum(P.G @ x - P.h, 0.0) + 1.0
+    ones_n = jnp.ones_like(P.lo)
+    return _Iterate(x=x, t=t, s=P.h - P.G @ x + t, a=P.hi - x, b=x - P.lo,
+                    z=0.5 * P.nu, w=0.5 * P.nu, p=ones_n, q=ones_n)
+
+
+def solve(H, g, G, h, lo, hi, nu, iterations: int) -> QPSolution:
+    """Solve the elastic box QP above.
+
+    Args:
+      H: (n, n) symmetric positive definite. g: (n,).
+      G: (m, n), h: (m,): the inequalities G x <= h, penalised by nu (m,) > 0 per unit of
+        violation when they cannot hold.
+      lo, hi: (n,) bounds, lo < hi.
+      iterations: interior-point iterations (static).
+
+    Returns:
+      QPSolution, its multipliers z for the problem as given (rows and objective are
+      normalised inside).
+    """
+    # rows of G to unit length and the objective to unit size: the interior-point measure then
+    # weighs every constraint alike whatever its units (rad/s, m)
+    norm = jnp.sqrt(jnp.sum(G * G, axis=1))
+    norm = jnp.where(norm > 0, norm, 1.0)
+    scale = 1.0 / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(jnp.diag(H))), jnp.max(jnp.abs(g))),
+                              jnp.finfo(g.dtype).tiny)
+    P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,
+                 nu=scale * nu * norm)
+    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, v), _start(P))
+    return QPSolution(x=v.x, z=v.z / (scale * norm), t=v.t * norm, gap=_mean_gap(v))
