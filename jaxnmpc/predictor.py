@@ -18,7 +18,6 @@ from __future__ import annotations
 from typing import Literal, NamedTuple
 
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 
 from jaxnmpc._pytree import pytree_dataclass
@@ -187,50 +186,113 @@ def window_loss(weights: MLP, state: PredictorState) -> jax.Array:
 
 
 def _residuals(weights: MLP, state: PredictorState) -> jax.Array:
-    out = jax.vmap(_mlp, (None, 0))(weights, state.inputs)
-    return jnp.where(state.valid[:, None], out - state.targets, 0.0).reshape(-1)
+    """Masked one-step errors of the window, flattened pair-major: (3N,)."""
+    return _forward(weights, state.inputs, state.targets, state.valid)[1].reshape(-1)
 
 
-def _jacobian(w: MLP, X: jax.Array, valid: jax.Array) -> jax.Array:
-    """d residuals / d flattened weights in closed form, (3N, P), in `ravel_pytree` order.
+def _forward(w: MLP, X: jax.Array, Y: jax.Array, valid: jax.Array):
+    """Hidden activations (N, H) and masked residuals (N, 3) of the window pairs X (N, 9) -> Y."""
+    h = jnp.tanh(X @ w.W1.T + w.b1[None, :])
+    return h, jnp.where(valid[:, None], h @ w.W2.T + w.b2[None, :] - Y, 0.0)
 
-    Written out rather than by `jacfwd`: the same numbers at a fraction of the compile time once
-    vmapped (tests check it against autodiff).
+
+class _Fit(NamedTuple):
+    """Carry of the Levenberg-Marquardt iterations of one update. The hidden activations and
+    residuals at `weights` come from the previous step's trial, so each step runs one forward
+    pass of the window, not two."""
+
+    weights: MLP
+    damping: jax.Array  # () Levenberg-Marquardt damping
+    loss: jax.Array  # () window loss at `weights`
+    hidden: jax.Array  # (N, H) tanh activations at `weights`
+    residuals: jax.Array  # (N, 3) masked one-step errors at `weights`
+
+
+def _fit(state: PredictorState) -> _Fit:
+    h, r = _forward(state.weights, state.inputs, state.targets, state.valid)
+    return _Fit(state.weights, state.damping, 0.5 * jnp.sum(r * r), h, r)
+
+
+def _lm_solve(fit: _Fit, X: jax.Array, valid: jax.Array):
+    """The Levenberg-Marquardt step (J^T J + lambda (diag(J^T J) + I)) dw = -J^T r, solved
+    exactly without forming J, from the structure of the network (docs/predictor.md).
+
+    With x~ = [x, 1] (10,), h~ = [h, 1] (H + 1,), d = 1 - h^2 and u = d (x) x~ (10 H,) per valid
+    pair, the output weights [W2 | b2] see J^T J = I_3 (x) G with G = sum h~ h~^T (11 x 11), the
+    hidden weights [W1 | b1] see (W2^T W2 (x) 1 1^T) o T with T = sum u u^T, and the coupling is
+    W2[o, j] Q[(j, k), l] with Q = sum u h~^T. One Gram of z = [u, h~] gives T, Q and G at once.
+    The output block, the same damped G for each of the 3 outputs, is eliminated (Schur
+    complement), leaving a 10 H system for the hidden weights and one 11 x 11 system with
+    10 H + 3 right-hand sides.
+
+    Returns the step as MLP-shaped increments.
     """
-    N, H = X.shape[0], w.b1.shape[0]
-    h = jnp.tanh(X @ w.W1.T + w.b1[None, :])  # (N, H)
-    a = w.W2[None, :, :] * (1 - h * h)[:, None, :]  # (N, 3, H): d y_o / d z_j
-    eye = jnp.eye(3, dtype=X.dtype)
-    J = jnp.concatenate([
-        (a[:, :, :, None] * X[:, None, None, :]).reshape(N, 3, H * 9),  # W1
-        a,  # b1
-        (eye[None, :, :, None] * h[:, None, None, :]).reshape(N, 3, 3 * H),  # W2
-        jnp.broadcast_to(eye, (N, 3, 3)),  # b2
-    ], axis=2)
-    return jnp.where(valid[:, None, None], J, 0.0).reshape(3 * N, -1)
+    w, h, r = fit.weights, fit.hidden, fit.residuals
+    N, H = h.shape
+    n = 10 * H
+    lam = fit.damping
+    m = valid[:, None].astype(h.dtype)
+    one = jnp.ones((N, 1), h.dtype)
+    xt = jnp.concatenate([X, one], axis=1)  # (N, 10)
+    u = ((m * (1 - h * h))[:, :, None] * xt[:, None, :]).reshape(N, n)
+    z = jnp.concatenate([u, m * jnp.concatenate([h, one], axis=1)], axis=1)  # (N, n + H + 1)
+    gram = z.T @ z
+    T, Q, G = gram[:n, :n], gram[:n, n:], gram[n:, n:]
+    zr = z.T @ r  # (n + H + 1, 3): the hidden gradient needs only the output weights' mixing
+    g_hidden = (zr[:n].reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
+    g_out = zr[n:]  # (H + 1, 3)
+    # Marquardt scaling uses the diagonal of the full J^T J, before the elimination
+    G_lam = G + _diag(lam * (jnp.diagonal(G) + 1))
+    K = _solve(G_lam, jnp.concatenate([Q.T, g_out], axis=1))  # (H + 1, n + 3)
+    KQ, Kg = K[:, :n], K[:, n:]
+    M = (w.W2.T @ w.W2)[:, None, :, None]  # (H, 1, H, 1): W2^T W2 (x) 1 1^T
+    S = (M * (T - Q @ KQ).reshape(H, 10, H, 10)).reshape(n, n)
+    S = S + _diag(lam * (jnp.diagonal(T) * jnp.repeat(jnp.diagonal(M[:, 0, :, 0]), 10) + 1))
+    rhs = -g_hidden + ((Q @ Kg).reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
+    dh = _solve(S, rhs[:, None])[:, 0].reshape(H, 10)
+    P = (KQ.reshape(H + 1, H, 10) * dh[None]).sum(-1).T  # (H, H + 1)
+    do = -(Kg.T + w.W2 @ P)  # (3, H + 1)
+    return MLP(dh[:, :9], dh[:, 9], do[:, :H], do[:, H])
+
+
+def _diag(v: jax.Array) -> jax.Array:
+    """(n,) -> (n, n) diagonal matrix, as one elementwise op (`jnp.diag` builds a conditional)."""
+    return jnp.eye(v.shape[0], dtype=v.dtype) * v[None, :]
+
+
+def _solve(A: jax.Array, B: jax.Array) -> jax.Array:
+    """A^-1 B for a positive definite A (n, n) and B (n, k), by LU with partial pivoting.
+
+    LU, not Cholesky: batched Cholesky on several CPU devices sharing the host's thread pool
+    deadlocks in this XLA (docs/scaling.md). Called directly rather than via `jnp.linalg.solve`,
+    whose wrapper adds a permutation loop and a custom linear solve of its own.
+    """
+    lu, _, perm = jax.lax.linalg.lu(A)
+    y = jax.lax.linalg.triangular_solve(lu, B[perm], left_side=True, lower=True,
+                                        unit_diagonal=True)
+    return jax.lax.linalg.triangular_solve(lu, y, left_side=True, lower=False)
+
+
+def _lm_iteration(fit: _Fit, X: jax.Array, Y: jax.Array, valid: jax.Array) -> _Fit:
+    """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
+    finite) is rejected, keeping the weights and raising the damping."""
+    step = _lm_solve(fit, X, valid)
+    trial = jax.tree.map(jnp.add, fit.weights, step)
+    h, r = _forward(trial, X, Y, valid)
+    new = 0.5 * jnp.sum(r * r)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(step)]))
+    accept = jnp.isfinite(new) & (new < fit.loss) & finite
+    lam = jnp.clip(jnp.where(accept, fit.damping / 3.0, fit.damping * 4.0), 1e-9, 1e6)
+    kept = jax.tree.map(lambda a, b: jnp.where(accept, a, b),
+                        _Fit(trial, lam, new, h, r), fit)
+    return kept._replace(damping=lam)
 
 
 def lm_step(state: PredictorState) -> PredictorState:
     """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
     finite) is rejected, keeping the weights and raising the damping."""
-    flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
-    r = _residuals(state.weights, state)
-    J = _jacobian(state.weights, state.inputs, state.valid)
-    JtJ = J.T @ J
-    g = J.T @ r
-    lam = state.damping
-    # Marquardt scaling plus a unit ridge, so parameters no pair excites yet stay put.
-    A = JtJ + lam * (jnp.diag(jnp.diag(JtJ)) + jnp.eye(flat.size, dtype=flat.dtype))
-    # LU, not Cholesky: batched Cholesky on several CPU devices sharing the host's thread pool
-    # deadlocks in this XLA (docs/scaling.md); A is positive definite either way
-    step = -jnp.linalg.solve(A, g)
-    old = 0.5 * jnp.sum(r * r)
-    r_new = _residuals(unravel(flat + step), state)
-    new = 0.5 * jnp.sum(r_new * r_new)
-    accept = jnp.isfinite(new) & (new < old) & jnp.all(jnp.isfinite(step))
-    theta = jnp.where(accept, flat + step, flat)
-    lam = jnp.clip(jnp.where(accept, lam / 3.0, lam * 4.0), 1e-9, 1e6)
-    return state._replace(weights=unravel(theta), damping=lam, loss=jnp.where(accept, new, old))
+    fit = _lm_iteration(_fit(state), state.inputs, state.targets, state.valid)
+    return state._replace(weights=fit.weights, damping=fit.damping, loss=fit.loss)
 
 
 def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
@@ -277,5 +339,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
         rejected=state.rejected + outlier, streak=jnp.where(outlier, state.streak + 1, 0))
     if cfg.kind != "mlp" or cfg.iterations == 0:
         return state
-    trained = jax.lax.fori_loop(0, cfg.iterations, lambda _, s: lm_step(s), state)
-    return jax.tree.map(lambda a, b: jnp.where(pair_ok, a, b), trained, state)
+    fit = jax.lax.fori_loop(
+        0, cfg.iterations, lambda _, f: _lm_iteration(f, inputs, targets, valid), _fit(state))
+    keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(pair_ok, x, y), a, b)  # noqa: E731
+    return state._replace(weights=keep(fit.weights, state.weights),
+                          damping=keep(fit.damping, state.damping), loss=keep(fit.loss, state.loss))

@@ -64,13 +64,83 @@ def test_lm_step_never_increases_window_loss(obstacle_path):
             assert after <= before
 
 
-def test_closed_form_jacobian_matches_autodiff(obstacle_path):
-    s = pr.init(CFG, jax.random.PRNGKey(1))
-    for k in range(20):
-        s = pr.update(s, obstacle_path[k])
-    flat, unravel = jax.flatten_util.ravel_pytree(s.weights)
-    auto = jax.jacfwd(lambda th: pr._residuals(unravel(th), s))(flat)
-    np.testing.assert_allclose(pr._jacobian(s.weights, s.inputs, s.valid), auto, atol=1e-12)
+def dense_lm_step(state, return_step=False):
+    """Reference: the Levenberg-Marquardt step as first written, with the dense (3N, 133)
+    Jacobian from autodiff and a dense 133 x 133 solve; optionally also the step (133,)."""
+    flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
+    res = lambda th: pr._residuals(unravel(th), state)  # noqa: E731
+    r, J = res(flat), jax.jacfwd(res)(flat)
+    JtJ, lam = J.T @ J, state.damping
+    A = JtJ + lam * (jnp.diag(jnp.diag(JtJ)) + jnp.eye(flat.size))
+    step = -jnp.linalg.solve(A, J.T @ r)
+    old, new = 0.5 * jnp.sum(r * r), 0.5 * jnp.sum(res(flat + step) ** 2)
+    accept = jnp.isfinite(new) & (new < old) & jnp.all(jnp.isfinite(step))
+    lam = jnp.clip(jnp.where(accept, lam / 3.0, lam * 4.0), 1e-9, 1e6)
+    out = state._replace(weights=unravel(jnp.where(accept, flat + step, flat)), damping=lam,
+                         loss=jnp.where(accept, new, old))
+    return (out, step) if return_step else out
+
+
+def flat(weights):
+    return jax.flatten_util.ravel_pytree(weights)[0]
+
+
+def bookkept(cfg, path, samples, key=2):
+    """The state an update hands its LM steps: `samples - 1` full updates, then the last
+    measurement's window bookkeeping alone."""
+    s = pr.init(cfg, jax.random.PRNGKey(key))
+    for k in range(samples - 1):
+        s = jax.jit(pr.update)(s, path[k % path.shape[0]])
+    bare = pr.PredictorConfig(window=cfg.window, iterations=0)
+    s = jax.jit(pr.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
+    return s._replace(config=cfg)
+
+
+@pytest.mark.parametrize("samples", [6, 25, 60])  # window part full, nearly full, full and wrapped
+@pytest.mark.parametrize("damping", [1e-6, 1e-2, 10.0])
+def test_structured_lm_step_equals_dense_step(obstacle_path, samples, damping):
+    s = bookkept(CFG, obstacle_path, samples)._replace(damping=jnp.asarray(damping))
+    ref, ref_step = dense_lm_step(s, return_step=True)
+    step = flat(pr._lm_solve(pr._fit(s), s.inputs, s.valid))
+    size = float(jnp.max(jnp.abs(ref_step)))
+    assert size > 1e-5  # a real step, accepted or not
+    np.testing.assert_allclose(step, ref_step, rtol=0, atol=1e-5 * size)
+    got = jax.jit(pr.lm_step)(s)
+    np.testing.assert_allclose(flat(got.weights), flat(ref.weights), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
+    np.testing.assert_allclose(got.loss, ref.loss, rtol=1e-5)
+
+
+def test_structured_lm_step_on_a_fresh_and_a_rejecting_state(obstacle_path):
+    s = pr.init(CFG, jax.random.PRNGKey(4))
+    # nothing in the window: the ridge alone, a zero step, rejected (the loss cannot fall)
+    got, ref = pr.lm_step(s), dense_lm_step(s)
+    np.testing.assert_allclose(flat(got.weights), flat(ref.weights), atol=1e-12)
+    np.testing.assert_allclose(got.damping, ref.damping)
+    # three pairs and almost no damping: the Gauss-Newton step overshoots and is rejected
+    s = bookkept(CFG, obstacle_path, 6)._replace(damping=jnp.asarray(1e-6))
+    got, ref = pr.lm_step(s), dense_lm_step(s)
+    assert float(ref.damping) > 1e-6  # rejected
+    np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
+    np.testing.assert_array_equal(flat(got.weights), flat(s.weights))
+
+
+def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
+    """`update` runs its iterations on a carry that reuses each trial's forward pass: the result
+    must be that of the dense steps run one after another on the updated window."""
+    cfg = pr.PredictorConfig(window=40, iterations=3)
+    bookkeeping = jax.jit(pr.update)
+    s = pr.init(cfg, jax.random.PRNGKey(5))
+    for k in range(45):
+        got = jax.jit(pr.update)(s, obstacle_path[k])
+        ref = bookkeeping(s._replace(config=pr.PredictorConfig(window=40, iterations=0)),
+                          obstacle_path[k])._replace(config=s.config)
+        if int(ref.head) != int(s.head):  # a pair entered the window: the steps ran
+            for _ in range(cfg.iterations):
+                ref = dense_lm_step(ref)
+        np.testing.assert_allclose(flat(got.weights), flat(ref.weights), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
+        s = got
 
 
 def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
