@@ -1,11 +1,18 @@
 """Speed of one predictor update (all its Levenberg-Marquardt iterations), alone and vmapped.
 
+Two ways of calling it: one jitted call per update (what this benchmark always measured), and 50
+updates inside one `lax.scan`, as the closed loop runs them (at B = 1 most of a lone call is
+dispatching the state's 25 leaves). Wall time and process CPU time are both printed: on a shared
+machine the CPU time is the steadier of the two.
+
 Run: python benchmarks/bench_predictor.py [--windows 25,50,100,200,400] [--iterations 1,2,4]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
 
 import jax
 import jax.numpy as jnp
@@ -14,30 +21,59 @@ from _timing import compile_and_time, machine
 
 from jaxnmpc import predictor as pr
 
+SCAN = 50  # updates per call in the scanned variant
+
 
 def warm_state(cfg, n_objects: int):
     """States whose windows are full, as after a long run."""
-    t = np.arange(cfg.window + 4)[:, None] * 0.5
+    t = np.arange(cfg.window + 4 + SCAN)[:, None] * 0.5
     path = np.stack([0.5 * np.cos(0.03 * t), 0.5 * np.sin(0.03 * t), 0.1 * np.sin(0.1 * t)], -1)
     path = jnp.asarray(path[:, 0, :], jnp.float32)
+    fill_to = cfg.window + 4
 
     def fill(key):
         s = pr.init(cfg, key, jnp.float32)
-        return jax.lax.fori_loop(0, path.shape[0], lambda k, s: pr.update(s, path[k]), s)
+        return jax.lax.fori_loop(0, fill_to, lambda k, s: pr.update(s, path[k]), s)
 
     keys = jax.random.split(jax.random.PRNGKey(0), n_objects)
-    return jax.jit(jax.vmap(fill))(keys), path[-1] + 0.001
+    return jax.jit(jax.vmap(fill))(keys), path[fill_to:]
+
+
+def _scanned(states, meas):
+    """SCAN updates of every object in one call: meas (SCAN, B, 3)."""
+    step = jax.vmap(pr.update)
+    return jax.lax.scan(lambda s, m: (step(s, m), None), states, meas)[0]
+
+
+def cpu_time(fn, *args, repeats: int = 5, number: int = 10):
+    """Median process CPU seconds per call (all threads), after a warm-up call."""
+    jax.block_until_ready(fn(*args))
+    runs = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        for _ in range(number):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        runs.append((time.process_time() - t0) / number)
+    return statistics.median(runs)
 
 
 def measure(window: int, iterations: int, batches=(1, 256)):
+    """Rows (B, how, compile s, wall s per update of one object, CPU s per object-update)."""
     cfg = pr.PredictorConfig(window=window, iterations=iterations)
     rows = []
     for B in batches:
-        states, meas = warm_state(cfg, B)
-        meas = jnp.broadcast_to(meas, (B, 3))
+        states, path = warm_state(cfg, B)
+        meas = jnp.broadcast_to(path[0] + 0.001, (B, 3))
         f = jax.jit(jax.vmap(pr.update))
-        c, t = compile_and_time(f, states, meas, number=20 if B == 1 else 3)
-        rows.append((B, c, t))
+        number = 20 if B == 1 else 3
+        c, t = compile_and_time(f, states, meas, number=number)
+        rows.append((B, "call", c, t / B, cpu_time(f, states, meas, number=number) / B))
+        g = jax.jit(_scanned)
+        seq = jnp.broadcast_to(path[:SCAN, None, :], (SCAN, B, 3))
+        c, t = compile_and_time(g, states, seq, repeats=3, number=2 if B == 1 else 1)
+        per = SCAN * B
+        rows.append((B, "scan", c, t / per, cpu_time(g, states, seq, repeats=3, number=1) / per))
     return rows
 
 
@@ -47,13 +83,13 @@ def main(argv=None):
     ap.add_argument("--iterations", default="1,2")
     args = ap.parse_args(argv)
     print(machine())
-    print(f"{'N':>4} {'iters':>5} {'B':>5} {'compile s':>9} {'ms/update (B=1)':>16} "
-          f"{'object-updates/s':>17}")
+    print(f"{'N':>4} {'iters':>5} {'B':>5} {'how':>5} {'compile s':>9} {'ms/update':>10} "
+          f"{'CPU ms/update':>13} {'object-updates/s':>17}")
     for n in map(int, args.windows.split(",")):
         for it in map(int, args.iterations.split(",")):
-            for B, c, t in measure(n, it):
-                print(f"{n:4d} {it:5d} {B:5d} {c:9.2f} {t * 1e3 / (1 if B == 1 else B):16.3f} "
-                      f"{B / t:17.0f}")
+            for B, how, c, t, cpu in measure(n, it):
+                print(f"{n:4d} {it:5d} {B:5d} {how:>5} {c:9.2f} {t * 1e3:10.3f} "
+                      f"{cpu * 1e3:13.3f} {1 / t:17.0f}")
 
 
 if __name__ == "__main__":
