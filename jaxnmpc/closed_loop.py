@@ -1,9 +1,11 @@
 """The neuro-NMPC loop of the paper's Fig. 3 as one jitted `lax.scan`, and its metrics.
 
-At each sampling instant: measure the moving obstacles (and the target) -> update each object's
-online predictor -> predict over N_p -> solve the NMPC warm-started -> apply the first move ->
-advance the plant, integrated more finely than the controller's model and possibly with other
-parameters (`plant_params`), as a real plant would differ.
+At each sampling instant: measure the moving obstacles (and the target), with noise and faults
+-> `controller.step` (update each object's online predictor, predict over N_p, solve the NMPC
+warm-started, take the first move) -> advance the plant, integrated more finely than the
+controller's model and possibly with other parameters (`plant_params`), as a real plant would
+differ -> record. `sample` is all of it but the plant's motion, so another plant (MuJoCo:
+`mujoco_plant`) reuses it and gets the same Trace.
 """
 
 from __future__ import annotations
@@ -14,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import dynamics, nmpc
+from jaxnmpc import controller, dynamics, nmpc
 from jaxnmpc import predictor as pred
-from jaxnmpc.geometry import Obstacles, Sphere, clearance
+from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics, manipulability
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
@@ -63,11 +65,9 @@ class Trace(NamedTuple):
 
 
 class LoopState(NamedTuple):
-    x: jax.Array  # (8,) plant state
-    spheres: pred.PredictorState  # batched over S
-    target: pred.PredictorState
-    solve: nmpc.SolveResult
-    key: jax.Array
+    x: jax.Array  # (8,) plant state (q, qd)
+    controller: controller.ControllerState
+    key: jax.Array  # PRNG key of the measurement faults
 
 
 def _measure(key, truth, m: Measurement):
@@ -79,12 +79,97 @@ def _measure(key, truth, m: Measurement):
     return jnp.where(jax.random.uniform(k2, truth.shape[:-1] + (1,)) < m.dropout, jnp.nan, z)
 
 
+def measure(key: jax.Array, scenario: Scenario, k, m: Measurement) -> controller.Measurements:
+    """The spheres and the target of sample k as a sensor with noise and faults `m` sees them."""
+    S = scenario.sphere_radius.shape[0]
+    truth = jnp.concatenate([scenario.sphere_centers[k], scenario.desired[k][None]])
+    z = _measure(key, truth, m)
+    return controller.Measurements(spheres=z[:S], target=z[S])
+
+
+def _horizon(arr, k, Np):
+    """arr[k + 1 : k + 1 + Np] for a traced k."""
+    return jax.lax.dynamic_slice_in_dim(arr, k + 1, Np, axis=0)
+
+
+def desired_horizon(scenario: Scenario, k, Np: int) -> jax.Array | None:
+    """The desired path over the horizon after sample k, (Np, 3); None in target mode, where the
+    controller predicts the target from its measurements instead."""
+    return _horizon(scenario.desired, k, Np) if scenario.mode == "path" else None
+
+
+def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Array,
+           one_step: jax.Array, state: controller.ControllerState, V: jax.Array,
+           info: controller.StepInfo) -> Trace:
+    """One row of the Trace at sample k: the plant state x (8,) before the move, the controller's
+    state after its step, and the predictions one_step (S + 1, 3) made at sample k - 1."""
+    Np = info.target_path.shape[0]
+    tracked = scenario.mode == "target"
+    q = x[:4]
+    tip = forward_kinematics(params, q)
+    truth_s = scenario.sphere_centers[k]  # (S, 3)
+    truth_t = scenario.desired[k]
+    spheres, target = state.spheres, state.target
+    truth_paths = jnp.concatenate([jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
+                                   _horizon(scenario.desired, k, Np)[None]])  # (S + 1, Np, 3)
+    paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
+    h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
+    live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
+                            jnp.array([tracked]) & (target.samples > 0)])
+    result = info.solve
+    return Trace(
+        t=k * scenario.T, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
+        spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
+        clearance=clearance(plant, q, scenario.obstacles(k)),
+        dp=jnp.linalg.norm(tip - truth_t),
+        horizon_error=jnp.where(live, h_err, 0.0),
+        one_step_error=jnp.where(live & (k > 0), jnp.linalg.norm(
+            one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),
+        manipulability=manipulability(params, q), cost=result.cost,
+        violation=result.violation, iterations=result.iterations,
+        converged=result.converged, fallback=result.fallback,
+        skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
+        rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
+
+
+def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measurement,
+           x: jax.Array, ctl: controller.ControllerState, key: jax.Array, k):
+    """Everything of sample k but the plant's motion: measure -> controller.step -> record.
+
+    Returns:
+      (controller state, key, V (4,) to hold over the period, the Trace row).
+    """
+    key, k_meas = jax.random.split(key)
+    z = measure(k_meas, scenario, k, meas)
+    one_step = controller.one_step_predictions(ctl)
+    ctl, V, info = controller.step(ctl, x, z, controller.World.from_scenario(scenario),
+                                   desired_horizon(scenario, k, ctl.config.Np))
+    return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info)
+
+
+def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
+                  key: jax.Array, predictor_config: pred.PredictorConfig | None = None
+                  ) -> LoopState:
+    """The loop's state at t = 0: the scenario's initial pose, a fresh controller."""
+    dtype = jnp.result_type(scenario.desired)
+    k_init, k_loop = jax.random.split(key)
+    return LoopState(
+        x=jnp.concatenate([scenario.q0, scenario.qd0]).astype(dtype),
+        controller=controller.init(config, params, predictor_config,
+                                   spheres=scenario.sphere_radius.shape[0], key=k_init,
+                                   dtype=dtype),
+        key=k_loop)
+
+
 def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
              plant_params: ArmParams | None = None,
              predictor_config: pred.PredictorConfig | None = None,
              measurement: Measurement | None = None,
              plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False) -> Trace:
     """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
+
+    Each sample: measure (noise, faults) -> `controller.step` -> `dynamics.discrete_step` of the
+    plant -> record, in one `lax.scan`.
 
     Args:
       scenario: the scene. config: the controller. params: the controller's model.
@@ -97,73 +182,15 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
         intermediates, so reverse-mode memory grows with the steps by the loop state only.
     """
     plant = params if plant_params is None else plant_params
-    pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
     meas = Measurement() if measurement is None else measurement
-    Np = config.Np
-    dtype = jnp.result_type(scenario.desired)
-    S = scenario.sphere_radius.shape[0]
-    tracked = scenario.mode == "target"
-
-    k_init, k_loop = jax.random.split(key)
-    keys = jax.random.split(k_init, S + 1)
-    init = LoopState(
-        x=jnp.concatenate([scenario.q0, scenario.qd0]).astype(dtype),
-        spheres=jax.vmap(lambda k: pred.init(pcfg, k, dtype))(keys[:S]),
-        target=pred.init(pcfg, keys[S], dtype),
-        solve=nmpc.initial_guess(config, dtype), key=k_loop)
-
-    def horizon(arr, k):
-        return jax.lax.dynamic_slice_in_dim(arr, k + 1, Np, axis=0)
 
     def step(state: LoopState, k):
-        key, k_meas = jax.random.split(state.key)
-        truth_s = scenario.sphere_centers[k]  # (S, 3)
-        truth_t = scenario.desired[k]
-        z = _measure(k_meas, jnp.concatenate([truth_s, truth_t[None]]), meas)
-        one_step = jnp.concatenate([jax.vmap(pred.one_step)(state.spheres),
-                                    pred.one_step(state.target)[None]])
-        spheres = jax.vmap(pred.update)(state.spheres, z[:S])
-        target = pred.update(state.target, z[S]) if tracked else state.target
-        sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(spheres)  # (S, Np, 3)
-        q = state.x[:4]
-        tip = forward_kinematics(params, q)
-        # An object not measured even once has no position to predict from (its predictor would
-        # say the origin): a sphere is left out of the problem, and the arm holds its tip
-        # instead of chasing an unseen target (docs/metrics.md).
-        seen = spheres.samples > 0
-        target_path = (jnp.where(target.samples > 0, pred.predict(target, Np),
-                                 jnp.broadcast_to(tip, (Np, 3))) if tracked
-                       else horizon(scenario.desired, k))
-        obstacles = Obstacles(
-            spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
-                                                   radius=scenario.sphere_radius),
-            sphere_mask=scenario.sphere_mask & seen, boxes=scenario.boxes,
-            box_mask=scenario.box_mask)
-        result = nmpc.solve(config, params, state.x, target_path, obstacles, state.solve)
-        V = result.U[0]
+        ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
+                                  state.key, k)
         x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
+        return LoopState(x_next, ctl, key), rec
 
-        truth_paths = jnp.concatenate([jnp.swapaxes(horizon(scenario.sphere_centers, k), 0, 1),
-                                       horizon(scenario.desired, k)[None]])  # (S + 1, Np, 3)
-        paths = jnp.concatenate([sphere_paths, target_path[None]])
-        h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
-        live = jnp.concatenate([scenario.sphere_mask & seen,
-                                jnp.array([tracked]) & (target.samples > 0)])
-        rec = Trace(
-            t=k * scenario.T, q=q, qd=state.x[4:], V=V, tip=tip, desired=truth_t,
-            spheres=truth_s, predicted_spheres=sphere_paths, predicted_target=target_path,
-            clearance=clearance(plant, q, scenario.obstacles(k)),
-            dp=jnp.linalg.norm(tip - truth_t),
-            horizon_error=jnp.where(live, h_err, 0.0),
-            one_step_error=jnp.where(live & (k > 0), jnp.linalg.norm(
-                one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),
-            manipulability=manipulability(params, q), cost=result.cost,
-            violation=result.violation, iterations=result.iterations,
-            converged=result.converged, fallback=result.fallback,
-            skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
-            rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
-        return LoopState(x_next, spheres, target, result, key), rec
-
+    init = initial_state(scenario, config, params, key, predictor_config)
     return jax.lax.scan(jax.checkpoint(step) if remat else step, init,
                         jnp.arange(scenario.steps))[1]
 

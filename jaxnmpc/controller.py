@@ -1,0 +1,206 @@
+"""The neuro-NMPC controller of the paper's Fig. 3, one sample at a time, for any plant.
+
+`init` builds the controller's state; `step` takes the plant's state and this sample's
+measurements and returns the voltages to hold over the next period. Both are pure: `step` jits,
+vmaps (one instance here, batch outside) and differentiates. The built-in plant
+(`closed_loop.simulate`), MuJoCo (`mujoco_plant`) and a user's own robot all call the same
+`step`. Usage and the handling of missing measurements: docs/controller.md.
+
+    state = init(config, params, spheres=S, key=key)
+    state, V, info = step(state, x, Measurements(spheres=z), world, desired=path)
+
+`step` runs three named stages, as MuJoCo MJX's `forward.step` does:
+    perceive           update each object's online predictor with its measurement
+    horizon_obstacles  predict the objects over N_p; the obstacles and the target path of the solve
+    decide             the NMPC solve, warm-started from the previous sample's
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxnmpc import nmpc
+from jaxnmpc import predictor as pred
+from jaxnmpc.geometry import Box, Obstacles, Sphere
+from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.params import ArmParams
+
+
+class ControllerState(NamedTuple):
+    """What the controller carries from one sample to the next.
+
+    `config` and `params` travel inside the state (as a predictor's config does), so a jitted
+    `step` takes the state alone; `state._replace(config=...)` retunes a traced weight without
+    recompiling.
+    """
+
+    config: nmpc.NMPCConfig  # the NMPC (static Np, Nc, iteration counts; traced weights)
+    params: ArmParams  # the controller's model of the arm
+    spheres: pred.PredictorState  # one predictor per sphere slot: every leaf has a leading (S,)
+    target: pred.PredictorState  # the target's predictor (left untouched when a path is given)
+    solve: nmpc.SolveResult  # the previous sample's solve, U (Nc, 4): the warm start
+
+
+class Measurements(NamedTuple):
+    """This sample's measurements [m]; a row of NaN (or inf) means missing.
+
+    spheres: (S, 3) measured sphere centres, one row per slot of the state.
+    target: (3,) measured target position; used only when `step` gets no desired path (target
+      mode), and may then not be None.
+    """
+
+    spheres: jax.Array
+    target: jax.Array | None = None
+
+
+class World(NamedTuple):
+    """What the controller knows of the scene besides the measurements (constant or slowly
+    changing; traced, so a new scene of the same shapes does not recompile).
+
+    sphere_radius: (S,) [m]. sphere_mask: (S,) bool, False for an empty slot.
+    boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
+    """
+
+    sphere_radius: jax.Array
+    sphere_mask: jax.Array
+    boxes: Box
+    box_mask: jax.Array
+
+    @classmethod
+    def from_scenario(cls, scenario) -> World:
+        """The radii, masks and boxes of a `scenarios.Scenario`."""
+        return cls(scenario.sphere_radius, scenario.sphere_mask, scenario.boxes,
+                   scenario.box_mask)
+
+
+class StepInfo(NamedTuple):
+    """What one `step` decided and why (for logging, plots and metrics)."""
+
+    solve: nmpc.SolveResult  # this sample's solve; V = solve.U[0]
+    sphere_paths: jax.Array  # (S, Np, 3) predicted sphere centres at t_k+1 .. t_k+Np
+    target_path: jax.Array  # (Np, 3) the path the solve tracked (predicted target or desired)
+    obstacles: Obstacles  # the solve's obstacles: sphere centres (Np, S, 3) over the horizon
+
+
+def init(config: nmpc.NMPCConfig, params: ArmParams,
+         predictor_config: pred.PredictorConfig | None = None, *, spheres: int,
+         key: jax.Array, dtype=None) -> ControllerState:
+    """A fresh controller: untrained predictors, a zero-voltage warm start.
+
+    Args:
+      config: the NMPC. params: the controller's model of the arm.
+      predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
+      spheres: S, the number of sphere slots (static; the measurements' rows).
+      key: PRNG key of the predictors' initial weights (split into S + 1).
+      dtype: float dtype of the state (default: JAX's default float).
+
+    Whether the target is tracked or a path followed is decided per call of `step` (a path
+    given or not), so `init` needs no mode: the target's predictor is always there.
+    """
+    if isinstance(spheres, bool) or not isinstance(spheres, int) or spheres < 0:
+        raise ValueError(f"init: spheres must be an int >= 0, got {spheres!r}")
+    dtype = dtype or jnp.result_type(float)
+    pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
+    keys = jax.random.split(key, spheres + 1)
+    return ControllerState(
+        config=config, params=params,
+        spheres=jax.vmap(lambda k: pred.init(pcfg, k, dtype))(keys[:spheres]),
+        target=pred.init(pcfg, keys[spheres], dtype),
+        solve=nmpc.initial_guess(config, dtype))
+
+
+# --- the stages of one step ---------------------------------------------------------------------
+
+def one_step_predictions(state: ControllerState) -> jax.Array:
+    """Each object's prediction of this sample made at the previous one, (S + 1, 3): spheres,
+    then the target. Call it before `step` to score the predictors against the truth."""
+    return jnp.concatenate([jax.vmap(pred.one_step)(state.spheres),
+                            pred.one_step(state.target)[None]])
+
+
+def perceive(state: ControllerState, measurements: Measurements,
+             tracked: bool) -> ControllerState:
+    """Update each sphere's predictor, and the target's when it is tracked (static), with this
+    sample's measurement. A missing (NaN) or outlying one is skipped by the predictor."""
+    spheres = jax.vmap(pred.update)(state.spheres, measurements.spheres)
+    target = pred.update(state.target, measurements.target) if tracked else state.target
+    return state._replace(spheres=spheres, target=target)
+
+
+def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
+                      desired: jax.Array | None) -> tuple[jax.Array, jax.Array, Obstacles]:
+    """The predicted objects over the horizon, as the solve sees them.
+
+    An object not measured even once has no position to predict from (its predictor would say
+    the origin): a sphere is left out of the problem, and the arm holds its tip instead of
+    chasing an unseen target (docs/controller.md).
+
+    Returns:
+      (sphere_paths (S, Np, 3), target_path (Np, 3), obstacles with centres (Np, S, 3)).
+    """
+    Np = state.config.Np
+    sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(state.spheres)
+    if desired is None:
+        tip = forward_kinematics(state.params, x[:4])
+        target_path = jnp.where(state.target.samples > 0, pred.predict(state.target, Np),
+                                jnp.broadcast_to(tip, (Np, 3)))
+    else:
+        target_path = desired
+    seen = state.spheres.samples > 0
+    obstacles = Obstacles(
+        spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
+                                               radius=world.sphere_radius),
+        sphere_mask=world.sphere_mask & seen, boxes=world.boxes, box_mask=world.box_mask)
+    return sphere_paths, target_path, obstacles
+
+
+def decide(state: ControllerState, x: jax.Array, target_path: jax.Array,
+           obstacles: Obstacles) -> nmpc.SolveResult:
+    """The NMPC solve from the plant state x (8,), warm-started from the previous sample's."""
+    return nmpc.solve(state.config, state.params, x, target_path, obstacles, state.solve)
+
+
+def _check(state: ControllerState, x, measurements: Measurements, world: World, desired):
+    S = state.spheres.samples.shape[0]
+    Np = state.config.Np
+    shapes = [("x", x, (8,)), ("Measurements.spheres", measurements.spheres, (S, 3)),
+              ("World.sphere_radius", world.sphere_radius, (S,)),
+              ("World.sphere_mask", world.sphere_mask, (S,))]
+    if desired is None:
+        if measurements.target is None:
+            raise ValueError("Measurements.target: required when no desired path is given "
+                             "(target mode); pass NaN for a missing measurement")
+        shapes.append(("Measurements.target", measurements.target, (3,)))
+    else:
+        shapes.append(("desired", desired, (Np, 3)))
+    for name, value, shape in shapes:
+        if jnp.shape(value) != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got {jnp.shape(value)}")
+
+
+def step(state: ControllerState, x: jax.Array, measurements: Measurements, world: World,
+         desired: jax.Array | None = None) -> tuple[ControllerState, jax.Array, StepInfo]:
+    """One sample of the controller: perceive -> horizon obstacles -> decide -> first move.
+
+    Args:
+      state: from `init` or the previous `step`.
+      x: (8,) the plant's state (q [rad], qd [rad/s]) at this sample.
+      measurements: this sample's sphere centres (and target), NaN for missing.
+      world: sphere radii and masks, static boxes.
+      desired: (Np, 3) the path at t_k+1 .. t_k+Np (path mode); None to track the measured target
+        instead (target mode, static: the two modes compile apart).
+
+    Returns:
+      (next state, V (4,) the voltages to hold over [t_k, t_k+1) [V], StepInfo). V is always
+      finite: a solve that fails falls back on the shifted previous plan (`info.solve.fallback`).
+    """
+    _check(state, x, measurements, world, desired)
+    tracked = desired is None
+    state = perceive(state, measurements, tracked)
+    sphere_paths, target_path, obstacles = horizon_obstacles(state, x, world, desired)
+    result = decide(state, x, target_path, obstacles)
+    return (state._replace(solve=result), result.U[0],
+            StepInfo(result, sphere_paths, target_path, obstacles))
