@@ -59,8 +59,12 @@ def _log(msg):
 # --- the paper's experiments --------------------------------------------------------------------
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
-                   animate: bool = True, progress=_log):
-    """Simulate one scene, write its figures and return its metrics."""
+                   animate: bool = True, progress=_log, plant: str = "builtin"):
+    """Simulate one scene, write its figures and return its metrics.
+
+    plant: "builtin" (`closed_loop.simulate`, one compiled scan) or "mujoco" (MuJoCo integrates
+    the arm between samples, `controller.step` decides every T: `mujoco_plant.simulate`).
+    """
     import jax
     import jax.numpy as jnp
 
@@ -73,23 +77,32 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     params = f32(ArmParams.paper())
     scenario, config = f32(scenario), f32(config)
     meas = closed_loop.Measurement(noise=jnp.float32(noise))
-    sim = jax.jit(closed_loop.simulate)
     key = jax.random.PRNGKey(seed)
-    progress(f"[{name}] compiling the closed loop ({scenario.steps} steps, Np={config.Np}, "
-             f"Nc={config.Nc}) ...")
+    progress(f"[{name}] compiling the {'closed loop' if plant == 'builtin' else 'controller'} "
+             f"({scenario.steps} steps, Np={config.Np}, Nc={config.Nc}) ...")
     t0 = time.perf_counter()
-    lowered = sim.lower(scenario, config, params, key, measurement=meas).compile()
+    if plant == "mujoco":
+        from jaxnmpc import mujoco_plant
+
+        sample = mujoco_plant.compile_sample(scenario, config, params, key, measurement=meas)
+    else:
+        lowered = jax.jit(closed_loop.simulate).lower(scenario, config, params, key,
+                                                      measurement=meas).compile()
     compile_s = time.perf_counter() - t0
-    progress(f"[{name}] compiled in {compile_s:.1f} s; running ...")
+    progress(f"[{name}] compiled in {compile_s:.1f} s; running ({plant} plant) ...")
     t0 = time.perf_counter()
-    trace = jax.block_until_ready(lowered(scenario, config, params, key, measurement=meas))
+    if plant == "mujoco":
+        trace = mujoco_plant.simulate(scenario, config, params, key, measurement=meas,
+                                      sample=sample)
+    else:
+        trace = jax.block_until_ready(lowered(scenario, config, params, key, measurement=meas))
     run_s = time.perf_counter() - t0
     progress(f"[{name}] ran {scenario.duration:.0f} s of simulated time in {run_s:.2f} s")
     trace = jax.tree.map(np.asarray, trace)
     if not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(trace)
                if np.issubdtype(x.dtype, np.floating)):
         progress(f"[{name}] WARNING: non-finite values in the trace")
-    wall = {"compile_s": compile_s, "run_s": run_s,
+    wall = {"plant": plant, "compile_s": compile_s, "run_s": run_s,
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
     m = closed_loop.metrics(trace, config, scenario.mode, wall=wall)
     write_json(out / f"{name}_metrics.json", m)
@@ -173,12 +186,20 @@ def cmd_paper(args):
 def cmd_simulate(args):
     from jaxnmpc import scenarios
 
+    if args.plant == "mujoco":
+        try:
+            import mujoco  # noqa: F401
+        except ImportError:
+            print("jaxnmpc: error: --plant mujoco needs MuJoCo: pip install 'jaxnmpc[mujoco]'",
+                  file=sys.stderr)
+            return 2
+
     scene = (scenarios.rectangle(duration=args.duration) if args.scenario == "rectangle"
              else scenarios.moving_target(duration=args.duration))
     config = paper_config(Np=args.Np, Nc=args.Nc, Q=args.Q, R=args.R, d_safe=args.d_safe,
                           clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
     m = run_experiment(args.scenario, scene, config, args.out, seed=args.seed, noise=args.noise,
-                       animate=not args.no_animation)
+                       animate=not args.no_animation, plant=args.plant)
     _log("\n" + _summary({args.scenario: m}))
 
 
@@ -398,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--out", type=_out_dir, default=Path("out"))
     sim.add_argument("--no-animation", action="store_true")
+    sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
+                     help="what integrates the arm: the built-in RK4 plant, or MuJoCo (needs the "
+                          "mujoco extra)")
     sim.set_defaults(func=cmd_simulate)
 
     prd = sub.add_parser("predictor", help="predictor accuracy and training time (Figs. 8-9)")
@@ -462,8 +486,7 @@ def main(argv=None) -> int:
     if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
         print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
         return 2
-    args.func(args)
-    return 0
+    return args.func(args) or 0
 
 
 if __name__ == "__main__":

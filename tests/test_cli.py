@@ -55,3 +55,11 @@ def test_unwritable_out_is_reported_before_computing(tmp_path):
 
 def test_nc_above_np_rejected():
     assert cli.main(["simulate", "--Np", "2", "--Nc", "3"]) == 2
+
+
+def test_plant_flag():
+    assert cli.build_parser().parse_args(["simulate"]).plant == "builtin"
+    assert cli.build_parser().parse_args(["simulate", "--plant", "mujoco"]).plant == "mujoco"
+    r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "simulate", "--plant", "gazebo"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--plant" in r.stderr and "Traceback" not in r.stderr

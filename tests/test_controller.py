@@ -1,0 +1,83 @@
+"""controller: input checks and the handling of missing measurements, stage by stage (the whole
+step against the built-in plant's loop is in test_mujoco_plant.py and test_closed_loop.py)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnmpc import controller, nmpc, scenarios
+from jaxnmpc import predictor as pr
+from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.params import ArmParams
+
+P = ArmParams.paper()
+CONFIG = nmpc.NMPCConfig.paper()
+PCFG = pr.PredictorConfig(window=5, kind="cv")  # constant velocity: predictions known exactly
+SCENE = scenarios.moving_target(duration=2.0)
+WORLD = controller.World.from_scenario(SCENE)
+X = jnp.concatenate([SCENE.q0, SCENE.qd0])
+
+
+def fresh(spheres=1):
+    return controller.init(CONFIG, P, PCFG, spheres=spheres, key=jax.random.PRNGKey(0))
+
+
+def test_init_shapes():
+    s = fresh(3)
+    assert s.spheres.history.shape == (3, 3, 3) and s.target.history.shape == (3, 3)
+    assert s.solve.U.shape == (CONFIG.Nc, 4) and not bool(s.solve.fallback)
+    with pytest.raises(ValueError, match="spheres"):
+        controller.init(CONFIG, P, spheres=-1, key=jax.random.PRNGKey(0))
+
+
+def test_bad_inputs_name_the_field():
+    s = fresh()
+    good = controller.Measurements(spheres=jnp.zeros((1, 3)), target=jnp.zeros(3))
+    with pytest.raises(ValueError, match="Measurements.spheres"):
+        controller.step(s, X, good._replace(spheres=jnp.zeros(3)), WORLD)
+    with pytest.raises(ValueError, match="Measurements.target"):
+        controller.step(s, X, good._replace(target=None), WORLD)
+    with pytest.raises(ValueError, match="desired"):
+        controller.step(s, X, good, WORLD, desired=jnp.zeros((CONFIG.Np + 1, 3)))
+    with pytest.raises(ValueError, match="x: expected shape"):
+        controller.step(s, X[:4], good, WORLD)
+    with pytest.raises(ValueError, match="World.sphere_radius"):
+        controller.step(s, X, good, WORLD._replace(sphere_radius=jnp.ones(2)))
+
+
+def test_never_seen_sphere_is_left_out_and_never_seen_target_holds_the_tip():
+    nan = jnp.full(3, jnp.nan)
+    s = controller.perceive(fresh(), controller.Measurements(nan[None], nan), tracked=True)
+    paths, target_path, obs = controller.horizon_obstacles(s, X, WORLD, None)
+    assert not bool(obs.sphere_mask[0]) and int(s.spheres.skipped[0]) == 1
+    np.testing.assert_allclose(target_path, jnp.broadcast_to(forward_kinematics(P, X[:4]),
+                                                             (CONFIG.Np, 3)), rtol=0, atol=0)
+    assert obs.spheres.center.shape == (CONFIG.Np, 1, 3)
+    assert bool(jnp.all(jnp.isfinite(paths))) and bool(jnp.all(jnp.isfinite(target_path)))
+
+    # once seen (one sample: the constant-velocity predictor holds it still), it is in
+    c, t = SCENE.sphere_centers[0], SCENE.desired[0]
+    s = controller.perceive(s, controller.Measurements(c, t), tracked=True)
+    paths, target_path, obs = controller.horizon_obstacles(s, X, WORLD, None)
+    assert bool(obs.sphere_mask[0])
+    np.testing.assert_allclose(obs.spheres.center[:, 0], jnp.broadcast_to(c[0], (CONFIG.Np, 3)),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(target_path, jnp.broadcast_to(t, (CONFIG.Np, 3)), rtol=0,
+                               atol=1e-12)
+    # seen, then missing: predicted from its history, still in the problem
+    s = controller.perceive(s, controller.Measurements(nan[None], nan), tracked=True)
+    _, _, obs = controller.horizon_obstacles(s, X, WORLD, None)
+    assert bool(obs.sphere_mask[0]) and int(s.spheres.skipped[0]) == 2
+
+
+def test_path_mode_tracks_the_given_path_and_leaves_the_target_predictor_alone():
+    s = fresh()
+    z = controller.Measurements(SCENE.sphere_centers[0], SCENE.desired[0])
+    s2 = controller.perceive(s, z, tracked=False)
+    desired = SCENE.desired[1: 1 + CONFIG.Np]
+    _, target_path, _ = controller.horizon_obstacles(s2, X, WORLD, desired)
+    assert target_path is desired
+    for a, b in zip(jax.tree.leaves(s.target), jax.tree.leaves(s2.target), strict=True):
+        assert a is b
+    assert int(s2.spheres.samples[0]) == 1
