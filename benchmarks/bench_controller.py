@@ -2,8 +2,9 @@
 against the built-in plant (paper settings, float32).
 
 1. `controller.step` at B = 1 (jitted, warm: predictors trained on 40 samples of the rectangle
-   scene, the solve warm-started), median of many calls, against `nmpc.solve` alone plus the
-   predictor updates alone on the same inputs. Target: step <= solve + updates + 0.2 ms.
+   scene, the solve warm-started) against `nmpc.solve` alone plus the predictor updates alone on
+   the same inputs, the three called in turn (a shared machine's load then falls on all alike),
+   median and min of many rounds. Target: step <= solve + updates + 0.2 ms.
 2. The rectangle run with MuJoCo integrating the arm (Python loop: jitted sample, mj_step) against
    the built-in plant's (`closed_loop.simulate`, one compiled scan): wall time after compilation
    (target <= 2x), RMS tracking error after 10 s (target within 10 %), steps in collision.
@@ -34,15 +35,18 @@ def f32(tree):
                         if getattr(x, "dtype", None) == jnp.float64 else x, tree)
 
 
-def median_call(fn, *args, calls: int) -> float:
-    """Median seconds of one call (each call blocked on), after one warm-up call."""
-    jax.block_until_ready(fn(*args))
-    times = []
+def interleaved(fns: dict, calls: int) -> dict:
+    """{name: (median, min) seconds of one call}, the functions called in turn, each blocked
+    on, so that the load of a shared machine falls on all of them alike."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    times = {name: [] for name in fns}
     for _ in range(calls):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[name].append(time.perf_counter() - t0)
+    return {name: (statistics.median(t), min(t)) for name, t in times.items()}
 
 
 def step_against_parts(calls: int, warm_samples: int = 40):
@@ -65,25 +69,25 @@ def step_against_parts(calls: int, warm_samples: int = 40):
     k = warm_samples
     z = controller.Measurements(spheres=scene.sphere_centers[k])
     desired = scene.desired[k + 1: k + 1 + Np]
-    t_step = median_call(step, ctl, x, z, world, desired, calls=calls)
-
     # the parts on the same inputs: the updates, then the solve on what they predict
     updates = jax.jit(jax.vmap(pr.update))
-    t_upd = median_call(updates, ctl.spheres, z.spheres, calls=calls)
     perceived = controller.perceive(ctl, z, tracked=False)
     _, target_path, obstacles = controller.horizon_obstacles(perceived, x, world, desired)
     t0 = time.perf_counter()
     solve = jax.jit(nmpc.solve)
     jax.block_until_ready(solve(config, params, x, target_path, obstacles, ctl.solve))
     print(f"[nmpc.solve] compile {time.perf_counter() - t0:.1f} s")
-    t_solve = median_call(solve, config, params, x, target_path, obstacles, ctl.solve,
-                          calls=calls)
-    overhead = t_step - t_solve - t_upd
-    print(f"controller.step, B = 1, median of {calls}: {1e3 * t_step:.3f} ms")
-    print(f"  nmpc.solve alone: {1e3 * t_solve:.3f} ms; sphere predictor update alone: "
-          f"{1e3 * t_upd:.3f} ms; sum {1e3 * (t_solve + t_upd):.3f} ms")
-    print(f"  step - (solve + update) = {1e3 * overhead:+.3f} ms (target <= +0.2 ms: "
-          f"{'met' if overhead <= 2e-4 else 'missed'})")
+    t = interleaved({"step": lambda: step(ctl, x, z, world, desired),
+                     "solve": lambda: solve(config, params, x, target_path, obstacles, ctl.solve),
+                     "update": lambda: updates(ctl.spheres, z.spheres)}, calls)
+    print(f"B = 1, {calls} rounds of the three called in turn: median (min) ms")
+    for name, label in (("step", "controller.step"), ("solve", "nmpc.solve alone"),
+                        ("update", "sphere predictor update alone")):
+        print(f"  {label:32s} {1e3 * t[name][0]:8.3f} ({1e3 * t[name][1]:.3f})")
+    for i, stat in enumerate(("median", "min")):
+        overhead = t["step"][i] - t["solve"][i] - t["update"][i]
+        print(f"  {stat}: step - (solve + update) = {1e3 * overhead:+.3f} ms (target <= +0.2 ms: "
+              f"{'met' if overhead <= 2e-4 else 'missed'})")
 
 
 def plants(duration: float):
