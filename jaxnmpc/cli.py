@@ -9,10 +9,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from jaxnmpc import cache
 from jaxnmpc._io import write_json
 from jaxnmpc.studies import PAPER_WEIGHTS, paper_config
 
@@ -42,6 +44,19 @@ def _positive(kind):
     return parse
 
 
+SAMPLING_PERIOD = 0.5  # [s] T of every scene the CLI builds
+
+
+def _duration(value):
+    """A run of at least one sampling period: a shorter one has no step to simulate. Shorter
+    than a metric's window is accepted; that metric is then null (docs/metrics.md)."""
+    x = _positive(float)(value)
+    if x < SAMPLING_PERIOD:
+        raise argparse.ArgumentTypeError(
+            f"must be at least one sampling period ({SAMPLING_PERIOD} s), got {value}")
+    return x
+
+
 def _nonneg_float(value):
     try:
         x = float(value)
@@ -56,7 +71,26 @@ def _log(msg):
     print(msg, flush=True)
 
 
+def _cell(m: dict, key: str, scale: float) -> str:
+    """One metric for a printed table; a missing one says why (docs/metrics.md)."""
+    if key not in m:
+        return "-"
+    v = m[key]
+    if v is not None:
+        return f"{v * scale:.2f}" if isinstance(v, float) else str(v)
+    if m.get("nonfinite_steps"):
+        return "n/a (non-finite run)"
+    if key.startswith("capture") or key.endswith("after_capture_m"):
+        return "n/a (not captured)"
+    if key == "max_nn_horizon_error_after_k40_m":
+        return f"n/a (no sample at k >= {m['horizon_error_from_step']})"
+    return f"n/a (no sample at t >= {m['transient_s']:g} s)"
+
+
 # --- the paper's experiments --------------------------------------------------------------------
+
+_CLOSED_LOOPS: dict = {}  # compiled closed loops of this process, by argument signature
+
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
                    animate: bool = True, progress=_log):
@@ -73,25 +107,38 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     params = f32(ArmParams.paper())
     scenario, config = f32(scenario), f32(config)
     meas = closed_loop.Measurement(noise=jnp.float32(noise))
-    sim = jax.jit(closed_loop.simulate)
     key = jax.random.PRNGKey(seed)
-    progress(f"[{name}] compiling the closed loop ({scenario.steps} steps, Np={config.Np}, "
-             f"Nc={config.Nc}) ...")
+    args, kwargs = (scenario, config, params, key), {"measurement": meas}
+    # one compiled closed loop per argument structure and shapes: a second run of the same
+    # shapes in this process (other weights, noise or seed) neither retraces nor recompiles
+    signature = (jax.tree.structure((args, kwargs)),
+                 tuple(jax.typeof(x) for x in jax.tree.leaves((args, kwargs))))
+    loaded, trace_s, compile_s = False, 0.0, 0.0
+    if signature in _CLOSED_LOOPS:
+        run = _CLOSED_LOOPS[signature]
+        progress(f"[{name}] the closed loop ({scenario.steps} steps) is already compiled")
+    else:
+        progress(f"[{name}] compiling the closed loop ({scenario.steps} steps, "
+                 f"Np={config.Np}, Nc={config.Nc}) ...")
+        t0 = time.perf_counter()
+        lowered = jax.jit(closed_loop.simulate).lower(*args, **kwargs)
+        trace_s = time.perf_counter() - t0
+        with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
+            run = _CLOSED_LOOPS[signature] = lowered.compile()
+        loaded, compile_s = w.loaded, trace_s + w.seconds
+        progress(f"[{name}] traced in {trace_s:.1f} s, {w.describe()}; running ...")
     t0 = time.perf_counter()
-    lowered = sim.lower(scenario, config, params, key, measurement=meas).compile()
-    compile_s = time.perf_counter() - t0
-    progress(f"[{name}] compiled in {compile_s:.1f} s; running ...")
-    t0 = time.perf_counter()
-    trace = jax.block_until_ready(lowered(scenario, config, params, key, measurement=meas))
+    trace = jax.block_until_ready(run(*args, **kwargs))
     run_s = time.perf_counter() - t0
-    progress(f"[{name}] ran {scenario.duration:.0f} s of simulated time in {run_s:.2f} s")
+    progress(f"[{name}] ran {scenario.duration:g} s of simulated time in {run_s:.2f} s")
     trace = jax.tree.map(np.asarray, trace)
     if not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(trace)
                if np.issubdtype(x.dtype, np.floating)):
         progress(f"[{name}] WARNING: non-finite values in the trace")
-    wall = {"compile_s": compile_s, "run_s": run_s,
+    wall = {"compile_s": compile_s, "trace_s": trace_s, "loaded_from_cache": loaded,
+            "run_s": run_s,
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
-    m = closed_loop.metrics(trace, config, scenario.mode, wall=wall)
+    m = closed_loop.metrics(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
     write_json(out / f"{name}_metrics.json", m)
     progress(f"[{name}] writing figures ...")
     label = "rectangle path" if scenario.mode == "path" else "moving target"
@@ -136,14 +183,14 @@ def _summary(results: dict) -> str:
         row = [label]
         for m in results.values():
             if key is None and label.startswith("max |qd|"):
-                ratio = np.divide(m["max_joint_speed_rad_s"], m["joint_speed_bound_rad_s"])
-                row.append(f"{max(ratio):.3f}")
+                ratio = np.divide(np.asarray(m["max_joint_speed_rad_s"], float),
+                                  m["joint_speed_bound_rad_s"])
+                row.append(f"{np.max(ratio):.3f}" if np.isfinite(ratio).all() else "n/a")
             elif key is None:
-                row.append(f"{max(m['max_voltage_V']):.2f}")
-            elif key in m:
-                row.append(f"{m[key] * scale:.2f}" if isinstance(m[key], float) else str(m[key]))
+                v = np.asarray(m["max_voltage_V"], float)
+                row.append(f"{np.max(v):.2f}" if np.isfinite(v).all() else "n/a")
             else:
-                row.append("-")
+                row.append(_cell(m, key, scale))
         rows.append(tuple(row))
     width = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, width, strict=True)) for r in rows)
@@ -190,7 +237,7 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
     import jax
     import jax.numpy as jnp
 
-    from jaxnmpc import plotting
+    from jaxnmpc import closed_loop, plotting
     from jaxnmpc import predictor as pr
     from jaxnmpc.scenarios import paper_obstacle, paper_target
 
@@ -220,9 +267,10 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
                 e.append(float(np.max(np.linalg.norm(ph - np.asarray(path[k + 1:k + 1 + horizon]),
                                                      axis=1))))
             errs[kname], times[kname], preds[kname] = np.array(e), np.array(ms), np.array(p)
-        after = slice(41, None)
-        results[mname] = {k: {"max_horizon_error_after_k40_m": float(np.max(v[after])),
-                              "median_horizon_error_after_k40_m": float(np.median(v[after])),
+        after = slice(closed_loop.HORIZON_ERROR_FROM_STEP, None)  # empty for a short run
+        results[mname] = {k: {"horizon_error_from_step": closed_loop.HORIZON_ERROR_FROM_STEP,
+                              "max_horizon_error_after_k40_m": _reduce(np.max, v[after]),
+                              "median_horizon_error_after_k40_m": _reduce(np.median, v[after]),
                               "median_update_ms": float(np.median(times[k]))}
                           for k, v in errs.items()}
         _predictor_figure(out / f"predictor_{mname}.png", np.asarray(path), preds, errs, horizon,
@@ -236,12 +284,20 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
     return results
 
 
+def _reduce(f, x) -> float | None:
+    """f(x) as a float; None for an empty window or a non-finite value."""
+    from jaxnmpc.closed_loop import finite_or_none
+
+    return finite_or_none(f(x)) if np.size(x) else None
+
+
 def _predictor_figure(path, truth, preds, errs, horizon, T, title):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     nn = "NN (increment scaling)"
-    for ax, k in zip(axes[:2], (4, 40), strict=True):
+    steps = len(preds[nn])
+    for ax, k in zip(axes[:2], (min(4, steps - 1), min(40, steps - 1)), strict=True):
         tk = (k + 1 + np.arange(horizon)) * T
         for i, name in enumerate("xyz"):
             ax.plot(tk, truth[k + 1:k + 1 + horizon, i], "-", color=f"C{i}", label=f"{name} true")
@@ -268,8 +324,10 @@ def cmd_predictor(args):
     for motion, rows in results.items():
         _log(f"\n{motion}: max 5-step error after k = 40")
         for name, r in rows.items():
-            _log(f"  {name:26s} {1e3 * r['max_horizon_error_after_k40_m']:8.2f} mm   "
-                 f"update {r['median_update_ms']:.3f} ms")
+            e = r["max_horizon_error_after_k40_m"]
+            err = (f"{1e3 * e:8.2f} mm" if e is not None
+                   else f"n/a (no sample at k >= {r['horizon_error_from_step']})")
+            _log(f"  {name:26s} {err}   update {r['median_update_ms']:.3f} ms")
 
 
 # --- studies (jaxnmpc.studies) -------------------------------------------------------------------
@@ -370,8 +428,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+_NO_CACHE_HELP = "do not use the persistent compilation cache (docs/cache.md)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxnmpc", description=__doc__.splitlines()[0])
+    p.add_argument("--no-cache", action="store_true", help=_NO_CACHE_HELP)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")
@@ -379,8 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--Np", type=_positive(int), default=5)
     paper.add_argument("--Nc", type=_positive(int), default=2)
     paper.add_argument("--seed", type=int, default=0)
-    paper.add_argument("--duration-rectangle", type=_positive(float), default=90.0)
-    paper.add_argument("--duration-target", type=_positive(float), default=60.0)
+    paper.add_argument("--duration-rectangle", type=_duration, default=90.0)
+    paper.add_argument("--duration-target", type=_duration, default=60.0)
     paper.add_argument("--predictor-steps", type=_positive(int), default=200)
     paper.add_argument("--no-animation", action="store_true")
     paper.set_defaults(func=cmd_paper)
@@ -394,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--d-safe", type=_nonneg_float, default=PAPER_WEIGHTS["d_safe"])
     sim.add_argument("--no-clearance-constraint", action="store_true")
     sim.add_argument("--noise", type=_nonneg_float, default=0.0, help="measurement noise std [m]")
-    sim.add_argument("--duration", type=_positive(float), default=60.0)
+    sim.add_argument("--duration", type=_duration, default=60.0)
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--out", type=_out_dir, default=Path("out"))
     sim.add_argument("--no-animation", action="store_true")
@@ -411,7 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--Q", type=_floats, default=None, help="comma-separated Q values")
     swp.add_argument("--R", type=_floats, default=None, help="comma-separated R values")
     swp.add_argument("--pairs", type=_pairs, default=None, help="Np:Nc,... (horizons)")
-    swp.add_argument("--duration", type=_positive(float), default=None)
+    swp.add_argument("--duration", type=_duration, default=None)
     swp.add_argument("--chunk", type=_positive(int), default=None, help="points per call")
     swp.add_argument("--distributed", action="store_true",
                      help="jax.distributed.initialize() from the environment first")
@@ -422,13 +484,13 @@ def build_parser() -> argparse.ArgumentParser:
     sen.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
     sen.add_argument("--objective", default="tracking",
                      choices=("tracking", "soft_min_clearance", "effort", "safe_tracking"))
-    sen.add_argument("--duration", type=_positive(float), default=20.0)
+    sen.add_argument("--duration", type=_duration, default=20.0)
     sen.add_argument("--out", type=_out_dir, default=Path("out"))
     sen.set_defaults(func=cmd_sensitivity)
 
     mc = sub.add_parser("monte-carlo", help="closed loop on random scenes")
     mc.add_argument("--scenes", type=_positive(int), default=256)
-    mc.add_argument("--duration", type=_positive(float), default=30.0)
+    mc.add_argument("--duration", type=_duration, default=30.0)
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--chunk", type=_positive(int), default=None)
     mc.add_argument("--distributed", action="store_true")
@@ -438,7 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     tun = sub.add_parser("tune", help="tune log Q, log R by Adam on random scenes")
     tun.add_argument("--train", type=_positive(int), default=8)
     tun.add_argument("--held-out", type=_positive(int), default=8)
-    tun.add_argument("--duration", type=_positive(float), default=20.0)
+    tun.add_argument("--duration", type=_duration, default=20.0)
     tun.add_argument("--steps", type=_positive(int), default=10)
     tun.add_argument("--learning-rate", type=_positive(float), default=0.15)
     tun.add_argument("--distributed", action="store_true")
@@ -454,7 +516,24 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: all, or the quick set)")
     ben.add_argument("--out", type=_out_dir, default=Path("benchmarks"))
     ben.set_defaults(func=cmd_bench)
+    for command in sub.choices.values():
+        # accepted after the command too; SUPPRESS keeps an absent one from resetting the above
+        command.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
+                             help=_NO_CACHE_HELP)
     return p
+
+
+def _enable_cache() -> None:
+    """The persistent compilation cache, on unless --no-cache; a directory it cannot use is
+    one line on stderr, and the run goes on compiling."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", cache.CacheWarning)
+        cache.enable_compilation_cache()
+    for w in caught:
+        if issubclass(w.category, cache.CacheWarning):
+            print(f"jaxnmpc: warning: {w.message}", file=sys.stderr, flush=True)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
 
 
 def main(argv=None) -> int:
@@ -462,6 +541,10 @@ def main(argv=None) -> int:
     if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
         print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
         return 2
+    if args.no_cache:
+        cache.disable_compilation_cache()
+    else:
+        _enable_cache()
     args.func(args)
     return 0
 

@@ -51,6 +51,18 @@ def _boxes(scenario):
     return out
 
 
+def _values(rows, key, scale=1.0) -> np.ndarray:
+    """A column of table rows as floats, NaN where the row has none (None: an empty window)."""
+    return np.array([np.nan if r.get(key) is None else r[key] * scale for r in rows], float)
+
+
+def _note(ax, text, y=0.5):
+    """Say on the axes why there is nothing (or less) to draw (a run too short for the
+    metric's window, or no finite value), instead of failing to draw it."""
+    ax.text(0.5, y, text, transform=ax.transAxes, ha="center", va="center", fontsize=9,
+            color="0.3", wrap=True)
+
+
 def _finish(fig, ax, path, xlabel, ylabel, title, legend=True):
     """Label, grid and save a single-axes figure."""
     ax.set_xlabel(xlabel)
@@ -137,7 +149,7 @@ def avoidance(path, trace, d_safe, title):
 def predictions(path, trace, scenario, obj, title, steps=(4, 40)):
     """Fig. 8: the predictor's horizon at two instants against the truth, and the max error."""
     t = _np(trace.t)
-    T = float(t[1] - t[0])
+    T = float(scenario.T)  # not t[1] - t[0]: a one-step run has a single instant
     S = _np(scenario.sphere_radius).shape[0]
     pred_paths = _np(trace.predicted_spheres)[:, obj] if obj < S else _np(trace.predicted_target)
     truth = _np(scenario.sphere_centers)[:, obj] if obj < S else _np(scenario.desired)
@@ -251,28 +263,40 @@ def heatmap(path, rows, x, y, value, title, scale=1.0, unit=""):
     """A grid-sweep metric over two axes (log-spaced values shown as labels)."""
     xs, ys = sorted({r[x] for r in rows}), sorted({r[y] for r in rows})
     grid = np.full((len(ys), len(xs)), np.nan)
-    for r in rows:
-        grid[ys.index(r[y]), xs.index(r[x])] = r[value] * scale
+    for r, v in zip(rows, _values(rows, value, scale), strict=True):
+        grid[ys.index(r[y]), xs.index(r[x])] = v
     fig, ax = plt.subplots(figsize=(5.6, 4.4))
-    im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
     ax.set_xticks(range(len(xs)), [f"{v:.3g}" for v in xs], rotation=45)
     ax.set_yticks(range(len(ys)), [f"{v:.3g}" for v in ys])
-    for (i, j), v in np.ndenumerate(grid):
-        ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=6, color="w")
-    fig.colorbar(im, ax=ax, label=f"{value} {unit}".strip())
+    if np.isfinite(grid).any():
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        for (i, j), v in np.ndenumerate(grid):
+            ax.text(j, i, f"{v:.3g}" if np.isfinite(v) else "n/a", ha="center", va="center",
+                    fontsize=6, color="w" if np.isfinite(v) else "k")
+        fig.colorbar(im, ax=ax, label=f"{value} {unit}".strip())
+    else:
+        ax.set_xlim(-0.5, len(xs) - 0.5)
+        ax.set_ylim(-0.5, len(ys) - 0.5)
+        _note(ax, f"{value}: no value at any point\n(the run is shorter than its window)")
     _finish(fig, ax, path, x, y, title, legend=False)
 
 
 def pareto(path, rows, front, title):
     """Tracking error against minimum clearance for every grid point, the front highlighted."""
-    e = np.array([r["rms_tracking_error_m"] for r in rows]) * 1e3
-    c = np.array([r["min_clearance_m"] for r in rows]) * 1e3
+    e = _values(rows, "rms_tracking_error_m", 1e3)
+    c = _values(rows, "min_clearance_m", 1e3)
+    front = np.asarray(front, int)
+    front = front[np.isfinite(e[front]) & np.isfinite(c[front])]
     fig, ax = plt.subplots(figsize=(5.6, 4.2))
-    ax.scatter(e, c, s=14, color="0.6", label="grid points")
-    ax.plot(e[front], c[front], "o-", color="C3", label="Pareto front")
-    ax.axhline(0.0, color="k", linewidth=0.8)
+    ok = np.isfinite(e) & np.isfinite(c)
+    if ok.any():
+        ax.scatter(e[ok], c[ok], s=14, color="0.6", label="grid points")
+        ax.plot(e[front], c[front], "o-", color="C3", label="Pareto front")
+        ax.axhline(0.0, color="k", linewidth=0.8)
+    else:
+        _note(ax, "no point has both figures\n(the run is shorter than the transient)")
     _finish(fig, ax, path, "RMS tracking error after the transient [mm]",
-            "minimum true clearance [mm]", title)
+            "minimum true clearance [mm]", title, legend=bool(ok.any()))
 
 
 def horizons(path, rows, title):
@@ -281,15 +305,19 @@ def horizons(path, rows, title):
     for Nc in sorted({r["Nc"] for r in rows}):
         sel = sorted((r for r in rows if r["Nc"] == Nc), key=lambda r: r["Np"])
         Np = [r["Np"] for r in sel]
-        axes[0].plot(Np, [1e3 * r["rms_tracking_error_m"] for r in sel], "o-", label=f"Nc={Nc}")
-        axes[1].plot(Np, [1e3 * r["min_clearance_m"] for r in sel], "o-", label=f"Nc={Nc}")
-        axes[2].plot(Np, [r["ms_per_step"] for r in sel], "o-", label=f"Nc={Nc}")
-    for ax, ylabel in zip(axes, ("RMS tracking error [mm]", "min clearance [mm]",
-                                 "run time per scenario-step [ms]"), strict=True):
+        for ax, key, scale in zip(axes, ("rms_tracking_error_m", "min_clearance_m",
+                                         "ms_per_step"), (1e3, 1e3, 1.0), strict=True):
+            ax.plot(Np, _values(sel, key, scale), "o-", label=f"Nc={Nc}")
+    for ax, key, ylabel in zip(axes, ("rms_tracking_error_m", "min_clearance_m", "ms_per_step"),
+                               ("RMS tracking error [mm]", "min clearance [mm]",
+                                "run time per scenario-step [ms]"), strict=True):
         ax.set_xlabel("N_p")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if np.isfinite(_values(rows, key)).any():
+            ax.legend(fontsize=7)
+        else:
+            _note(ax, f"{key}: no value\n(the run is shorter than its window)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -326,8 +354,18 @@ def tuning(path, history, title):
 
 
 def distribution(path, values, xlabel, title, bins=30):
+    """A histogram of the finite values (None and NaN: a scene whose run does not reach the
+    metric's window), with the count left out said on the figure."""
+    v = np.array([np.nan if x is None else x for x in np.ravel(np.asarray(values, object))],
+                 float)
+    ok = np.isfinite(v)
     fig, ax = plt.subplots(figsize=(5.6, 3.8))
-    ax.hist(values, bins=bins, color="C0", alpha=0.8)
+    if ok.any():
+        ax.hist(v[ok], bins=bins, color="C0", alpha=0.8)
+    if not ok.all():
+        _note(ax, f"{np.sum(~ok)} of {v.size} scenes without a value\n"
+                  "(run shorter than the metric's window, or non-finite)",
+              y=0.85 if ok.any() else 0.5)
     _finish(fig, ax, path, xlabel, "scenes", title, legend=False)
 
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import plotting, scenarios
+from jaxnmpc import cache, plotting, scenarios
 from jaxnmpc import sensitivity as se
 from jaxnmpc import sweep as sw
 from jaxnmpc._io import write_json
@@ -57,8 +57,9 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
     points = sw.grid(Q=Q, R=R)
     log(f"[sweep] {len(Q)} x {len(R)} = {len(Q) * len(R)} points of '{scenario}' "
         f"({s.steps} steps each) ...")
-    traces, timing = sw.sweep(s, paper_config(), points, chunk=chunk)
-    rows = sw.table(traces, paper_config(), s.mode, points)
+    with cache.watch() as w:
+        traces, timing = sw.sweep(s, paper_config(), points, chunk=chunk)
+    rows = sw.table(traces, paper_config(), s.mode, points, T=float(s.T))
     meta = _meta(timing, scenario=scenario, steps=s.steps,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
     sw.write_table(rows, out / "sweep_weights", meta)
@@ -66,11 +67,13 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
                      f"{scenario}: RMS tracking error after 10 s", 1e3, "[mm]")
     plotting.heatmap(out / "sweep_weights_clearance.png", rows, "Q", "R", "min_clearance_m",
                      f"{scenario}: minimum true clearance", 1e3, "[mm]")
-    e = np.array([r["rms_tracking_error_m"] for r in rows])
-    c = np.array([r["min_clearance_m"] for r in rows])
+    e = np.array([np.nan if r["rms_tracking_error_m"] is None else r["rms_tracking_error_m"]
+                  for r in rows])
+    c = np.array([np.nan if r["min_clearance_m"] is None else r["min_clearance_m"]
+                  for r in rows])
     plotting.pareto(out / "sweep_weights_pareto.png", rows, sw.pareto_front(e, c),
                     f"{scenario}: tracking against clearance over Q x R")
-    log(f"[sweep] compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s "
+    log(f"[sweep] {w.describe(timing.compile_s)}, run {timing.run_s:.1f} s "
         f"({meta['scenario_steps_per_s']:.0f} scenario-steps/s on {timing.devices} device(s))")
     return {"rows": rows, "meta": meta}
 
@@ -97,10 +100,11 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     config, params, key = paper_config(), ArmParams.paper(), jax.random.PRNGKey(0)
     wrt = se.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
-    t0 = time.perf_counter()
-    J, rows = se.sensitivity(s, config, params, key, objective, wrt,
-                             obstacle_params=scenarios.EQ9)
-    first = time.perf_counter() - t0
+    with cache.watch() as w:
+        J, rows = se.sensitivity(s, config, params, key, objective, wrt,
+                                 obstacle_params=scenarios.EQ9)
+    first = w.seconds
+    log(f"[sensitivity] gradient {w.describe()} (first call, run included)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
@@ -122,6 +126,23 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     return {"rows": rows, "meta": meta}
 
 
+MC_TRANSIENT = 5.0  # [s] random scenes start on their path (the rectangle: 27 cm off it)
+
+
+def _mm(x):
+    return None if x is None else 1e3 * x
+
+
+def _spread(values) -> dict:
+    """Median, 95th percentile and maximum of the values that exist (None: a scene whose run
+    does not reach the window); None each when none does."""
+    v = np.array([x for x in values if x is not None], float)
+    if not v.size:
+        return {"scenes": 0, "median": None, "p95": None, "max": None}
+    return {"scenes": int(v.size), "median": float(np.median(v)),
+            "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+
+
 def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
                 log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution."""
@@ -129,25 +150,29 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     scenes, _, _ = scenarios.random_scenes(seed, n, duration)
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
-    traces, timing = sw.monte_carlo(scenes, paper_config(), chunk=chunk)
-    rows = sw.table(traces, paper_config(), "path", transient=5.0)
+    with cache.watch() as w:
+        traces, timing = sw.monte_carlo(scenes, paper_config(), chunk=chunk)
+    rows = sw.table(traces, paper_config(), "path", transient=MC_TRANSIENT,
+                    T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])
-    rms = np.array([r["rms_tracking_error_m"] for r in rows])
+    rms = [r["rms_tracking_error_m"] for r in rows]
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
-                 collision_rate=float(collided.mean()),
-                 rms_tracking_m={"median": float(np.median(rms)),
-                                 "p95": float(np.percentile(rms, 95)), "max": float(rms.max())},
-                 total_s=time.perf_counter() - t0,
+                 collision_rate=float(collided.mean()), transient_s=MC_TRANSIENT,
+                 rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * int(round(duration / 0.5)) / timing.run_s)
     sw.write_table(rows, out / "monte_carlo", meta)
-    plotting.distribution(out / "monte_carlo_tracking.png", 1e3 * rms,
-                          "RMS tracking error after 5 s [mm]", f"{n} random scenes")
+    plotting.distribution(out / "monte_carlo_tracking.png", [_mm(v) for v in rms],
+                          f"RMS tracking error after {MC_TRANSIENT:g} s [mm]",
+                          f"{n} random scenes")
     plotting.distribution(out / "monte_carlo_clearance.png",
-                          1e3 * np.array([r["min_clearance_m"] for r in rows]),
+                          [_mm(r["min_clearance_m"]) for r in rows],
                           "minimum true clearance [mm]", f"{n} random scenes")
-    log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; RMS tracking median "
-        f"{1e3 * np.median(rms):.1f} mm, p95 {1e3 * np.percentile(rms, 95):.1f} mm; "
-        f"compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s, total "
+    spread = meta["rms_tracking_m"]
+    tracking = (f"RMS tracking median {1e3 * spread['median']:.1f} mm, p95 "
+                f"{1e3 * spread['p95']:.1f} mm" if spread["scenes"] else
+                f"RMS tracking n/a (no sample at t >= {MC_TRANSIENT:g} s)")
+    log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; {tracking}; "
+        f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s, total "
         f"{meta['total_s']:.1f} s")
     return {"rows": rows, "meta": meta}
 
@@ -160,8 +185,13 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
     train = scenarios.random_scenes(1, n_train, duration)
     held_out = scenarios.random_scenes(2, n_eval, duration)
     t0 = time.perf_counter()
-    result = run(train, held_out, paper_config(), steps=steps, learning_rate=learning_rate,
-                 progress=lambda m: log(f"[tune] {m}"))
+    with cache.watch() as w:
+        def progress(m):  # the first step's gradient holds the main compilation
+            log(f"[tune] {m}" + (f" (gradient {w.describe()}, first step)"
+                                 if m.startswith("step 0:") else ""))
+
+        result = run(train, held_out, paper_config(), steps=steps, learning_rate=learning_rate,
+                     progress=progress)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
                       "total_s": time.perf_counter() - t0, "backend": jax.default_backend()}
     write_json(out / "tune.json", result)

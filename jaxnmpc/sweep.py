@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -20,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnmpc import cache, nmpc
 from jaxnmpc import closed_loop as cl
-from jaxnmpc import nmpc
 from jaxnmpc._io import write_csv, write_json
 from jaxnmpc.batching import Timing, map_batched
 from jaxnmpc.params import ArmParams
@@ -131,37 +130,42 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
     rows = []
     for i, (Np, Nc) in enumerate(pairs):
         cfg = dataclasses.replace(config, Np=int(Np), Nc=int(Nc))  # validates, unlike .replace
-        t0 = time.perf_counter()
-        trace, timing = sweep(scenario, cfg, points, **kwargs)
+        with cache.watch() as w:
+            trace, timing = sweep(scenario, cfg, points, **kwargs)
         if progress:
-            progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: compile {timing.compile_s:.1f} s, "
-                     f"run {timing.run_s:.1f} s ({time.perf_counter() - t0:.1f} s)")
-        for row in table(trace, cfg, scenario.mode, points):
+            progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: {w.describe(timing.compile_s)}, "
+                     f"run {timing.run_s:.1f} s ({w.seconds:.1f} s)")
+        for row in table(trace, cfg, scenario.mode, points, T=float(scenario.T)):
             rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
                          "run_s": timing.run_s})
     return rows
 
 
-SCALAR_METRICS = ("rms_tracking_error_m", "max_tracking_error_m", "final_tracking_error_m",
-                  "min_clearance_m", "collision_steps", "min_manipulability", "fallback_steps",
-                  "converged_fraction", "max_predicted_violation",
+# a window's figure is None when the run does not reach it; its window stands beside it
+SCALAR_METRICS = ("transient_s", "rms_tracking_error_m", "max_tracking_error_m",
+                  "final_tracking_error_m", "min_clearance_m", "collision_steps",
+                  "min_manipulability", "fallback_steps", "converged_fraction",
+                  "max_predicted_violation", "nonfinite_steps", "horizon_error_from_step",
                   "max_nn_horizon_error_after_k40_m", "capture_time_s",
                   "rms_distance_after_capture_m")
 
 
 def table(traces: cl.Trace, config: nmpc.NMPCConfig, mode: str,
-          points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0) -> list[dict]:
-    """One tidy row per batch element: the grid values and the closed-loop metrics."""
+          points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0,
+          T: float | None = None) -> list[dict]:
+    """One tidy row per batch element: the grid values and the closed-loop metrics
+    (`closed_loop.metrics`; T the sampling period, needed for one-step runs)."""
     n = traces.t.shape[0]
     rows = []
     for i in range(n):
         tr = jax.tree.map(lambda x, i=i: x[i], traces)
-        m = cl.metrics(tr, config, mode, transient)
+        m = cl.metrics(tr, config, mode, transient, T=T)
         row = {k: float(v[i]) for k, v in (points or {}).items()}
         row.update({k: m[k] for k in SCALAR_METRICS if k in m})
-        row["max_joint_speed_ratio"] = float(np.max(np.asarray(m["max_joint_speed_rad_s"])
-                                                    / np.asarray(m["joint_speed_bound_rad_s"])))
-        row["max_voltage_V"] = float(np.max(m["max_voltage_V"]))
+        row["max_joint_speed_ratio"] = cl.finite_or_none(np.max(
+            np.asarray(m["max_joint_speed_rad_s"], float)
+            / np.asarray(m["joint_speed_bound_rad_s"])))
+        row["max_voltage_V"] = cl.finite_or_none(np.max(np.asarray(m["max_voltage_V"], float)))
         rows.append(row)
     return rows
 
@@ -173,10 +177,12 @@ def write_table(rows: list[dict], stem: Path, meta: dict | None = None) -> None:
 
 
 def pareto_front(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Indices of the points not dominated when minimising x and maximising y, sorted by x."""
+    """Indices of the points not dominated when minimising x and maximising y, sorted by x;
+    a point without both values (NaN) is on no front."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
     order = np.lexsort((-y, x))
     front, best = [], -np.inf
-    for i in order:
+    for i in order[np.isfinite(x[order]) & np.isfinite(y[order])]:
         if y[i] > best:
             front.append(i)
             best = y[i]

@@ -21,3 +21,14 @@ LONGEST_FIRST = ("test_sensitivity.py", "test_closed_loop.py", "test_nmpc_unroll
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache_dir(tmp_path_factory):
+    """The CLI turns JAX's persistent compilation cache on (docs/cache.md): the tests' entries
+    go to a directory of this session, not the user's cache."""
+    mp = pytest.MonkeyPatch()
+    path = tmp_path_factory.mktemp("compilation-cache")
+    mp.setenv("JAXNMPC_CACHE_DIR", str(path))
+    yield path
+    mp.undo()

@@ -1,11 +1,13 @@
 """The command line end to end, and a short closed-loop run through it (small settings)."""
 
-import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_short_runs import finite_or_null, strict
 
 from jaxnmpc import cli
 
@@ -26,7 +28,10 @@ def test_simulate_writes_figures_and_metrics(short_run):
 
 
 def test_short_closed_loop_holds_bounds_and_converges(short_run):
-    m = json.loads((short_run / "rectangle_metrics.json").read_text())
+    m = strict((short_run / "rectangle_metrics.json").read_text())
+    finite_or_null(m)
+    # 6 s: shorter than the transient and than k = 40, so those figures are null (not NaN)
+    assert m["rms_tracking_error_m"] is None and m["max_nn_horizon_error_after_k40_m"] is None
     assert m["fallback_steps"] == 0
     assert max(m["max_voltage_V"]) <= 24.0 + 1e-4
     assert np.all(np.array(m["max_joint_speed_rad_s"]) <= np.array(m["joint_speed_bound_rad_s"]))
@@ -55,3 +60,24 @@ def test_unwritable_out_is_reported_before_computing(tmp_path):
 
 def test_nc_above_np_rejected():
     assert cli.main(["simulate", "--Np", "2", "--Nc", "3"]) == 2
+
+
+
+@settings(max_examples=6, deadline=None)
+@given(Q=st.floats(0.0, 20.0), R=st.floats(0.0, 2.0), d_safe=st.floats(0.0, 0.05),
+       noise=st.floats(0.0, 0.02), seed=st.integers(0, 2**31 - 1),
+       duration=st.floats(5.8, 6.2), hard=st.booleans())
+def test_simulate_flags_property(short_run, tmp_path_factory, Q, R, d_safe, noise, seed,
+                                 duration, hard):
+    """Any numeric flags on a short run: strict JSON, finite or null. Every duration here rounds
+    to short_run's 12 steps and every flag is a traced value, so the closed loop compiled for
+    short_run serves every example (no recompilation)."""
+    out = tmp_path_factory.mktemp("simulate")
+    argv = ["simulate", "--Q", repr(Q), "--R", repr(R), "--d-safe", repr(d_safe), "--noise",
+            repr(noise), "--seed", str(seed), "--duration", repr(duration), "--no-animation",
+            "--out", str(out)] + ([] if hard else ["--no-clearance-constraint"])
+    assert cli.main(argv) == 0
+    m = strict((out / "rectangle_metrics.json").read_text())
+    finite_or_null(m)
+    assert m["rms_tracking_error_m"] is None and m["duration_s"] == pytest.approx(6.0)
+    assert m["compile_s"] == 0.0  # served by the executable compiled for short_run
