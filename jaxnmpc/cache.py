@@ -33,7 +33,8 @@ MIN_COMPILE_S = 0.1
 
 HIT = "/jax/compilation_cache/cache_hits"
 WRITE = "/jax/compilation_cache/cache_misses"  # JAX records it as it writes a new entry
-_events = {HIT: 0, WRITE: 0}
+COMPILE = "/jax/core/compile/backend_compile_duration"  # each XLA compile or cache load
+_events = {HIT: 0, WRITE: 0, COMPILE: 0}
 _lock = threading.Lock()
 _listening = False
 
@@ -58,11 +59,16 @@ def _count(event: str, **kwargs) -> None:
             _events[event] += 1
 
 
+def _count_duration(event: str, duration: float, **kwargs) -> None:
+    _count(event)
+
+
 def _listen() -> None:
     global _listening
     with _lock:
         if not _listening:
             monitoring.register_event_listener(_count)
+            monitoring.register_event_duration_secs_listener(_count_duration)
             _listening = True
 
 
@@ -112,13 +118,12 @@ class Watch:
     frozen when it ends)."""
 
     def __init__(self):
-        with _lock:
-            self._start = (_events[HIT], _events[WRITE], time.perf_counter())
+        self._start = self._now()
         self._end = None
 
     def _now(self):
         with _lock:
-            return _events[HIT], _events[WRITE], time.perf_counter()
+            return _events[HIT], _events[WRITE], _events[COMPILE], time.perf_counter()
 
     def stop(self) -> None:
         self._end = self._now()
@@ -138,9 +143,15 @@ class Watch:
         return self._delta(1)
 
     @property
+    def compilations(self) -> int:
+        """Programs compiled by XLA or loaded from the persistent cache (0: every program
+        the block ran was already compiled in this process)."""
+        return self._delta(2)
+
+    @property
     def seconds(self) -> float:
         """Wall time of the block."""
-        return self._delta(2)
+        return self._delta(3)
 
     @property
     def loaded(self) -> bool:
@@ -153,12 +164,13 @@ class Watch:
         s = self.seconds if seconds is None else seconds
         if self.loaded:
             return f"loaded from cache in {s:.1f} s"
-        if seconds == 0 and not self.hits:
+        if self.compilations == 0:
             return "already compiled in this process"
         return f"compiled in {s:.1f} s"
 
     def __repr__(self):
-        return f"Watch(seconds={self.seconds:.2f}, hits={self.hits}, written={self.written})"
+        return (f"Watch(seconds={self.seconds:.2f}, compilations={self.compilations}, "
+                f"hits={self.hits}, written={self.written})")
 
 
 @contextlib.contextmanager

@@ -105,3 +105,13 @@ def test_no_cache_turns_it_off(argv, tmp_path, monkeypatch, ran):
     assert cli.main(["predictor", "--out", str(tmp_path)]) == 0
     assert cli.main([*argv, "--out", str(tmp_path)]) == 0
     assert ran == [str(tmp_path / "cache"), None]
+
+
+def test_watch_tells_a_compile_from_a_reuse():
+    f = jax.jit(lambda x: x * 2.0 + 1.0)
+    with cache.watch() as first:
+        f(jax.numpy.ones(3)).block_until_ready()
+    with cache.watch() as again:
+        f(jax.numpy.ones(3)).block_until_ready()
+    assert first.compilations >= 1 and again.compilations == 0
+    assert again.describe() == "already compiled in this process"

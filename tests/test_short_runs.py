@@ -110,6 +110,22 @@ def test_nonfinite_values_are_none_and_counted():
     strict(json.dumps(m, allow_nan=False))
 
 
+def test_sweep_table_of_short_traces_is_strict(tmp_path):
+    import jax
+
+    from jaxnmpc import sweep as sw
+
+    traces = jax.tree.map(lambda *x: np.stack(x), synthetic(1), synthetic(1))
+    points = {"Q": np.array([1.0, 2.0])}
+    rows = sw.table(traces, CONFIG, "path", points, T=0.5)
+    assert [r["Q"] for r in rows] == [1.0, 2.0]
+    assert all(r["rms_tracking_error_m"] is None and r["transient_s"] == 10.0 for r in rows)
+    sw.write_table(rows, tmp_path / "t", {"steps": 1})
+    finite_or_null(strict((tmp_path / "t.json").read_text()))
+    assert sw.pareto_front(np.array([np.nan, 1.0, 2.0]), np.array([5.0, 1.0, 2.0])).tolist() \
+        == [1, 2]  # a point without a tracking error is on no front
+
+
 # --- file output ------------------------------------------------------------------------------
 
 def test_json_writer_refuses_nan_and_infinity(tmp_path):
