@@ -294,7 +294,7 @@ def pareto(path, rows, front, title):
         ax.plot(e[front], c[front], "o-", color="C3", label="Pareto front")
         ax.axhline(0.0, color="k", linewidth=0.8)
     else:
-        _note(ax, "no point has both figures\n(the run is shorter than the transient)")
+        _note(ax, "no point has both figures\n(run shorter than the transient, or non-finite)")
     _finish(fig, ax, path, "RMS tracking error after the transient [mm]",
             "minimum true clearance [mm]", title, legend=bool(ok.any()))
 
