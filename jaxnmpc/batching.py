@@ -5,7 +5,9 @@ that axis is split across every device of a 1-D `Mesh` ("batch") with `NamedShar
 that does not divide by the device count (or by the chunk) is padded with copies of its last
 instance, and the padding is dropped from the result. Compiled executables are cached by the
 function, the pytree structure and the shapes, so a second sweep with other values reuses them;
-compile time is measured apart from run time. Multi-host use: docs/scaling.md.
+compile time is measured apart from run time. Several processes (jaxnmpc.distributed): each runs
+its block of the batch on its own devices and every process gets the whole result
+(`process_allgather`); docs/scaling.md.
 """
 
 from __future__ import annotations
@@ -33,13 +35,6 @@ class Timing(NamedTuple):
     run_s: float  # execution and transfer to the host, compilation excluded
 
 
-def initialize_distributed() -> None:
-    """Join a multi-host run configured by the environment (coordinator address, process count
-    and id as `jax.distributed.initialize` reads them); a no-op when already initialised."""
-    if jax.process_count() == 1:
-        jax.distributed.initialize()
-
-
 def batch_size(batch) -> int:
     """The common leading size of every leaf of `batch`; ValueError if they differ."""
     sizes = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(batch)}
@@ -55,19 +50,12 @@ def _key(fn, shared, part, mesh):
             tuple(d.id for d in mesh.devices.flat))
 
 
-def _to_host(tree):
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return multihost_utils.process_allgather(tree, tiled=True)
-    return jax.tree.map(np.asarray, tree)
-
-
 def _local_map(fn, mesh):
-    """vmap over a device's rows; but a loop (`lax.map`) where several CPU devices share the
-    host's thread pool: there batched linear algebra re-enters the pool from inside a device's
-    program and can wait forever for a worker (docs/scaling.md)."""
-    if mesh.devices.size > 1 and mesh.devices.flat[0].platform == "cpu":
+    """vmap over a device's rows; but a loop (`lax.map`) where several CPU devices of one
+    process share its thread pool: there batched linear algebra re-enters the pool from inside a
+    device's program and can wait forever for a worker (docs/scaling.md). Processes have a pool
+    each, so one CPU device per process vmaps."""
+    if len(mesh.local_devices) > 1 and mesh.devices.flat[0].platform == "cpu":
         return lambda shared, rows: jax.lax.map(lambda row: fn(shared, row), rows)
     return jax.vmap(fn, in_axes=(None, 0))
 
@@ -76,22 +64,50 @@ def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
                 devices=None) -> tuple:
     """`vmap(fn, in_axes=(None, 0))(shared, batch)`, sharded over devices and chunked.
 
+    With several processes (jaxnmpc.distributed), process p of P takes the p-th of P equal
+    blocks of the (padded) batch, runs it on its own devices exactly as one process would run
+    that block alone, and `process_allgather` gives every process the whole result. No program
+    spans processes: each compiles the same local program, and the one collective is the final
+    gather (so a block's results equal a one-process run of the same rows, to the bit, when the
+    chunk is the same).
+
     Args:
       fn: a module-level function (it keys the cache) of (shared, one instance of batch).
       shared: pytree passed whole to every instance (replicated on every device).
       batch: pytree whose leaves all have the same leading size B.
-      chunk: instances per compiled call (default: all of them); rounded up to a multiple of
-        the device count.
-      devices: the devices to split across (default: all).
+      chunk: instances per compiled call in each process (default: all of its rows); rounded up
+        to a multiple of its device count.
+      devices: this process's devices to split across (default: all of its local devices).
 
     Returns:
       (outputs as NumPy arrays with leading size B, Timing).
     """
     n = batch_size(batch)
-    mesh = Mesh(np.asarray(jax.devices() if devices is None else devices), ("batch",))
-    d = mesh.devices.size
     if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"chunk: expected an int >= 1, got {chunk!r}")
+    devices = jax.local_devices() if devices is None else list(devices)
+    p, processes = jax.process_index(), jax.process_count()
+    block = math.ceil(n / processes)
+    idx = np.minimum(np.arange(p * block, (p + 1) * block), n - 1)  # pad: the last instance
+    mine = jax.tree.map(lambda x: np.asarray(x)[idx], batch)
+    out, d, padded, size, compile_s, run_s = _map_local(fn, shared, mine, chunk, devices)
+    if processes > 1:
+        from jax.experimental import multihost_utils
+
+        t0 = time.perf_counter()
+        out = jax.tree.map(lambda x: x[:n],
+                           multihost_utils.process_allgather(out, tiled=True))
+        run_s += time.perf_counter() - t0
+        padded = padded * processes
+    return out, Timing(d * processes, processes, n, padded, size, compile_s, run_s)
+
+
+def _map_local(fn, shared, batch, chunk, devices):
+    """map_batched on this process's devices alone: (outputs, devices, padded, chunk,
+    compile_s, run_s)."""
+    n = batch_size(batch)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    d = mesh.devices.size
     size = math.ceil(min(chunk or n, n) / d) * d
     total = math.ceil(n / size) * size
     idx = np.minimum(np.arange(total), n - 1)  # pad with copies of the last instance
@@ -112,7 +128,7 @@ def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
             _EXECUTABLES[key] = jax.jit(local).lower(shared, part).compile()
             compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        outputs.append(_to_host(_EXECUTABLES[key](shared, part)))
+        outputs.append(jax.tree.map(np.asarray, _EXECUTABLES[key](shared, part)))
         run_s += time.perf_counter() - t0
     out = jax.tree.map(lambda *x: np.concatenate(x)[:n], *outputs)
-    return out, Timing(d, jax.process_count(), n, total, size, compile_s, run_s)
+    return out, d, total, size, compile_s, run_s

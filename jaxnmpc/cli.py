@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,9 +22,8 @@ def _out_dir(value: str) -> Path:
     path = Path(value)
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("")
-        probe.unlink()
+        # a probe of its own: processes of one run may check a shared --out at the same time
+        tempfile.TemporaryFile(dir=path).close()
     except OSError as e:
         raise argparse.ArgumentTypeError(f"--out {value}: not writable ({e.strerror})") from e
     return path
@@ -316,11 +316,44 @@ def _pairs(value):
     return pairs
 
 
+def _distributed_settings(args):
+    from jaxnmpc import distributed
+
+    return distributed.settings(args.coordinator, args.num_processes, args.process_id,
+                                args.init_timeout, args.heartbeat_timeout, args.shutdown_timeout)
+
+
 def _distributed(args):
     if getattr(args, "distributed", False):
-        from jaxnmpc.batching import initialize_distributed
+        import jax
 
-        initialize_distributed()
+        from jaxnmpc import distributed
+
+        s = _distributed_settings(args)
+        _log(f"[distributed] {s.describe()} joining via {s.coordinator or 'detection'} "
+             f"(timeouts: initialization {s.init_timeout} s, heartbeat {s.heartbeat_timeout} s)")
+        distributed.initialize(s)
+        i, n = distributed.process()
+        _log(f"[distributed] process {i} of {n} joined; devices: {len(jax.local_devices())} "
+             f"here, {len(jax.devices())} in all")
+
+
+def _distributed_flags(p):
+    """--distributed and how to join; each flag falls back to its environment variable."""
+    from jaxnmpc.distributed import ENV, Settings
+
+    p.add_argument("--distributed", action="store_true",
+                   help="join a multi-process run (jax.distributed) first; docs/scaling.md")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help=f"process 0's address (default ${ENV['coordinator']} or detected)")
+    p.add_argument("--num-processes", type=_positive(int), default=None,
+                   help=f"default ${ENV['num_processes']} or detected")
+    p.add_argument("--process-id", type=int, default=None,
+                   help=f"0..N-1 (default ${ENV['process_id']} or detected)")
+    for name in ("init", "heartbeat", "shutdown"):
+        p.add_argument(f"--{name}-timeout", type=_positive(int), default=None, metavar="S",
+                       help=f"seconds (default ${ENV[name + '_timeout']} or "
+                            f"{getattr(Settings, name + '_timeout')})")
 
 
 def cmd_sweep(args):
@@ -413,8 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--pairs", type=_pairs, default=None, help="Np:Nc,... (horizons)")
     swp.add_argument("--duration", type=_positive(float), default=None)
     swp.add_argument("--chunk", type=_positive(int), default=None, help="points per call")
-    swp.add_argument("--distributed", action="store_true",
-                     help="jax.distributed.initialize() from the environment first")
+    _distributed_flags(swp)
     swp.add_argument("--out", type=_out_dir, default=Path("out"))
     swp.set_defaults(func=cmd_sweep)
 
@@ -431,7 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--duration", type=_positive(float), default=30.0)
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--chunk", type=_positive(int), default=None)
-    mc.add_argument("--distributed", action="store_true")
+    _distributed_flags(mc)
     mc.add_argument("--out", type=_out_dir, default=Path("out"))
     mc.set_defaults(func=cmd_monte_carlo)
 
@@ -441,7 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     tun.add_argument("--duration", type=_positive(float), default=20.0)
     tun.add_argument("--steps", type=_positive(int), default=10)
     tun.add_argument("--learning-rate", type=_positive(float), default=0.15)
-    tun.add_argument("--distributed", action="store_true")
+    _distributed_flags(tun)
     tun.add_argument("--out", type=_out_dir, default=Path("out"))
     tun.set_defaults(func=cmd_tune)
 
@@ -462,6 +494,18 @@ def main(argv=None) -> int:
     if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
         print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
         return 2
+    if getattr(args, "distributed", False):
+        from jaxnmpc import distributed
+
+        try:
+            s = _distributed_settings(args)
+        except distributed.DistributedError as e:
+            print(f"jaxnmpc: error: {e}", file=sys.stderr)
+            return 2
+        if not distributed.is_worker():  # the runtime's failures abort: watch from outside
+            return distributed.supervise(sys.argv[1:] if argv is None else argv, s)
+        distributed.run_worker(lambda: args.func(args))
+        return 0
     args.func(args)
     return 0
 

@@ -40,8 +40,19 @@ def scene(name: str, duration: float | None = None):
 
 def _meta(timing, **extra) -> dict:
     return {"devices": timing.devices, "processes": timing.processes,
-            "backend": jax.default_backend(), "compile_s": timing.compile_s,
-            "run_s": timing.run_s, "batch": timing.batch, "padded": timing.padded, **extra}
+            "written_by_process": jax.process_index(), "backend": jax.default_backend(),
+            "compile_s": timing.compile_s, "run_s": timing.run_s, "batch": timing.batch,
+            "padded": timing.padded, **extra}
+
+
+def _writes(log: Callable[[str], None], tag: str) -> bool:
+    """True in the process that writes the files (process 0 of a multi-process run, where every
+    process holds the same gathered results); the others say so in one line."""
+    if jax.process_index() == 0:
+        return True
+    log(f"[{tag}] process {jax.process_index()} of {jax.process_count()}: results gathered; "
+        "process 0 writes the files")
+    return False
 
 
 def _peak_rss_gb() -> float:
@@ -61,15 +72,17 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
     rows = sw.table(traces, paper_config(), s.mode, points)
     meta = _meta(timing, scenario=scenario, steps=s.steps,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
-    sw.write_table(rows, out / "sweep_weights", meta)
-    plotting.heatmap(out / "sweep_weights_tracking.png", rows, "Q", "R", "rms_tracking_error_m",
-                     f"{scenario}: RMS tracking error after 10 s", 1e3, "[mm]")
-    plotting.heatmap(out / "sweep_weights_clearance.png", rows, "Q", "R", "min_clearance_m",
-                     f"{scenario}: minimum true clearance", 1e3, "[mm]")
-    e = np.array([r["rms_tracking_error_m"] for r in rows])
-    c = np.array([r["min_clearance_m"] for r in rows])
-    plotting.pareto(out / "sweep_weights_pareto.png", rows, sw.pareto_front(e, c),
-                    f"{scenario}: tracking against clearance over Q x R")
+    if _writes(log, "sweep"):
+        sw.write_table(rows, out / "sweep_weights", meta)
+        plotting.heatmap(out / "sweep_weights_tracking.png", rows, "Q", "R",
+                         "rms_tracking_error_m", f"{scenario}: RMS tracking error after 10 s",
+                         1e3, "[mm]")
+        plotting.heatmap(out / "sweep_weights_clearance.png", rows, "Q", "R", "min_clearance_m",
+                         f"{scenario}: minimum true clearance", 1e3, "[mm]")
+        e = np.array([r["rms_tracking_error_m"] for r in rows])
+        c = np.array([r["min_clearance_m"] for r in rows])
+        plotting.pareto(out / "sweep_weights_pareto.png", rows, sw.pareto_front(e, c),
+                        f"{scenario}: tracking against clearance over Q x R")
     log(f"[sweep] compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s "
         f"({meta['scenario_steps_per_s']:.0f} scenario-steps/s on {timing.devices} device(s))")
     return {"rows": rows, "meta": meta}
@@ -83,9 +96,11 @@ def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
     rows = sw.horizons(s, paper_config(), pairs, progress=log)
     for r in rows:
         r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
-    sw.write_table(rows, out / "sweep_horizons", {"scenario": scenario, "steps": s.steps,
-                                                  "backend": jax.default_backend()})
-    plotting.horizons(out / "sweep_horizons.png", rows, f"{scenario}: horizons")
+    if _writes(log, "sweep"):
+        sw.write_table(rows, out / "sweep_horizons", {
+            "scenario": scenario, "steps": s.steps, "backend": jax.default_backend(),
+            "processes": jax.process_count(), "written_by_process": jax.process_index()})
+        plotting.horizons(out / "sweep_horizons.png", rows, f"{scenario}: horizons")
     return {"rows": rows}
 
 
@@ -139,12 +154,13 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
                                  "p95": float(np.percentile(rms, 95)), "max": float(rms.max())},
                  total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * int(round(duration / 0.5)) / timing.run_s)
-    sw.write_table(rows, out / "monte_carlo", meta)
-    plotting.distribution(out / "monte_carlo_tracking.png", 1e3 * rms,
-                          "RMS tracking error after 5 s [mm]", f"{n} random scenes")
-    plotting.distribution(out / "monte_carlo_clearance.png",
-                          1e3 * np.array([r["min_clearance_m"] for r in rows]),
-                          "minimum true clearance [mm]", f"{n} random scenes")
+    if _writes(log, "monte-carlo"):
+        sw.write_table(rows, out / "monte_carlo", meta)
+        plotting.distribution(out / "monte_carlo_tracking.png", 1e3 * rms,
+                              "RMS tracking error after 5 s [mm]", f"{n} random scenes")
+        plotting.distribution(out / "monte_carlo_clearance.png",
+                              1e3 * np.array([r["min_clearance_m"] for r in rows]),
+                              "minimum true clearance [mm]", f"{n} random scenes")
     log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; RMS tracking median "
         f"{1e3 * np.median(rms):.1f} mm, p95 {1e3 * np.percentile(rms, 95):.1f} mm; "
         f"compile {timing.compile_s:.1f} s, run {timing.run_s:.1f} s, total "
@@ -163,9 +179,12 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
     result = run(train, held_out, paper_config(), steps=steps, learning_rate=learning_rate,
                  progress=lambda m: log(f"[tune] {m}"))
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
-                      "total_s": time.perf_counter() - t0, "backend": jax.default_backend()}
-    write_json(out / "tune.json", result)
-    plotting.tuning(out / "tune.png", result["history"], "weight tuning on random scenes")
+                      "total_s": time.perf_counter() - t0, "backend": jax.default_backend(),
+                      "processes": jax.process_count(),
+                      "written_by_process": jax.process_index()}
+    if _writes(log, "tune"):
+        write_json(out / "tune.json", result)
+        plotting.tuning(out / "tune.png", result["history"], "weight tuning on random scenes")
     for k in ("preset", "grid_best", "tuned"):
         r = result[k]
         log(f"[tune] {k:9s} Q={r['Q']:.3g} R={r['R']:.3g}: held-out objective "
