@@ -153,8 +153,10 @@ def test_a_lone_process_fails_within_the_initialization_timeout(procs, tmp_path,
     assert not (tmp_path / "out" / "monte_carlo.json").exists()
 
 
-@pytest.mark.parametrize("victim", [1, 0])
-def test_a_dead_peer_ends_the_run_within_the_heartbeat_timeout(procs, tmp_path, victim):
+@pytest.mark.parametrize("victim, how", [(1, "SIGTERM"), (0, "SIGKILL")])
+def test_a_dead_peer_ends_the_run_within_the_heartbeat_timeout(procs, tmp_path, victim, how):
+    """Process 1 stopped as a scheduler stops it (SIGTERM to the CLI, passed to its worker), or
+    process 0, the coordinator, killed outright with its worker."""
     heartbeat = 10
     port = _free_port()
     for i in range(2):
@@ -162,8 +164,14 @@ def test_a_dead_peer_ends_the_run_within_the_heartbeat_timeout(procs, tmp_path, 
                               *_dist_args(i, 2, port, tmp_path / f"p{i}", heartbeat=heartbeat)])
     for i in range(2):  # both joined and past scene generation: compiling, mid-run
         procs.wait_for(f"p{i}", "random scenes of 4 s generated", START_BOUND_S)
-    procs.kill(f"p{victim}")
     t0 = time.monotonic()
+    if how == "SIGKILL":
+        procs.kill(f"p{victim}")
+    else:
+        procs.procs[f"p{victim}"].send_signal(signal.SIGTERM)
+        assert procs.wait(f"p{victim}", heartbeat + START_BOUND_S) == 1
+        assert _last_line(procs.log(f"p{victim}")) == (
+            f"jaxnmpc: error: process {victim} of 2: stopped by SIGTERM; its log is above")
     survivor = f"p{1 - victim}"
     rc = procs.wait(survivor, heartbeat + START_BOUND_S)
     log = procs.log(survivor)
