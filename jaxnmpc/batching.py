@@ -90,21 +90,20 @@ def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
     block = math.ceil(n / processes)
     idx = np.minimum(np.arange(p * block, (p + 1) * block), n - 1)  # pad: the last instance
     mine = jax.tree.map(lambda x: np.asarray(x)[idx], batch)
-    out, d, padded, size, compile_s, run_s = _map_local(fn, shared, mine, chunk, devices)
-    if processes > 1:
-        from jax.experimental import multihost_utils
+    out, timing = _map_local(fn, shared, mine, chunk, devices)
+    if processes == 1:
+        return out, timing
+    from jax.experimental import multihost_utils
 
-        t0 = time.perf_counter()
-        out = jax.tree.map(lambda x: x[:n],
-                           multihost_utils.process_allgather(out, tiled=True))
-        run_s += time.perf_counter() - t0
-        padded = padded * processes
-    return out, Timing(d * processes, processes, n, padded, size, compile_s, run_s)
+    t0 = time.perf_counter()
+    out = jax.tree.map(lambda x: x[:n], multihost_utils.process_allgather(out, tiled=True))
+    return out, timing._replace(devices=timing.devices * processes, processes=processes,
+                                batch=n, padded=timing.padded * processes,
+                                run_s=timing.run_s + time.perf_counter() - t0)
 
 
-def _map_local(fn, shared, batch, chunk, devices):
-    """map_batched on this process's devices alone: (outputs, devices, padded, chunk,
-    compile_s, run_s)."""
+def _map_local(fn, shared, batch, chunk, devices) -> tuple:
+    """map_batched on these devices of this process alone: (outputs, Timing)."""
     n = batch_size(batch)
     mesh = Mesh(np.asarray(devices), ("batch",))
     d = mesh.devices.size
@@ -131,4 +130,4 @@ def _map_local(fn, shared, batch, chunk, devices):
         outputs.append(jax.tree.map(np.asarray, _EXECUTABLES[key](shared, part)))
         run_s += time.perf_counter() - t0
     out = jax.tree.map(lambda *x: np.concatenate(x)[:n], *outputs)
-    return out, d, total, size, compile_s, run_s
+    return out, Timing(d, 1, n, total, size, compile_s, run_s)

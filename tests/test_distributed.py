@@ -135,6 +135,44 @@ def test_two_processes_match_one_and_only_process_0_writes(procs, tmp_path):
         _assert_same_row(g, w)
 
 
+GATHER = """
+import json, sys
+import numpy as np
+from jaxnmpc import distributed
+from jaxnmpc.batching import map_batched
+distributed.initialize(distributed.settings(sys.argv[1], 2, int(sys.argv[2]), 60, 30))
+
+def f(scale, row):
+    return {"y": scale * row["x"] + row["k"], "k": row["k"]}
+
+batch = {"x": np.arange(5.0, dtype=np.float32), "k": np.arange(5, dtype=np.int32) * 10}
+out, t = map_batched(f, np.float32(3), batch, chunk=2)
+print("RESULT" + json.dumps({"y": out["y"].tolist(), "k": out["k"].tolist(), **t._asdict()}))
+"""
+
+
+def test_map_batched_over_two_processes_gathers_every_row_in_order():
+    """5 rows over 2 processes (a padded block of 3 each, in calls of 2): every process gets
+    all 5, in order, and the Timing counts both processes."""
+    port = _free_port()
+    runs = [subprocess.Popen([sys.executable, "-c", GATHER, f"127.0.0.1:{port}", str(i)],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             env=_env(), start_new_session=True) for i in range(2)]
+    try:
+        logs = [r.communicate(timeout=START_BOUND_S)[0] for r in runs]
+    finally:
+        for r in runs:
+            if r.poll() is None:
+                os.killpg(r.pid, signal.SIGKILL)
+    for r, log in zip(runs, logs, strict=True):
+        assert r.returncode == 0, log[-3000:]
+        res = json.loads(next(x for x in log.splitlines() if x.startswith("RESULT"))[6:])
+        assert res["y"] == [3.0 * x + 10 * x for x in range(5)]
+        assert res["k"] == [10 * x for x in range(5)]
+        assert (res["devices"], res["processes"], res["batch"], res["padded"], res["chunk"]) \
+            == (2, 2, 5, 8, 2)
+
+
 @pytest.mark.parametrize("pid", [0, 1])
 def test_a_lone_process_fails_within_the_initialization_timeout(procs, tmp_path, pid):
     """Process 0 alone waits for peers that never come; process 1 alone for a coordinator."""
