@@ -59,6 +59,8 @@ def _run(name: str, commands: list[tuple[str, list[str], dict]], out: Path) -> d
         if p.returncode != 0:
             raise SystemExit(f"[{name}] failed (status {p.returncode}):\n{log[-3000:]}")
     meta = json.loads((out / "monte_carlo.json").read_text())["meta"]
+    print(f"[{name}] compile {meta['compile_s']:.1f} s, run {meta['run_s']:.2f} s, "
+          f"load average {_load()}", flush=True)
     return {**meta, "wall_s": time.perf_counter() - t0}
 
 
