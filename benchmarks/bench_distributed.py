@@ -9,6 +9,8 @@ read from process 0's JSON. The load average before and after is printed: on a s
 the figures are only as good as the idle cores.
 
 Run: python benchmarks/bench_distributed.py [--scenes 64] [--duration 10] [--cores 0,1]
+(a duration of more than 5 s: the table's tracking errors start after a 5-s transient, and the
+Monte-Carlo figures need some). Each configuration compiles its own program (~35-60 s here).
 """
 
 from __future__ import annotations

@@ -113,8 +113,8 @@ def initialize(s: Settings) -> None:
     if xla_bridge.backends_are_initialized():
         raise DistributedError("initialize: JAX has already started its backend in this "
                                "process; join the run before any JAX computation")
-    # Without cross-process collectives a CPU backend cannot run a mesh that spans processes;
-    # GPUs and TPUs bring their own (NCCL, ICI), so this touches CPUs only.
+    # The gather of the results is a collective across processes: on CPUs it needs gloo (GPUs
+    # and TPUs bring NCCL and ICI, so this touches CPUs only).
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     # JAX's preemption service takes over SIGTERM (for checkpoint-at-sync-point code, which
     # this is not): with it a scheduler's SIGTERM would be ignored and the process run on.
