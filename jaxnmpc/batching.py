@@ -31,7 +31,8 @@ class Timing(NamedTuple):
     batch: int  # instances asked for
     padded: int  # instances run, padding included
     chunk: int  # instances per compiled call
-    compile_s: float  # compilation, 0 when a cached executable served
+    compile_s: float  # compilation, 0 when a cached executable served (several processes:
+    #                   and the wait for the slowest to compile)
     run_s: float  # execution and transfer to the host, compilation excluded
 
 
@@ -116,7 +117,7 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
 
     compile_s = run_s = 0.0
     outputs = []
-    for start in range(0, total, size):
+    for start in range(0, total, size):  # every part has the same shapes: one executable
         part = jax.device_put(jax.tree.map(lambda x, s=start: x[s: s + size], host), rows)
         key = _key(fn, shared, part, mesh)
         if key not in _EXECUTABLES:
@@ -125,6 +126,14 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
             local = jax.shard_map(_local_map(fn, mesh), mesh=mesh,
                                   in_specs=(P(), P("batch")), out_specs=P("batch"), check_vma=False)
             _EXECUTABLES[key] = jax.jit(local).lower(shared, part).compile()
+            compile_s += time.perf_counter() - t0
+        if start == 0 and jax.process_count() > 1:
+            # the processes compile apart, one sooner than another: start running together,
+            # so that the run time is the run and not the wait for the slowest compile
+            from jax.experimental import multihost_utils
+
+            t0 = time.perf_counter()
+            multihost_utils.sync_global_devices("jaxnmpc.batching: compiled")
             compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         outputs.append(jax.tree.map(np.asarray, _EXECUTABLES[key](shared, part)))
