@@ -26,7 +26,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+# One thread per XLA: no multi-threaded Eigen. (`intra_op_parallelism_threads=1` is a TensorFlow
+# option, not an XLA flag: in XLA_FLAGS it makes XLA ignore every flag after it.)
+ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 BOUND_S = 1800  # a run that takes longer than this has hung
 
 
