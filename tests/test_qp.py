@@ -1,0 +1,54 @@
+"""The elastic box QP (jaxnmpc/qp.py) against SciPy's SLSQP on the same problem, written with
+its elastic slacks as explicit variables."""
+
+import jax
+import numpy as np
+import pytest
+import scipy.optimize as so
+
+from jaxnmpc import qp
+
+N, M = 8, 45  # the NMPC's sizes: 2 moves x 4 voltages, 5 steps x 9 constraints
+solve = jax.jit(lambda *a: qp.solve(*a, iterations=12))
+
+
+def problem(rng, feasible):
+    A = rng.normal(size=(N, N))
+    H = A @ A.T + 0.1 * np.eye(N)
+    G = rng.normal(size=(M, N))
+    h = rng.uniform(0.1, 1.0, M) if feasible else rng.uniform(-3.0, 1.0, M)
+    return (H, 3 * rng.normal(size=N), G, h, -rng.uniform(0.5, 2, N), rng.uniform(0.5, 2, N),
+            np.full(M, 5.0))
+
+
+def reference(H, g, G, h, lo, hi, nu):
+    """min 1/2 x'Hx + g'x + nu't  s.t.  Gx - t <= h, t >= 0, lo <= x <= hi, by SLSQP."""
+    def f(y):
+        return 0.5 * y[:N] @ H @ y[:N] + g @ y[:N] + nu @ y[N:]
+
+    r = so.minimize(f, np.concatenate([np.zeros(N), np.maximum(-h, 0) + 1]),
+                    jac=lambda y: np.concatenate([H @ y[:N] + g, nu]), method="SLSQP",
+                    bounds=list(zip(lo, hi, strict=True)) + [(0, None)] * M,
+                    constraints=[{"type": "ineq", "fun": lambda y: h - G @ y[:N] + y[N:],
+                                  "jac": lambda y: np.hstack([-G, np.eye(M)])}],
+                    options={"maxiter": 500, "ftol": 1e-14})
+    return r.fun
+
+
+@pytest.mark.parametrize("feasible", [True, False])
+def test_matches_slsqp_and_satisfies_kkt(feasible):
+    rng = np.random.default_rng(int(feasible))
+    for _ in range(8):
+        H, g, G, h, lo, hi, nu = P = problem(rng, feasible)
+        sol = solve(*P)
+        x, z = np.asarray(sol.x), np.asarray(sol.z)
+        ours = 0.5 * x @ H @ x + g @ x + nu @ np.maximum(G @ x - h, 0.0)
+        ref = reference(*P)
+        assert ours <= ref + 1e-6 * max(1.0, abs(ref))
+        assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)
+        assert np.all(z >= -1e-9) and np.all(z <= nu + 1e-6)
+        # stationarity on the coordinates strictly inside the box
+        inside = (x > lo + 1e-6) & (x < hi - 1e-6)
+        np.testing.assert_allclose((H @ x + g + G.T @ z)[inside], 0.0, atol=1e-6)
+        if feasible:  # the penalty exceeds the multipliers: the hard constraints hold
+            assert np.all(G @ x <= h + 1e-7)
