@@ -241,6 +241,7 @@ DAMPING_GROWTH = 4.0  # Levenberg damping factor after a poor model (divided aft
 DAMPING_MIN = 1e-3  # the damping set by the first poor model, relative to the QP's diagonal
 PENALTY_GROWTH = 10.0  # the l1 price's growth after a QP that kept a violation
 PENALTY_MAX = 1e4  # its cap, relative to the first price (an infeasible QP keeps raising it)
+SNAP = 1e-5  # voltages this close to a bound (in half voltage ranges) are put on it
 ACTIVE_MULTIPLIER = 1e-6  # a constraint counts as active for the derivative above this [scaled]
 
 
@@ -253,7 +254,6 @@ class Problem(NamedTuple):
 
 
 class _Linearisation(NamedTuple):
-    pred: Prediction  # the prediction at U
     c: jax.Array  # (Np, 9) constraints at U
     merit: jax.Array  # () l1 merit at U
     grad: jax.Array  # (n,) gradient of the cost, n = Nc * 4, in scaled voltages
@@ -300,8 +300,7 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
     # (n, ...) sensitivities to the scaled voltages u = U / vs
     to_scaled = lambda d: jnp.moveaxis(  # noqa: E731
         d.reshape(*d.shape[:-2], n) * vs.reshape((1,) * (d.ndim - 2) + (n,)), -1, 0)
-    dpred = Prediction(states=None, tip=to_scaled(d_tip), dp=None, do=to_scaled(d_do))
-    dc = to_scaled(d_c)
+    d_tip, d_do, dc = to_scaled(d_tip), to_scaled(d_do), to_scaled(d_c)
     # The tracking term tau(D_p) of each step is a cone in the tip error e: its exact curvature
     # along e is tiny, so a Newton step overshoots by ~1 m. Its model instead majorises
     # S = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least squares
@@ -318,11 +317,11 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
     h_do = -g_do  # the obstacle term is convex in D_o
     move = lambda u: _move_cost(config, (u * vs).reshape(U.shape))  # noqa: E731
     u0 = U.reshape(-1) / vs
-    grad = (jnp.einsum("kjd,jd->k", dpred.tip, g_tip) + dpred.do @ g_do
+    grad = (jnp.einsum("kjd,jd->k", d_tip, g_tip) + d_do @ g_do
             + jax.grad(move)(u0))
-    hess = (jnp.einsum("kjd,jde,lje->kl", dpred.tip, h_tip, dpred.tip)
-            + jnp.einsum("kj,j,lj->kl", dpred.do, h_do, dpred.do) + jax.hessian(move)(u0))
-    return _Linearisation(pred=pred, c=c, merit=_merit(config, pred, U, penalty), grad=grad,
+    hess = (jnp.einsum("kjd,jde,lje->kl", d_tip, h_tip, d_tip)
+            + jnp.einsum("kj,j,lj->kl", d_do, h_do, d_do) + jax.hessian(move)(u0))
+    return _Linearisation(c=c, merit=_merit(config, pred, U, penalty), grad=grad,
                           hess=0.5 * (hess + hess.T), jac_c=dc.reshape(n, -1).T)
 
 
@@ -412,14 +411,18 @@ def _at_solution_jvp(primals, tangents):
     config, params, problem = data
     n, m = U.size, lam.size
 
-    def grad_and_c(data, U):
+    def c_of(data, U):
+        config, params, problem = data
+        return constraints(config, predict(config, params, U, *problem)).reshape(-1)
+
+    def grad_and_c(data):
         config, params, problem = data
         g = jax.grad(_lagrangian, argnums=2)(config, params, U, problem, lam)
-        return g.reshape(-1), constraints(config, predict(config, params, U, *problem)).reshape(-1)
+        return g.reshape(-1), c_of(data, U)
 
-    _, (dg, dc) = jax.jvp(lambda d: grad_and_c(d, U), (data,), (ddata,))
+    _, (dg, dc) = jax.jvp(grad_and_c, (data,), (ddata,))
     H = jax.hessian(_lagrangian, argnums=2)(config, params, U, problem, lam).reshape(n, n)
-    J = jax.jacfwd(lambda U: grad_and_c(data, U)[1])(U).reshape(m, n)
+    J = jax.jacfwd(lambda U: c_of(data, U))(U).reshape(m, n)
     lo, hi = _box(config, U.dtype)
     u = U.reshape(-1)
     free = (u > lo.reshape(-1)) & (u < hi.reshape(-1))
@@ -494,9 +497,6 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
         violation=jnp.where(ok, violation, jnp.inf),
         multipliers=jnp.where(ok, state.multipliers, lam0), step_norm=state.step_norm,
         iterations=state.iterations, converged=ok & state.done, fallback=~ok)
-
-
-SNAP = 1e-5  # voltages this close to a bound (in half voltage ranges) are put on it
 
 
 def _snap_to_box(config: NMPCConfig, U):
