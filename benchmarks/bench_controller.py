@@ -26,8 +26,8 @@ from _timing import machine
 from jaxnmpc import closed_loop as cl
 from jaxnmpc import controller, dynamics, nmpc, scenarios
 from jaxnmpc import predictor as pr
+from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
-from jaxnmpc.studies import paper_config
 
 
 def f32(tree):
@@ -50,7 +50,7 @@ def interleaved(fns: dict, calls: int) -> dict:
 
 
 def step_against_parts(calls: int, warm_samples: int = 40):
-    params, config = f32(ArmParams.paper()), f32(paper_config())
+    params, config = f32(ArmParams.paper()), f32(NMPCConfig.paper())
     scene = f32(scenarios.rectangle(duration=0.5 * (warm_samples + 1)))
     world = controller.World.from_scenario(scene)
     Np = config.Np
@@ -93,7 +93,7 @@ def step_against_parts(calls: int, warm_samples: int = 40):
 def plants(duration: float):
     from jaxnmpc import mujoco_plant
 
-    params, config = f32(ArmParams.paper()), f32(paper_config())
+    params, config = f32(ArmParams.paper()), f32(NMPCConfig.paper())
     scene = f32(scenarios.rectangle(duration=duration))
     key = jax.random.PRNGKey(0)
     t0 = time.perf_counter()

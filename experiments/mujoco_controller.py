@@ -6,12 +6,13 @@ import jax.numpy as jnp
 import mujoco
 
 from jaxnmpc import controller, mujoco_plant, scenarios
+from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
-from jaxnmpc.studies import paper_config
 
 
 def main():
-    params, config, scene = ArmParams.paper(), paper_config(), scenarios.rectangle(duration=30.0)
+    params, config = ArmParams.paper(), NMPCConfig.paper()
+    scene = scenarios.rectangle(duration=30.0)
     model = mujoco.MjModel.from_xml_path(str(mujoco_plant.ARM_ASSET))
     data = mujoco.MjData(model)
     data.qpos[:] = scene.q0

@@ -26,8 +26,8 @@ from jaxnmpc import nmpc, scenarios
 from jaxnmpc import predictor as pr
 from jaxnmpc._io import write_json
 from jaxnmpc.geometry import Obstacles, Sphere
+from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
-from jaxnmpc.studies import paper_config
 
 FEASIBLE = 1e-3  # [rad/s or m] largest violation that counts as feasible
 
@@ -288,7 +288,7 @@ def closed_loop_throughput(batches: dict, steps=10, log=print) -> list[dict]:
         with jax.enable_x64(dtype == "float64"):
             for B in sizes:
                 scenes, _, _ = scenarios.random_scenes(0, B, duration=steps * 0.5)
-                config = paper_config()
+                config = NMPCConfig.paper()
                 trace, timing = sweep.monte_carlo(scenes, config)
                 _, again = sweep.monte_carlo(scenes, config)  # cached: the run alone
                 rows.append({"dtype": dtype, "batch": B, "compile_s": timing.compile_s,
@@ -303,10 +303,10 @@ _SCALEOUT = """
 import json, sys, time
 import jax
 from jaxnmpc import scenarios, sweep
-from jaxnmpc.studies import paper_config
+from jaxnmpc.nmpc import NMPCConfig
 scenes, _, _ = scenarios.random_scenes(0, int(sys.argv[1]), duration=float(sys.argv[2]))
-_, first = sweep.monte_carlo(scenes, paper_config())
-_, again = sweep.monte_carlo(scenes, paper_config())
+_, first = sweep.monte_carlo(scenes, NMPCConfig.paper())
+_, again = sweep.monte_carlo(scenes, NMPCConfig.paper())
 print("RESULT" + json.dumps(dict(devices=again.devices, compile_s=first.compile_s,
                                  run_s=again.run_s)))
 """
@@ -363,7 +363,7 @@ def growth(pairs, log=print) -> list[dict]:
     params = _f32(ArmParams.paper())
     rows = []
     for Np, Nc in pairs:
-        config = _f32(paper_config(Np=Np, Nc=Nc))
+        config = _f32(NMPCConfig.paper(Np=Np, Nc=Nc))
         x0, desired, obstacles = _toy(params, Np)
         solve = jax.jit(nmpc.solve)
         t0 = time.perf_counter()
@@ -428,7 +428,7 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
     info = {"machine": machine(), "quick": quick, "plan": {**plan, "sections": sections}}
     log(f"[bench] {info['machine']['cpu']}, {info['machine']['cores']} cores, "
         f"{info['machine']['backend']}")
-    config = _f32(paper_config())
+    config = _f32(NMPCConfig.paper())
     res = {"machine": info}
     if "compare" in sections:
         x0, desired, obstacles, step_s = harvest(plan["problems"], config, log)

@@ -7,6 +7,7 @@ Plotting, timing and file output live here, outside every jitted function.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -17,7 +18,7 @@ import numpy as np
 
 from jaxnmpc import cache
 from jaxnmpc._io import write_json
-from jaxnmpc.studies import PAPER_WEIGHTS, paper_config
+from jaxnmpc.nmpc import NMPCConfig
 
 
 def _out_dir(value: str) -> Path:
@@ -45,6 +46,10 @@ def _positive(kind):
 
 
 SAMPLING_PERIOD = 0.5  # [s] T of every scene the CLI builds
+# The defaults of NMPCConfig.paper(), read without building arrays (jax must not start before a
+# multi-process run has initialised it).
+PAPER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(NMPCConfig)}
+SETTINGS = ("Np", "Nc", "T", "Q", "R", "clearance_constraint", "d_safe")
 
 
 def _duration(value):
@@ -213,13 +218,19 @@ def _summary(results: dict) -> str:
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, width, strict=True)) for r in rows)
 
 
+def _settings(config) -> dict:
+    """The controller settings a metrics file records."""
+    return {name: float(getattr(config, name)) if name not in ("Np", "Nc")
+            else getattr(config, name) for name in SETTINGS}
+
+
 def cmd_paper(args):
     from jaxnmpc import scenarios
 
     out = args.out
     t0 = time.perf_counter()
     results = {}
-    config = paper_config(Np=args.Np, Nc=args.Nc)
+    config = NMPCConfig.paper(Np=args.Np, Nc=args.Nc)
     scenes = {"rectangle": scenarios.rectangle(duration=args.duration_rectangle),
               "moving_target": scenarios.moving_target(duration=args.duration_target)}
     for name, scene in scenes.items():
@@ -228,8 +239,7 @@ def cmd_paper(args):
     _log("[predictor] Figs. 8-9: predictor accuracy and training time ...")
     results_pred = run_predictor(out, steps=args.predictor_steps)
     write_json(out / "metrics.json", {"experiments": results, "predictor": results_pred,
-                                      "settings": {**PAPER_WEIGHTS, "Np": args.Np, "Nc": args.Nc,
-                                                   "T": 0.5, "window": 100}})
+                                      "settings": {**_settings(config), "window": 100}})
     _log("\n" + _summary(results))
     _log(f"\nwrote {out}/ in {time.perf_counter() - t0:.0f} s")
 
@@ -247,8 +257,8 @@ def cmd_simulate(args):
 
     scene = (scenarios.rectangle(duration=args.duration) if args.scenario == "rectangle"
              else scenarios.moving_target(duration=args.duration))
-    config = paper_config(Np=args.Np, Nc=args.Nc, Q=args.Q, R=args.R, d_safe=args.d_safe,
-                          clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
+    config = NMPCConfig.paper(Np=args.Np, Nc=args.Nc, Q=args.Q, R=args.R, d_safe=args.d_safe,
+                              clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
     m = run_experiment(args.scenario, scene, config, args.out, seed=args.seed, noise=args.noise,
                        animate=not args.no_animation, plant=args.plant)
     _log("\n" + _summary({args.scenario: m}))
@@ -509,9 +519,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
     sim.add_argument("--Np", type=_positive(int), default=5)
     sim.add_argument("--Nc", type=_positive(int), default=2)
-    sim.add_argument("--Q", type=_nonneg_float, default=PAPER_WEIGHTS["Q"])
-    sim.add_argument("--R", type=_nonneg_float, default=PAPER_WEIGHTS["R"])
-    sim.add_argument("--d-safe", type=_nonneg_float, default=PAPER_WEIGHTS["d_safe"])
+    sim.add_argument("--Q", type=_nonneg_float, default=PAPER_DEFAULTS["Q"])
+    sim.add_argument("--R", type=_nonneg_float, default=PAPER_DEFAULTS["R"])
+    sim.add_argument("--d-safe", type=_nonneg_float, default=PAPER_DEFAULTS["d_safe"])
     sim.add_argument("--no-clearance-constraint", action="store_true")
     sim.add_argument("--noise", type=_nonneg_float, default=0.0, help="measurement noise std [m]")
     sim.add_argument("--duration", type=_duration, default=60.0)

@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxnmpc import controller, dynamics, nmpc
 from jaxnmpc import predictor as pred
+from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics, manipulability
 from jaxnmpc.params import ArmParams
@@ -147,10 +148,21 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
     return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info)
 
 
+def check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
+    """The controller's model must advance by the scene's sampling period (where both are
+    concrete; a traced T, swept or differentiated, is the caller's to keep equal)."""
+    scene_T, model_T = concrete(scenario.T), concrete(config.T)
+    if scene_T is not None and model_T is not None and not np.allclose(scene_T, model_T,
+                                                                       rtol=1e-6):
+        raise ValueError(f"NMPCConfig.T: the controller's sampling period must equal the "
+                         f"scenario's T = {scene_T.tolist()} s, got {model_T.tolist()}")
+
+
 def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
                   key: jax.Array, predictor_config: pred.PredictorConfig | None = None
                   ) -> LoopState:
     """The loop's state at t = 0: the scenario's initial pose, a fresh controller."""
+    check_period(scenario, config)
     dtype = jnp.result_type(scenario.desired)
     k_init, k_loop = jax.random.split(key)
     return LoopState(

@@ -27,6 +27,7 @@ DIFFERENTIATION = ("implicit", "unrolled")
 SCALARS = ("T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "clearance_constraint",
            "move_weight", "terminal_weight", "clearance_temperature", "dp_smoothing",
            "merit_penalty", "tol")
+SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0)
 
 
 @pytree_dataclass(static=_STATIC + ("differentiation",))
@@ -69,7 +70,7 @@ class NMPCConfig:
     differentiation: str = "implicit"
     T: jax.Array = 0.5
     Q: jax.Array = 1.0
-    R: jax.Array = 0.1
+    R: jax.Array = 0.05
     dp_min: jax.Array = 0.0
     dp_max: jax.Array = 2.4
     do_min: jax.Array = 0.0
@@ -79,7 +80,7 @@ class NMPCConfig:
     qd_min: jax.Array = (-np.deg2rad(400.0),) * 4
     qd_max: jax.Array = (np.deg2rad(400.0),) * 4
     d_safe: jax.Array = 0.02
-    clearance_constraint: jax.Array = 0.0
+    clearance_constraint: jax.Array = 1.0
     move_weight: jax.Array = 0.0
     terminal_weight: jax.Array = 0.0
     clearance_temperature: jax.Array = 0.005
@@ -113,9 +114,16 @@ class NMPCConfig:
 
     @classmethod
     def paper(cls, **overrides) -> NMPCConfig:
-        """T = 0.5 s, N_p = 5, N_c = 2, |V| <= 24 V, |qd| <= 400 deg/s, eq. (5) ranges; the weights
-        Q = 1, R = 0.1 are this project's choice (the paper gives none; docs/nmpc.md)."""
+        """The settings `jaxnmpc paper` runs: T = 0.5 s, N_p = 5, N_c = 2, |V| <= 24 V,
+        |qd| <= 400 deg/s, eq. (5) ranges, and this project's choices where the paper gives none
+        (docs/nmpc.md): Q = 1, R = 0.05 and the hard clearance bound D_o >= d_safe = 2 cm."""
         return cls(**overrides)
+
+    @classmethod
+    def soft_only(cls, **overrides) -> NMPCConfig:
+        """The paper's formulation alone: obstacles enter only through the R term of eq. (5)
+        (R = 0.1, no hard clearance bound)."""
+        return cls(**{**SOFT_ONLY, **overrides})
 
     def astype(self, dtype) -> NMPCConfig:
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)

@@ -22,13 +22,6 @@ from jaxnmpc._io import write_json
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
-PAPER_WEIGHTS = dict(Q=1.0, R=0.05, clearance_constraint=1.0, d_safe=0.02)
-
-
-def paper_config(**overrides) -> NMPCConfig:
-    """The paper's settings with this project's weights and the hard clearance constraint."""
-    return NMPCConfig.paper(**{**PAPER_WEIGHTS, **overrides})
-
 
 def scene(name: str, duration: float | None = None):
     if name == "rectangle":
@@ -69,8 +62,8 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
     log(f"[sweep] {len(Q)} x {len(R)} = {len(Q) * len(R)} points of '{scenario}' "
         f"({s.steps} steps each) ...")
     with cache.watch() as w:
-        traces, timing = sw.sweep(s, paper_config(), points, chunk=chunk)
-    rows = sw.table(traces, paper_config(), s.mode, points, T=float(s.T))
+        traces, timing = sw.sweep(s, NMPCConfig.paper(), points, chunk=chunk)
+    rows = sw.table(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
     meta = _meta(timing, scenario=scenario, steps=s.steps,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
     if _writes(log, "sweep"):
@@ -95,7 +88,7 @@ def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
     """Metrics and time per step over (N_p, N_c) pairs: one compile per pair."""
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
-    rows = sw.horizons(s, paper_config(), pairs, progress=log)
+    rows = sw.horizons(s, NMPCConfig.paper(), pairs, progress=log)
     for r in rows:
         r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
     if _writes(log, "sweep"):
@@ -111,7 +104,7 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS."""
     s = scene(scenario, duration)
-    config, params, key = paper_config(), ArmParams.paper(), jax.random.PRNGKey(0)
+    config, params, key = NMPCConfig.paper(), ArmParams.paper(), jax.random.PRNGKey(0)
     wrt = se.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
@@ -165,8 +158,8 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
     with cache.watch() as w:
-        traces, timing = sw.monte_carlo(scenes, paper_config(), chunk=chunk)
-    rows = sw.table(traces, paper_config(), "path", transient=MC_TRANSIENT,
+        traces, timing = sw.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk)
+    rows = sw.table(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
                     T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]
@@ -205,7 +198,7 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
             log(f"[tune] {m}" + (f" (gradient {w.describe()}, first step)"
                                  if m.startswith("step 0:") else ""))
 
-        result = run(train, held_out, paper_config(), steps=steps, learning_rate=learning_rate,
+        result = run(train, held_out, NMPCConfig.paper(), steps=steps, learning_rate=learning_rate,
                      progress=progress)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
                       "total_s": time.perf_counter() - t0, "backend": jax.default_backend(),

@@ -28,7 +28,7 @@ def test_lagrangian_dynamics_match_the_closed_form():
 
 @pytest.fixture(scope="module")
 def ipopt():
-    config = nmpc.NMPCConfig.paper(clearance_constraint=1.0)
+    config = nmpc.NMPCConfig.soft_only(clearance_constraint=1.0)
     return config, cr.IpoptSolver(config, P, 1, 1)
 
 

@@ -24,7 +24,7 @@ P = ArmParams.paper()
 Q0 = (0.0, 0.7, -1.6, 0.6)
 START = np.asarray(forward_kinematics(P, jnp.asarray(Q0)))
 VELOCITY = np.array([0.0, 0.03, 0.0])  # 3 cm/s sideways
-CONFIG = nmpc.NMPCConfig.paper(R=0.05, clearance_constraint=1.0, d_safe=0.02)
+CONFIG = nmpc.NMPCConfig.paper()
 PCFG = pr.PredictorConfig(window=20)
 DURATION = 10.0  # every scene of this module has the same shapes: one compile serves them all
 CLEAN = cl.Measurement()
@@ -178,9 +178,9 @@ def test_faulty_measurements(sim, name):
 def test_other_weights_and_scenes_of_the_same_shapes_do_not_recompile(sim):
     key = jax.random.PRNGKey(0)
     size = sim._cache_size()
-    sim(scenarios.rectangle(duration=DURATION), nmpc.NMPCConfig.paper(Q=3.0, R=0.2), key,
+    sim(scenarios.rectangle(duration=DURATION), nmpc.NMPCConfig.soft_only(Q=3.0, R=0.2), key,
         cl.Measurement(noise=0.01))
-    sim(scene(0.2), nmpc.NMPCConfig.paper(d_safe=0.05, clearance_constraint=1.0), key, CLEAN)
+    sim(scene(0.2), nmpc.NMPCConfig.soft_only(d_safe=0.05, clearance_constraint=1.0), key, CLEAN)
     assert sim._cache_size() == size
 
 
@@ -191,3 +191,8 @@ def test_bad_grid_names_the_axis():
         sw.check_grid({"mass_scale": np.array([1.0, -1.0])})
     with pytest.raises(ValueError, match="lengths"):
         sw.check_grid({"Q": np.ones(2), "R": np.ones(3)})
+
+
+def test_the_controller_must_sample_at_the_scenes_period():
+    with pytest.raises(ValueError, match=r"NMPCConfig\.T: .* T = 0\.5 s, got 0\.25"):
+        cl.simulate(scene(), nmpc.NMPCConfig.paper(T=0.25), P, KEY)

@@ -12,7 +12,7 @@ from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
 P = ArmParams.paper()
-CONFIG = nmpc.NMPCConfig.paper()
+CONFIG = nmpc.NMPCConfig.soft_only()
 PCFG = pr.PredictorConfig(window=5, kind="cv")  # constant velocity: predictions known exactly
 SCENE = scenarios.moving_target(duration=2.0)
 WORLD = controller.World.from_scenario(SCENE)

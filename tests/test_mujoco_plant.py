@@ -89,12 +89,12 @@ def test_scene_obstacles_are_mocap_bodies():
 
 def test_timestep_must_divide_the_period():
     with pytest.raises(ValueError, match="timestep"):
-        mp.simulate(scenarios.rectangle(duration=1.0), nmpc.NMPCConfig.paper(), P,
+        mp.simulate(scenarios.rectangle(duration=1.0), nmpc.NMPCConfig.soft_only(), P,
                     jax.random.PRNGKey(0), timestep=0.003)
 
 
 DURATION = 20.0
-CONFIG = nmpc.NMPCConfig.paper(R=0.05, clearance_constraint=1.0, d_safe=0.02)
+CONFIG = nmpc.NMPCConfig.paper()
 PCFG = pr.PredictorConfig(window=20)
 
 

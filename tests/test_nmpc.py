@@ -106,7 +106,7 @@ def against_slsqp(batched_solve, config, problems):
 def test_cold_start_against_slsqp_paper_settings(batched_solve):
     """Cold start at the default budget: optimal, or at a local minimum that SLSQP started
     from our solution cannot improve (docs/nmpc.md has the measured rates)."""
-    config = nmpc.NMPCConfig.paper()
+    config = nmpc.NMPCConfig.soft_only()
     rows = against_slsqp(batched_solve, config, [instance(seed) for seed in range(N_TEST)])
     assert all(r["violation"] <= 1e-6 and not r["fallback"] for r in rows), rows
     gaps = np.array([r["gap"] for r in rows])
@@ -116,7 +116,7 @@ def test_cold_start_against_slsqp_paper_settings(batched_solve):
 
 def test_tightened_velocity_bound_held_and_optimal(batched_solve):
     """The velocity bound tightened until it binds: held to 1e-4 rad/s, and optimal."""
-    config = nmpc.NMPCConfig.paper(**TIGHT)
+    config = nmpc.NMPCConfig.soft_only(**TIGHT)
     rows = against_slsqp(batched_solve, config, [instance(seed, True) for seed in range(N_TEST)])
     assert sum(r["active"] for r in rows) >= N_TEST // 2, rows  # the bound really binds
     assert all(r["violation"] <= 1e-4 and not r["fallback"] for r in rows), rows
@@ -125,19 +125,19 @@ def test_tightened_velocity_bound_held_and_optimal(batched_solve):
 
 
 def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_solve):
-    config = nmpc.NMPCConfig.paper()
+    config = nmpc.NMPCConfig.soft_only()
     problems = [instance(seed) for seed in range(N_TEST)]
     single = single_solve
     res = batched_solve(config, P, *batch(problems))
     for i, p in enumerate(problems[:3]):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
     size = single._cache_size()
-    single(nmpc.NMPCConfig.paper(Q=2.0, R=0.3), P, *problems[0])
+    single(nmpc.NMPCConfig.soft_only(Q=2.0, R=0.3), P, *problems[0])
     assert single._cache_size() == size
 
 
 def test_non_finite_input_gives_warm_start_and_flag(single_solve):
-    config = nmpc.NMPCConfig.paper()
+    config = nmpc.NMPCConfig.soft_only()
     x0, d, o = instance(0)
     solve = single_solve
     warm = solve(config, P, x0, d, o)
@@ -151,7 +151,7 @@ def test_non_finite_input_gives_warm_start_and_flag(single_solve):
 def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
     """Joint 3 starts at 1.5x its speed bound: the solve brakes it, it ends the horizon inside
     the bound, and nothing falls back."""
-    config = nmpc.NMPCConfig.paper()
+    config = nmpc.NMPCConfig.soft_only()
     x0, d, o = instance(3)
     bound = float(config.qd_max[2])
     x0 = x0.at[6].set(1.5 * bound)
@@ -203,11 +203,11 @@ ACTIVE_RTOL, ACTIVE_EPS = 5e-3, 1e-3
 
 
 def test_implicit_gradient_through_solve_matches_finite_differences():
-    gradient_check(nmpc.NMPCConfig.paper(**CONVERGED), *instance(1), rtol=1e-4)
+    gradient_check(nmpc.NMPCConfig.soft_only(**CONVERGED), *instance(1), rtol=1e-4)
 
 
 def test_implicit_gradient_with_active_velocity_bound():
-    config = nmpc.NMPCConfig.paper(**ACTIVE, **TIGHT)
+    config = nmpc.NMPCConfig.soft_only(**ACTIVE, **TIGHT)
     x0, d, o = instance(5, True)
     res = nmpc.solve(config, P, x0, d, o)
     assert float(jnp.max(res.multipliers[:, :8])) > 1e-3  # a velocity bound is active
@@ -217,7 +217,7 @@ def test_implicit_gradient_with_active_velocity_bound():
 def test_implicit_gradient_with_active_clearance_bound():
     """The clearance bound set 1 cm above the unconstrained solution's clearance: it binds."""
     x0, d, o = instance(2)
-    free = nmpc.NMPCConfig.paper(**ACTIVE)
+    free = nmpc.NMPCConfig.soft_only(**ACTIVE)
     do = nmpc.predict(free, P, nmpc.solve(free, P, x0, d, o).U, x0, d, o).do
     config = free.replace(clearance_constraint=jnp.asarray(1.0),
                           d_safe=jnp.asarray(float(jnp.min(do)) + 0.01))
@@ -227,7 +227,7 @@ def test_implicit_gradient_with_active_clearance_bound():
 
 
 def test_cost_is_eq5():
-    config = nmpc.NMPCConfig.paper(dp_smoothing=0.0)
+    config = nmpc.NMPCConfig.soft_only(dp_smoothing=0.0)
     x0, d, o = instance(1)
     U = jnp.full((2, 4), 3.0)
     pred = nmpc.predict(config, P, U, x0, d, o)
@@ -248,4 +248,4 @@ def test_cost_is_eq5():
                                           (dict(merit_penalty=0.0), "merit_penalty")])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
-        nmpc.NMPCConfig.paper(**kwargs)
+        nmpc.NMPCConfig.soft_only(**kwargs)

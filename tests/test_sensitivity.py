@@ -17,7 +17,7 @@ from jaxnmpc.tune import tune
 
 P = ArmParams.paper()
 # a converged solve: finite differences see the solution, not an iteration budget's rounding
-CONFIG = nmpc.NMPCConfig.paper(R=0.05, iterations=60, tol=1e-14)
+CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14)
 PCFG = pr.PredictorConfig(window=10)
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)

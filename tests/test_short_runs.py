@@ -15,7 +15,7 @@ from jaxnmpc import _io, cli
 from jaxnmpc import closed_loop as cl
 from jaxnmpc.nmpc import NMPCConfig
 
-CONFIG = NMPCConfig.paper()
+CONFIG = NMPCConfig.soft_only()
 WINDOWED = ("rms_tracking_error_m", "max_tracking_error_m", "max_nn_horizon_error_after_k40_m",
             "capture_time_s", "rms_distance_after_capture_m")
 
@@ -270,3 +270,13 @@ def test_sweep_flags_property(quick_solver, tmp_path_factory, Q, R, duration):
              "--duration", repr(duration)], out)
     rows = written(out)["sweep_weights.json"]["rows"]
     assert [r["Q"] for r in rows] == pytest.approx(Q)
+
+
+def test_paper_runs_the_paper_preset(quick_solver, tmp_path):
+    """`jaxnmpc paper` runs NMPCConfig.paper() and records its settings."""
+    run_cli(["paper", "--duration-rectangle", "0.5", "--duration-target", "0.5",
+             "--predictor-steps", "1", "--no-animation"], tmp_path)
+    settings = written(tmp_path)["metrics.json"]["settings"]
+    assert settings == {**cli._settings(NMPCConfig.paper()), "window": 100}
+    assert settings["clearance_constraint"] == 1.0
+    assert NMPCConfig.soft_only().clearance_constraint == 0.0
