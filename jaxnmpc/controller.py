@@ -17,6 +17,7 @@ vmaps (one instance here, batch outside) and differentiates. The built-in plant
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -104,6 +105,8 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
         raise ValueError(f"init: spheres must be an int >= 0, got {spheres!r}")
     dtype = dtype or jnp.result_type(float)
     pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
+    if pcfg.error_horizon < config.Np:  # each sphere scores the N_p lead times of its margin
+        pcfg = dataclasses.replace(pcfg, error_horizon=config.Np)
     keys = jax.random.split(key, spheres + 1)
     return ControllerState(
         config=config, params=params,
@@ -138,10 +141,20 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     the origin): a sphere is left out of the problem, and the arm holds its tip instead of
     chasing an unseen target (docs/controller.md).
 
+    With `config.prediction_margin` on, sphere s at horizon step j is grown by its predictor's
+    measured error e_j (capped at `config.margin_cap`), so the clearance bound holds on the true
+    sphere whenever the prediction is within its recent error (docs/nmpc.md).
+
     Returns:
-      (sphere_paths (S, Np, 3), target_path (Np, 3), obstacles with centres (Np, S, 3)).
+      (sphere_paths (S, Np, 3), target_path (Np, 3), obstacles with centres (Np, S, 3) and
+      radii (Np, S)).
     """
-    Np = state.config.Np
+    cfg = state.config
+    Np = cfg.Np
+    L = state.spheres.error.shape[-1]
+    if L < Np:
+        raise ValueError(f"PredictorConfig.error_horizon: the spheres' predictors score {L} lead "
+                         f"times, the NMPC needs N_p = {Np} (build the state with controller.init)")
     sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(state.spheres)
     if desired is None:
         tip = forward_kinematics(state.params, x[:4])
@@ -150,9 +163,10 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     else:
         target_path = desired
     seen = state.spheres.samples > 0
+    margin = cfg.prediction_margin * jnp.minimum(state.spheres.error[:, :Np], cfg.margin_cap)
     obstacles = Obstacles(
         spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
-                                               radius=world.sphere_radius),
+                                               radius=world.sphere_radius[None, :] + margin.T),
         sphere_mask=world.sphere_mask & seen, boxes=world.boxes, box_mask=world.box_mask)
     return sphere_paths, target_path, obstacles
 

@@ -26,8 +26,8 @@ _STATIC = ("Np", "Nc", "iterations", "qp_iterations", "substeps")
 DIFFERENTIATION = ("implicit", "unrolled")
 SCALARS = ("T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "clearance_constraint",
            "move_weight", "terminal_weight", "clearance_temperature", "dp_smoothing",
-           "merit_penalty", "tol")
-SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0)
+           "merit_penalty", "tol", "prediction_margin", "margin_cap")
+SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 
 
 @pytree_dataclass(static=_STATIC + ("differentiation",))
@@ -60,6 +60,11 @@ class NMPCConfig:
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
       tol: convergence tolerance: on the merit decrease the QP predicts, relative to the merit,
         and on the scaled constraint violation (`constraint_scale`).
+      prediction_margin: 1.0 grows each predicted sphere at step j by its predictor's measured
+        error e_j (so the bound reads D_o >= d_safe + e_j for that sphere), 0.0 does not;
+        traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
+      margin_cap: [m] the largest margin e_j applied (a predictor that has just lost its object
+        would otherwise push the arm away by its whole error).
     """
 
     Np: int = 5
@@ -87,6 +92,8 @@ class NMPCConfig:
     dp_smoothing: jax.Array = 1e-3
     merit_penalty: jax.Array = 10.0
     tol: jax.Array = 1e-6
+    prediction_margin: jax.Array = 0.0
+    margin_cap: jax.Array = 0.05
 
     def __post_init__(self):
         for name in _STATIC:
@@ -102,7 +109,8 @@ class NMPCConfig:
             check(f"NMPCConfig.{name}", getattr(self, name), shape=(),
                   positive=name in ("T", "clearance_temperature", "merit_penalty"),
                   nonnegative=name in ("Q", "R", "move_weight", "terminal_weight", "dp_smoothing",
-                                       "dp_min", "do_min", "clearance_constraint", "tol"))
+                                       "dp_min", "do_min", "clearance_constraint", "tol",
+                                       "prediction_margin", "margin_cap"))
         for name in ("v_min", "v_max", "qd_min", "qd_max"):
             check(f"NMPCConfig.{name}", getattr(self, name), shape=(4,))
         for lo, hi in (("v_min", "v_max"), ("qd_min", "qd_max"), ("dp_min", "dp_max"),
@@ -154,9 +162,11 @@ def moves(config: NMPCConfig, U: jax.Array) -> jax.Array:
 
 
 def obstacles_at(obstacles: Obstacles, j) -> Obstacles:
-    """The obstacles at horizon step j from a set whose sphere centres are (Np, S, 3)."""
-    return obstacles.replace(spheres=obstacles.spheres.replace(
-        center=obstacles.spheres.center[j]))
+    """The obstacles at horizon step j from a set whose sphere centres are (Np, S, 3) and whose
+    radii are (S,), or (Np, S) when they change over the horizon (a prediction margin)."""
+    sph = obstacles.spheres
+    radius = sph.radius[j] if jnp.ndim(sph.radius) == 2 else sph.radius
+    return obstacles.replace(spheres=sph.replace(center=sph.center[j], radius=radius))
 
 
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:
@@ -231,7 +241,8 @@ def cost(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> ja
       config: controller settings. params: the model's arm parameters.
       U: (Nc, 4) voltage moves [V]. x0: (8,) current state.
       desired: (Np, 3) desired end-effector positions at k+1..k+Np [m].
-      obstacles: Obstacles whose sphere centres are (Np, S, 3), predicted over the horizon.
+      obstacles: Obstacles whose sphere centres are (Np, S, 3), predicted over the horizon;
+        radii (S,), or (Np, S) per horizon step.
     """
     return prediction_cost(config, predict(config, params, U, x0, desired, obstacles), U)
 
@@ -258,7 +269,7 @@ class Problem(NamedTuple):
 
     x0: jax.Array  # (8,) current state
     desired: jax.Array  # (Np, 3) desired tip positions [m]
-    obstacles: Obstacles  # sphere centres (Np, S, 3)
+    obstacles: Obstacles  # sphere centres (Np, S, 3), radii (S,) or (Np, S)
 
 
 class _Linearisation(NamedTuple):

@@ -400,3 +400,42 @@ def benchmark(out: Path, res: dict) -> None:
     fig.tight_layout()
     fig.savefig(out / "results" / "solvers.png", dpi=110)
     plt.close(fig)
+
+
+def error_estimate(path, t, estimate, actual, leads, title):
+    """The predictor's error estimate e_j against the error its forecast then had, one panel per
+    lead time j: estimate and actual (K, L) [m], row k the forecast made at t_k (actual: its
+    error j samples later; NaN where the run ends first)."""
+    fig, axes = plt.subplots(len(leads), 1, figsize=(7, 2.6 * len(leads)), sharex=True,
+                             squeeze=False)
+    for ax, j in zip(axes[:, 0], leads, strict=True):
+        ax.plot(t, 1e3 * _np(actual)[:, j - 1], color="C0", linewidth=1,
+                label=f"true error of the {j}-step prediction")
+        ax.plot(t, 1e3 * _np(estimate)[:, j - 1], color="C3", drawstyle="steps-post",
+                label=f"estimate e_{j} (max of the recent scored errors)")
+        ax.set_ylabel("[mm]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def clearance_runs(path, scenes, d_safe, title):
+    """True clearance of several runs of each scene, one panel per scene:
+    scenes {scene: {run label: (t (K,), clearance (K,))}} [m], with d_safe marked."""
+    fig, axes = plt.subplots(len(scenes), 1, figsize=(7, 3.2 * len(scenes)), squeeze=False)
+    for ax, (name, lines) in zip(axes[:, 0], scenes.items(), strict=True):
+        for i, (label, (t, c)) in enumerate(lines.items()):
+            ax.plot(_np(t), 1e3 * _np(c), color=f"C{i}", linewidth=1, label=label)
+        ax.axhline(1e3 * d_safe, color="orange", linestyle="--", linewidth=1, label="d_safe")
+        ax.set_ylabel("true clearance [mm]")
+        ax.set_title(f"{title}: {name}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

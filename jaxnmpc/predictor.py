@@ -5,12 +5,16 @@ input-output pair enters a sliding window of the last N pairs (a ring buffer wit
 so the first samples, with fewer than N pairs, jit and vmap like the rest) and a fixed number of
 Levenberg-Marquardt steps minimise the window's sum of squared one-step errors, warm-started from
 the previous weights: the paper's sliding-window recursive least squares, solved by Gauss-Newton.
-Multi-step predictions feed the network's outputs back as inputs. Equations: docs/predictor.md.
+Multi-step predictions feed the network's outputs back as inputs. With `error_horizon = L > 0`
+the predictor also scores itself: each sample it compares what it predicted j samples ago with
+what it now measures, j = 1..L, and keeps the largest such error of the last `error_window`
+scored samples as its error estimate e_j (`state.error`). Equations: docs/predictor.md.
 
 API (`config` travels inside the state, so callers pass the state alone):
     state = init(config, key)
     state = update(state, measurement)      # (3,), NaN / inf = missing
     path = predict(state, horizon)          # (horizon, 3)
+    state.error                             # (L,) e_j [m], j = 1..L
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ Kind = Literal["mlp", "cv", "ca"]
 Scaling = Literal["increment", "plain"]
 
 
-@pytree_dataclass(static=("kind", "window", "hidden", "iterations", "scaling"))
+@pytree_dataclass(static=("kind", "window", "hidden", "iterations", "scaling", "error_horizon",
+                          "error_window"))
 class PredictorConfig:
     """Predictor settings. Shapes and loop counts are static; the numbers are traced leaves.
 
@@ -47,6 +52,9 @@ class PredictorConfig:
       outlier_gate: [m] a measurement farther than this from the one-step prediction is rejected
         as an outlier, unless `outlier_patience` in a row were (then the object really moved).
       outlier_patience: consecutive rejections after which a measurement is accepted anyway.
+      error_horizon: L, the lead times j = 1..L at which the predictor scores its own
+        predictions (0: no scoring). The controller raises it to its N_p.
+      error_window: W, the scored samples over which e_j is the maximum error.
     """
 
     kind: str = "mlp"
@@ -61,6 +69,8 @@ class PredictorConfig:
     init_scale: jax.Array = 1.0
     outlier_gate: jax.Array = 0.25
     outlier_patience: jax.Array = 3
+    error_horizon: int = 0
+    error_window: int = 20
 
     def __post_init__(self):
         if self.kind not in ("mlp", "cv", "ca"):
@@ -69,9 +79,9 @@ class PredictorConfig:
         if self.scaling not in ("increment", "plain"):
             raise ValueError(f"PredictorConfig.scaling: expected 'increment' or 'plain', "
                              f"got {self.scaling!r}")
-        for name in ("window", "hidden", "iterations"):
+        for name in ("window", "hidden", "iterations", "error_horizon", "error_window"):
             check_int(f"PredictorConfig.{name}", getattr(self, name),
-                      0 if name == "iterations" else 1)
+                      0 if name in ("iterations", "error_horizon") else 1)
         for name in ("position_scale", "step_scale", "output_scale", "damping", "init_scale",
                      "outlier_gate", "outlier_patience"):
             object.__setattr__(self, name, as_array(getattr(self, name)))
@@ -106,6 +116,16 @@ class PredictorState(NamedTuple):
     skipped: jax.Array  # () int32 measurements skipped as missing (NaN / inf)
     rejected: jax.Array  # () int32 measurements rejected as outliers
     streak: jax.Array  # () int32 consecutive rejections
+    # self-scoring (L = error_horizon, W = error_window; docs/predictor.md)
+    forecasts: jax.Array  # (L, L, 3) predictions made i + 1 updates ago: [i, j] = position j + 1
+    #                       samples after the update that made it (row 0 the newest)
+    forecast_valid: jax.Array  # (L,) bool, row i is to be scored (made from an informed history)
+    informed: jax.Array  # () bool, the history holds two measured positions since the last
+    #                      (re)start (before that a forecast is a standstill guess)
+    errors: jax.Array  # (W, L) ring buffer of scored errors |forecast - measurement| [m], by lead
+    error_valid: jax.Array  # (W, L) bool
+    error_head: jax.Array  # () int32, next ring row
+    error: jax.Array  # (L,) e_j: max of the valid errors of lead j in the ring, 0 if none [m]
 
 
 def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
@@ -114,6 +134,7 @@ def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
     dtype = dtype or jnp.result_type(float)
     config = jax.tree.map(lambda x: jnp.asarray(x, dtype), config)  # one precision throughout
     H, N = config.hidden, config.window
+    L, W = config.error_horizon, config.error_window
     W1 = config.init_scale / 3.0 * jax.random.normal(key, (H, 9), dtype)
     weights = MLP(W1, jnp.zeros(H, dtype), jnp.zeros((3, H), dtype), jnp.zeros(3, dtype))
     zi = jnp.zeros((), jnp.int32)
@@ -122,7 +143,42 @@ def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
         real=jnp.zeros(3, bool), origin=jnp.zeros(3, dtype), inputs=jnp.zeros((N, 9), dtype),
         targets=jnp.zeros((N, 3), dtype), valid=jnp.zeros(N, bool), head=zi,
         damping=jnp.asarray(config.damping, dtype), loss=jnp.zeros((), dtype), samples=zi,
-        skipped=zi, rejected=zi, streak=zi)
+        skipped=zi, rejected=zi, streak=zi, forecasts=jnp.zeros((L, L, 3), dtype),
+        forecast_valid=jnp.zeros(L, bool), informed=jnp.zeros((), bool),
+        errors=jnp.zeros((W, L), dtype), error_valid=jnp.zeros((W, L), bool), error_head=zi,
+        error=jnp.zeros(L, dtype))
+
+
+def error_estimate(errors: jax.Array, valid: jax.Array) -> jax.Array:
+    """e_j from the ring of scored errors (W, L) and its mask: the largest valid error of each
+    lead time, 0 where none is valid; (L,)."""
+    return jnp.max(jnp.where(valid, errors, 0.0), axis=0, initial=0.0)
+
+
+def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> PredictorState:
+    """Score the stored forecasts of this sample against its accepted measurement (3,): the
+    forecast made j updates ago for j samples ahead is forecasts[j - 1, j - 1]. A missing or
+    rejected measurement scores nothing (the ring and e_j stay as they were)."""
+    cfg = state.config
+    lead = jnp.arange(cfg.error_horizon)
+    err = jnp.linalg.norm(state.forecasts[lead, lead] - measurement[None, :], axis=-1)  # (L,)
+    ok = state.forecast_valid & jnp.isfinite(err)
+    row = state.error_head
+    errors = jnp.where(accept, state.errors.at[row].set(jnp.where(ok, err, 0.0)), state.errors)
+    valid = jnp.where(accept, state.error_valid.at[row].set(ok), state.error_valid)
+    return state._replace(
+        errors=errors, error_valid=valid,
+        error_head=jnp.where(accept, (row + 1) % cfg.error_window, row),
+        error=error_estimate(errors, valid))
+
+
+def _remember(state: PredictorState) -> PredictorState:
+    """Push the forecast of the updated state (what a controller is given this sample), to be
+    scored if it was made from an informed history."""
+    path = predict(state, state.config.error_horizon)
+    return state._replace(
+        forecasts=jnp.concatenate([path[None], state.forecasts[:-1]]),
+        forecast_valid=jnp.concatenate([state.informed[None], state.forecast_valid[:-1]]))
 
 
 def reset(state: PredictorState, key: jax.Array) -> PredictorState:
@@ -333,14 +389,19 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     history = jnp.where(restart, jnp.broadcast_to(safe_meas, (3, 3)), shifted)
     real = jnp.where(restart, jnp.array([True, False, False]),
                      jnp.concatenate([accept[None], state.real[:2]]))
+    if cfg.error_horizon:
+        state = _score(state, safe_meas, accept)
     state = state._replace(
         history=history, real=real, origin=origin, inputs=inputs, targets=targets, valid=valid,
         head=head, samples=state.samples + accept, skipped=state.skipped + ~finite,
-        rejected=state.rejected + outlier, streak=jnp.where(outlier, state.streak + 1, 0))
-    if cfg.kind != "mlp" or cfg.iterations == 0:
-        return state
-    fit = jax.lax.fori_loop(
-        0, cfg.iterations, lambda _, f: _lm_iteration(f, inputs, targets, valid), _fit(state))
-    keep = lambda a, b: jax.tree.map(lambda x, y: jnp.where(pair_ok, x, y), a, b)  # noqa: E731
-    return state._replace(weights=keep(fit.weights, state.weights),
-                          damping=keep(fit.damping, state.damping), loss=keep(fit.loss, state.loss))
+        rejected=state.rejected + outlier, streak=jnp.where(outlier, state.streak + 1, 0),
+        informed=jnp.where(restart, False, state.informed | accept))
+    if cfg.kind == "mlp" and cfg.iterations > 0:
+        fit = jax.lax.fori_loop(
+            0, cfg.iterations, lambda _, f: _lm_iteration(f, inputs, targets, valid), _fit(state))
+        keep = lambda a, b: jax.tree.map(  # noqa: E731
+            lambda x, y: jnp.where(pair_ok, x, y), a, b)
+        state = state._replace(weights=keep(fit.weights, state.weights),
+                               damping=keep(fit.damping, state.damping),
+                               loss=keep(fit.loss, state.loss))
+    return _remember(state) if cfg.error_horizon else state

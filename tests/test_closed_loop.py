@@ -69,6 +69,37 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
     assert float(jnp.max(a.dp)) > 0.05
 
 
+def zigzag_scene():
+    """A 5 cm sphere 15 cm above the line, still for 3 s, then dropping towards it and back in a
+    triangle wave (10 cm, period 2 s): each turn is a change the predictor cannot foresee."""
+    centre = START + 5.0 * VELOCITY + np.array([0.0, 0.0, 0.15])
+
+    def sphere(t):
+        phase = jnp.mod((t - 3.0) / 2.0, 1.0)
+        drop = jnp.where(t < 3.0, 0.0, 0.05 * jnp.where(phase < 0.5, 4 * phase, 4 - 4 * phase))
+        return jnp.asarray(centre) - jnp.array([0.0, 0.0, 1.0]) * drop
+
+    return Scenario.from_functions(
+        q0=Q0, duration=DURATION, desired=lambda t: jnp.asarray(START) + t * jnp.asarray(VELOCITY),
+        spheres=[(sphere, 0.05)], boxes=[Box(np.array([-0.6, -0.6, -0.6]), np.full(3, 0.05))])
+
+
+def test_prediction_margin_keeps_more_true_clearance_when_the_motion_turns(sim):
+    """Without the margin the bound holds on the predicted sphere only, and the true one comes
+    within d_safe after a turn; grown by its measured errors it stays clear. Before the first
+    turn the predictions are exact (a still sphere): the margin is nil, both runs agree."""
+    zigzag = zigzag_scene()
+    key = jax.random.PRNGKey(0)
+    off = sim(zigzag, CONFIG, key, CLEAN)
+    on = sim(zigzag, CONFIG.replace(prediction_margin=jnp.asarray(1.0)), key, CLEAN)
+    assert finite(off) and finite(on)
+    d_safe = float(CONFIG.d_safe)
+    assert float(jnp.min(off.clearance)) < d_safe - 5e-4
+    assert float(jnp.min(on.clearance)) > d_safe + 0.01
+    np.testing.assert_allclose(on.V[:7], off.V[:7], rtol=0, atol=1e-12)
+    assert float(jnp.max(jnp.abs(on.V[7:] - off.V[7:]))) > 1.0
+
+
 OFFSETS = (0.15, -0.15, 0.25, 0.3, -0.25)  # five: not a multiple of four devices
 GRID = sw.grid(Q=[0.5, 2.0, 4.0, 6.0, 8.0], R=[0.2])  # the same axes, so the same program
 KEY = jax.random.PRNGKey(1)

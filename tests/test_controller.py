@@ -81,3 +81,32 @@ def test_path_mode_tracks_the_given_path_and_leaves_the_target_predictor_alone()
     for a, b in zip(jax.tree.leaves(s.target), jax.tree.leaves(s2.target), strict=True):
         assert a is b
     assert int(s2.spheres.samples[0]) == 1
+
+
+def test_prediction_margin_grows_each_sphere_by_its_capped_error():
+    """Sphere s at horizon step j is grown by min(e_j, cap) of its own predictor, so the smooth
+    clearance of the solve drops by exactly that (one sphere, no box: the soft-min shifts)."""
+    s = fresh(2)
+    assert s.spheres.error.shape == (2, CONFIG.Np)  # init raised error_horizon to N_p
+    c = jnp.stack([SCENE.sphere_centers[0, 0], SCENE.sphere_centers[0, 0] + 0.4])
+    s = controller.perceive(s, controller.Measurements(c, SCENE.desired[0]), tracked=False)
+    e = jnp.array([[0.001, 0.002, 0.01, 0.03, 0.2], [0.0, 0.1, 0.0, 0.0, 0.004]])
+    s = s._replace(spheres=s.spheres._replace(error=e))
+    world = WORLD._replace(sphere_radius=jnp.array([0.1, 0.05]), sphere_mask=jnp.ones(2, bool),
+                           box_mask=jnp.zeros_like(WORLD.box_mask))
+    desired = jnp.zeros((CONFIG.Np, 3))
+    cap = 0.05
+    on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
+                                          margin_cap=jnp.asarray(cap)))
+    _, _, plain = controller.horizon_obstacles(s, X, world, desired)
+    _, _, grown = controller.horizon_obstacles(on, X, world, desired)
+    np.testing.assert_array_equal(plain.spheres.radius, jnp.broadcast_to(world.sphere_radius,
+                                                                         (CONFIG.Np, 2)))
+    np.testing.assert_allclose(grown.spheres.radius,
+                               world.sphere_radius[None, :] + np.minimum(e, cap).T, rtol=1e-15)
+    one = lambda o: o.replace(sphere_mask=jnp.array([True, False]))  # noqa: E731
+    U = jnp.full((CONFIG.Nc, 4), 3.0)
+    do = [nmpc.predict(CONFIG, P, U, X, desired, one(o)).do for o in (plain, grown)]
+    np.testing.assert_allclose(do[0] - do[1], np.minimum(e[0], cap), rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="error_horizon"):
+        controller.horizon_obstacles(s._replace(config=CONFIG.replace(Np=6)), X, world, None)

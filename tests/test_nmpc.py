@@ -245,7 +245,9 @@ def test_cost_is_eq5():
                                           (dict(R=float("nan")), "R"),
                                           (dict(differentiation="fd"), "differentiation"),
                                           (dict(iterations=0), "iterations"),
-                                          (dict(merit_penalty=0.0), "merit_penalty")])
+                                          (dict(merit_penalty=0.0), "merit_penalty"),
+                                          (dict(prediction_margin=-1.0), "prediction_margin"),
+                                          (dict(margin_cap=float("nan")), "margin_cap")])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         nmpc.NMPCConfig.soft_only(**kwargs)

@@ -216,8 +216,62 @@ def test_baselines_are_exact_on_their_own_motions():
     assert float(jnp.max(err[4:])) < 1e-12
 
 
+SCORED = pr.PredictorConfig(window=20, error_horizon=4, error_window=6)
+
+
+def brute_force_error(forecasts, measured, accepted, L, W):
+    """e_j at every sample, recomputed from the whole history: the forecast made at sample i for
+    i + j (forecasts[i, j - 1]) against the measurement at i + j, over the last W samples whose
+    measurement was accepted; a forecast made before two measurements were accepted (a
+    standstill guess) is not scored; (K, L)."""
+    K = measured.shape[0]
+    informed = np.cumsum(accepted) >= 2
+    rows, out = [], np.zeros((K, L))
+    for k in range(K):
+        if accepted[k]:
+            rows.append([np.linalg.norm(forecasts[k - j, j - 1] - measured[k])
+                         if k - j >= 0 and informed[k - j] else -np.inf for j in range(1, L + 1)])
+        window = np.array(rows[-W:]) if rows else np.full((1, L), -np.inf)
+        out[k] = np.maximum(window.max(axis=0), 0.0)
+    return out
+
+
+def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
+    """e_j (vmapped over two motions, one with an abrupt turn) against its recomputation from
+    the stored forecasts and measurements; missing (NaN) and outlying samples score nothing."""
+    L, W = SCORED.error_horizon, SCORED.error_window
+    smooth = np.array(obstacle_path[:40])
+    turn = smooth.copy()
+    turn[25:] += np.arange(15)[:, None] * np.array([0.02, -0.01, 0.0])
+    for p in (smooth, turn):
+        p[[7, 8, 30]] = np.nan
+        p[18] += np.array([0.0, 0.0, 1.0])  # an outlier, rejected
+    paths = jnp.asarray(np.stack([smooth, turn]))
+
+    def go(path):
+        def body(s, z):
+            s = pr.update(s, z)
+            return s, (pr.predict(s, L), s.error, s.samples)
+
+        return jax.lax.scan(body, pr.init(SCORED, jax.random.PRNGKey(0)), path)[1]
+
+    forecasts, error, samples = jax.tree.map(np.asarray, jax.jit(jax.vmap(go))(paths))
+    assert np.all(np.isfinite(error))
+    for b in range(2):
+        accepted = np.diff(samples[b], prepend=0) > 0
+        assert accepted.sum() == 40 - 4  # three missing, one outlier
+        expected = brute_force_error(forecasts[b], np.asarray(paths[b]), accepted, L, W)
+        np.testing.assert_allclose(error[b], expected, rtol=1e-12, atol=1e-15)
+    # the turn shows: lead j scores it j samples later, and the window forgets it after W
+    # accepted samples (row 26 leaves at 33: 30 was missing)
+    assert error[1, 26, 0] > 0.02 > 10 * error[0, 26, 0]
+    assert error[1, 28, 2] > 0.06 > error[1, 27, 2]
+    assert error[1, 33, 0] < 0.5 * error[1, 32, 0]
+
+
 @pytest.mark.parametrize("field,value", [("window", 0), ("kind", "rnn"), ("damping", -1.0),
-                                         ("outlier_gate", float("nan"))])
+                                         ("outlier_gate", float("nan")), ("error_horizon", -1),
+                                         ("error_window", 0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         pr.PredictorConfig(**{field: value})
