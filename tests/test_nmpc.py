@@ -35,6 +35,11 @@ def stack(items):
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
+# jitted once: called eagerly, every solve would compile its SQP loop again (~10 s each)
+_solve = jax.jit(nmpc.solve)
+_predict = jax.jit(nmpc.predict)
+
+
 def _cons(config, u, x0, desired, obstacles):
     pred = nmpc.predict(config, P, u.reshape(config.Nc, 4), x0, desired, obstacles)
     return -nmpc.constraints(config, pred).reshape(-1)
@@ -78,7 +83,7 @@ def batched_solve():
 
 @pytest.fixture(scope="module")
 def single_solve():
-    return jax.jit(nmpc.solve)
+    return _solve
 
 
 def batch(problems):
@@ -95,7 +100,7 @@ def against_slsqp(batched_solve, config, problems):
         ours = np.asarray(res.U[i]).ravel()
         polish = slsqp(config, x0, d, o, [ours])
         best = slsqp(config, x0, d, o, [np.zeros(8), np.full(8, 12.0), np.full(8, -12.0), ours])
-        qd = np.abs(np.asarray(nmpc.predict(config, P, res.U[i], x0, d, o).states[:, 4:]))
+        qd = np.abs(np.asarray(_predict(config, P, res.U[i], x0, d, o).states[:, 4:]))
         rows.append(dict(gap=float(res.cost[i]) / best.fun - 1,
                          local_gain=float(res.cost[i]) / polish.fun - 1,
                          violation=float(res.violation[i]), fallback=bool(res.fallback[i]),
@@ -157,7 +162,7 @@ def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
     x0 = x0.at[6].set(1.5 * bound)
     res = single_solve(config, P, x0, d, o)
     assert not bool(res.fallback)
-    qd = np.abs(np.asarray(nmpc.predict(config, P, res.U, x0, d, o).states[:, 6]))
+    qd = np.abs(np.asarray(_predict(config, P, res.U, x0, d, o).states[:, 6]))
     assert qd[0] < 1.5 * bound and qd[-1] <= bound + 1e-3, qd / bound
 
 
@@ -171,22 +176,31 @@ def _optimum(config, Q, x0, d, o):
     return jnp.stack([res.cost, jnp.sum(W * res.U)])
 
 
-# compiled once for every gradient test of one config structure
-_value = jax.jit(_optimum)
-_jacobian = jax.jit(jax.jacfwd(_optimum, argnums=(1, 2)))
+def _with_value(config, Q, x0, d, o):
+    value = _optimum(config, Q, x0, d, o)
+    return value, value
 
 
-def gradient_check(config, x0, d, o, rtol, eps=1e-5, value=_value, jacobian=_jacobian):
+# one program for every gradient test of one config structure: the derivative and, as its aux,
+# the value that the finite differences call (a second program would compile the solve again)
+_jacobian_and_value = jax.jit(jax.jacfwd(_with_value, argnums=(1, 2), has_aux=True))
+
+
+def _value(config, Q, x0, d, o):
+    return _jacobian_and_value(config, Q, x0, d, o)[1]
+
+
+def gradient_check(config, x0, d, o, rtol, eps=1e-5):
     """Derivatives of the optimum in Q and x0 against central differences of the solve. The
     solve leaves ~1e-8 V (free problems) to ~1e-6 V (active bounds) of noise in U: eps is
     chosen large enough that the differences do not see it."""
     Q = jnp.asarray(1.0)
-    dQ, dx = jacobian(config, Q, x0, d, o)
-    fd = (value(config, Q + eps, x0, d, o) - value(config, Q - eps, x0, d, o)) / (2 * eps)
+    (dQ, dx), _ = _jacobian_and_value(config, Q, x0, d, o)
+    fd = (_value(config, Q + eps, x0, d, o) - _value(config, Q - eps, x0, d, o)) / (2 * eps)
     np.testing.assert_allclose(dQ, fd, rtol=rtol, atol=1e-7)
     for i in (0, 2, 5):
         e = jnp.zeros(8).at[i].set(eps)
-        fd = (value(config, Q, x0 + e, d, o) - value(config, Q, x0 - e, d, o)) / (2 * eps)
+        fd = (_value(config, Q, x0 + e, d, o) - _value(config, Q, x0 - e, d, o)) / (2 * eps)
         np.testing.assert_allclose(dx[:, i], fd, rtol=rtol, atol=1e-7)
 
 
@@ -209,7 +223,7 @@ def test_implicit_gradient_through_solve_matches_finite_differences():
 def test_implicit_gradient_with_active_velocity_bound():
     config = nmpc.NMPCConfig.soft_only(**ACTIVE, **TIGHT)
     x0, d, o = instance(5, True)
-    res = nmpc.solve(config, P, x0, d, o)
+    res = _solve(config, P, x0, d, o)
     assert float(jnp.max(res.multipliers[:, :8])) > 1e-3  # a velocity bound is active
     gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
 
@@ -218,10 +232,11 @@ def test_implicit_gradient_with_active_clearance_bound():
     """The clearance bound set 1 cm above the unconstrained solution's clearance: it binds."""
     x0, d, o = instance(2)
     free = nmpc.NMPCConfig.soft_only(**ACTIVE)
-    do = nmpc.predict(free, P, nmpc.solve(free, P, x0, d, o).U, x0, d, o).do
-    config = free.replace(clearance_constraint=jnp.asarray(1.0),
-                          d_safe=jnp.asarray(float(jnp.min(do)) + 0.01))
-    res = nmpc.solve(config, P, x0, d, o)
+    do = _predict(free, P, _solve(free, P, x0, d, o).U, x0, d, o).do
+    # built as `free` was, so that its leaves have the same types: the compiled programs serve
+    config = nmpc.NMPCConfig.soft_only(**ACTIVE, clearance_constraint=1.0,
+                                       d_safe=float(jnp.min(do)) + 0.01)
+    res = _solve(config, P, x0, d, o)
     assert float(jnp.max(res.multipliers[:, 8])) > 1e-3 and float(res.violation) <= 1e-9
     gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
 
@@ -230,12 +245,12 @@ def test_cost_is_eq5():
     config = nmpc.NMPCConfig.soft_only(dp_smoothing=0.0)
     x0, d, o = instance(1)
     U = jnp.full((2, 4), 3.0)
-    pred = nmpc.predict(config, P, U, x0, d, o)
+    pred = _predict(config, P, U, x0, d, o)
     dp = np.linalg.norm(np.asarray(pred.tip - d), axis=1)
     do = np.asarray(pred.do)
     expected = np.sum(1.0 * (np.exp(dp) - 1) / (np.exp(2.4) - 1)
                       + 0.1 * (np.exp(-do) - np.exp(-1.2)) / (1 - np.exp(-1.2)))
-    np.testing.assert_allclose(nmpc.cost(config, P, U, x0, d, o), expected, rtol=1e-12)
+    np.testing.assert_allclose(_f(config, U.ravel(), x0, d, o), expected, rtol=1e-12)
     np.testing.assert_allclose(nmpc.moves(config, U), jnp.stack([U[0], U[1], U[1], U[1], U[1]]))
 
 

@@ -12,7 +12,7 @@ from jaxnmpc import nmpc
 
 def test_unrolled_gradient_matches_finite_differences():
     config = nmpc.NMPCConfig.soft_only(iterations=3, qp_iterations=8,
-                                   differentiation="unrolled")
+                                       differentiation="unrolled")
     x0, d, _ = instance(4)
     sphere = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)], [])
     o = sphere.replace(spheres=sphere.spheres.replace(
