@@ -17,6 +17,10 @@ angle = st.floats(-np.pi, np.pi, allow_nan=False)
 seg_point = jax.jit(geo.segment_point_distance)
 seg_box = jax.jit(geo.segment_box_distance)
 box_sdf = jax.jit(geo.box_signed_distance)
+# jitted: eagerly, every call of the loop-free box distance dispatches its ~50 candidates op by op
+link_distances = jax.jit(geo.link_distances)
+clearance = jax.jit(geo.clearance)
+soft_clearance = jax.jit(geo.soft_clearance)
 
 
 def rotation(ax, ay, az):
@@ -144,12 +148,12 @@ def test_masked_slots_ignored(paper_params):
     q = jnp.array([0.0, 0.3, 0.4, -0.2])
     near = geo.Sphere(jnp.array([0.5, 0.0, 0.3]), 0.05)
     one = geo.Obstacles.create([near], [], max_spheres=3, max_boxes=2)
-    d = geo.link_distances(paper_params, q, one)
+    d = link_distances(paper_params, q, one)
     assert d.shape == (3, 5)
     np.testing.assert_allclose(d[:, 1:], geo.FAR)
     alone = geo.Obstacles.create([near], [])
-    np.testing.assert_allclose(geo.clearance(paper_params, q, one),
-                               geo.clearance(paper_params, q, alone))
+    np.testing.assert_allclose(clearance(paper_params, q, one),
+                               clearance(paper_params, q, alone))
 
 
 def test_clearance_hand_computed(paper_params):
@@ -158,16 +162,16 @@ def test_clearance_hand_computed(paper_params):
     sph = geo.Sphere(jnp.array([0.7, 0.0, 0.5]), 0.1)  # above link 3 (radius 0.03)
     cube = geo.Box(jnp.array([1.8, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))  # beyond the tip
     obs = geo.Obstacles.create([sph], [cube])
-    d = geo.link_distances(paper_params, q, obs)
+    d = link_distances(paper_params, q, obs)
     np.testing.assert_allclose(d[:, 0], [np.hypot(0.2, 0.5) - 0.04 - 0.1, 0.5 - 0.03 - 0.1,
                                          np.hypot(0.2, 0.5) - 0.025 - 0.1], atol=1e-9)
     np.testing.assert_allclose(d[2, 1], 1.8 - 0.1 - 1.2 - 0.025, atol=1e-9)
-    np.testing.assert_allclose(geo.clearance(paper_params, q, obs), 0.5 - 0.13, atol=1e-9)
+    np.testing.assert_allclose(clearance(paper_params, q, obs), 0.5 - 0.13, atol=1e-9)
     # Elbow up 90 degrees: link 2 vertical, the tip at (0.7, 0, 0.5): inside the sphere.
     q = jnp.array([0.0, np.pi / 2, -np.pi / 2, 0.0])
     tip = joint_positions(paper_params, q)[-1]
     np.testing.assert_allclose(tip, [0.7, 0.0, 0.5], atol=1e-12)
-    assert float(geo.clearance(paper_params, q, obs)) < 0
+    assert float(clearance(paper_params, q, obs)) < 0
 
 
 def test_soft_clearance_bounds(paper_params):
@@ -175,9 +179,9 @@ def test_soft_clearance_bounds(paper_params):
     obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.5, 0.2, 0.3]), 0.05)],
                                [geo.Box(jnp.array([0.3, -0.4, 0.0]), jnp.array([0.1, 0.1, 0.1]))],
                                max_spheres=2)
-    hard = float(geo.clearance(paper_params, q, obs))
+    hard = float(clearance(paper_params, q, obs))
     for tau in (0.001, 0.01, 0.05):
-        soft = float(geo.soft_clearance(paper_params, q, obs, tau))
+        soft = float(soft_clearance(paper_params, q, obs, tau))
         assert soft <= hard + 1e-12
         assert hard - soft <= tau * np.log(3 * 2) + 1e-12  # 3 links x 2 live obstacles
 
@@ -211,17 +215,18 @@ def test_gradients_finite_at_degenerate_point_cases(case):
 
 def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
     box = geo.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
-    inside = jax.grad(lambda a, b: geo.capsule_box_distance(a, b, 0.03, box), argnums=(0, 1))(
+    inside = jax.jit(jax.grad(lambda a, b: geo.capsule_box_distance(a, b, 0.03, box),
+                              argnums=(0, 1)))(
         jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]))
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in inside)
-    assert float(geo.segment_box_distance(jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]),
-                                          box)) == pytest.approx(-0.5)
+    inner = seg_box(jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]), box)
+    assert float(inner) == pytest.approx(-0.5)
     # sphere centre on a link axis, and a whole clearance gradient through the arm
     q = jnp.zeros(4)
     obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.3, 0.0, 0.0]), 0.1)],
                                [geo.Box(jnp.array([0.6, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))])
-    for f in (geo.clearance, lambda p, q, o: geo.soft_clearance(p, q, o, 0.01)):
-        g = jax.grad(f, argnums=(0, 1))(paper_params, q, obs)
+    for f in (geo.clearance, lambda p, q, o: soft_clearance(p, q, o, 0.01)):
+        g = jax.jit(jax.grad(f, argnums=(0, 1)))(paper_params, q, obs)
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
 
 
