@@ -12,6 +12,15 @@ RNG = np.random.default_rng(42)
 step = jax.jit(dyn.discrete_step, static_argnames=("substeps", "method"))
 QS = RNG.uniform(-np.pi, np.pi, (8, 4))
 QDS = RNG.normal(size=(8, 4))
+# jitted once: eagerly each derivative below would dispatch (and compile) op by op, per point
+mass_hessian = jax.jit(jax.hessian(
+    lambda params, q, v: dyn.kinetic_energy(params, q, v, rotors=False), argnums=2))
+mass_matrix = jax.jit(dyn.mass_matrix)
+mass_rate = jax.jit(lambda params, q, qd: jax.jvp(lambda x: dyn.mass_matrix(params, x), (q,),
+                                                  (qd,))[1])
+coriolis_matrix = jax.jit(dyn.coriolis_matrix)
+bias_forces = jax.jit(dyn.bias_forces)
+gravity = jax.jit(dyn.gravity)
 
 
 def _np(params):
@@ -35,9 +44,8 @@ def test_mass_matrix_matches_hand_derivation(paper_params):
 
 def test_mass_matrix_is_hessian_of_kinetic_energy(paper_params):
     for q, qd in zip(QS[:3], QDS[:3], strict=True):
-        H = jax.hessian(lambda v, q=q: dyn.kinetic_energy(paper_params, jnp.asarray(q), v,
-                                                          rotors=False))(jnp.asarray(qd))
-        np.testing.assert_allclose(H, dyn.mass_matrix(paper_params, jnp.asarray(q)), atol=1e-12)
+        H = mass_hessian(paper_params, jnp.asarray(q), jnp.asarray(qd))
+        np.testing.assert_allclose(H, mass_matrix(paper_params, jnp.asarray(q)), atol=1e-12)
 
 
 def test_gravity_is_gradient_of_potential_and_matches_appendix(paper_params):
@@ -56,12 +64,12 @@ def test_gravity_is_gradient_of_potential_and_matches_appendix(paper_params):
 def test_mdot_minus_2c_is_skew(paper_params):
     for q, qd in zip(QS[:4], QDS[:4], strict=True):
         q, qd = jnp.asarray(q), jnp.asarray(qd)
-        mdot = jax.jvp(lambda x: dyn.mass_matrix(paper_params, x), (q,), (qd,))[1]
-        C = dyn.coriolis_matrix(paper_params, q, qd)
+        mdot = mass_rate(paper_params, q, qd)
+        C = coriolis_matrix(paper_params, q, qd)
         S = mdot - 2 * C
         np.testing.assert_allclose(S, -S.T, atol=1e-12)
-        np.testing.assert_allclose(C @ qd + dyn.gravity(paper_params, q),
-                                   dyn.bias_forces(paper_params, q, qd), atol=1e-12)
+        np.testing.assert_allclose(C @ qd + gravity(paper_params, q),
+                                   bias_forces(paper_params, q, qd), atol=1e-12)
 
 
 def _monomials(f):
