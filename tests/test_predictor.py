@@ -85,6 +85,12 @@ def flat(weights):
     return jax.flatten_util.ravel_pytree(weights)[0]
 
 
+# jitted once for every state of the tests below (eagerly, each call dispatches op by op)
+dense = jax.jit(dense_lm_step, static_argnames="return_step")
+lm_step = jax.jit(pr.lm_step)
+structured_step = jax.jit(lambda s: flat(pr._lm_solve(pr._fit(s), s.inputs, s.valid)))
+
+
 def bookkept(cfg, path, samples, key=2):
     """The state an update hands its LM steps: `samples - 1` full updates, then the last
     measurement's window bookkeeping alone."""
@@ -100,12 +106,12 @@ def bookkept(cfg, path, samples, key=2):
 @pytest.mark.parametrize("damping", [1e-6, 1e-2, 10.0])
 def test_structured_lm_step_equals_dense_step(obstacle_path, samples, damping):
     s = bookkept(CFG, obstacle_path, samples)._replace(damping=jnp.asarray(damping))
-    ref, ref_step = dense_lm_step(s, return_step=True)
-    step = flat(pr._lm_solve(pr._fit(s), s.inputs, s.valid))
+    ref, ref_step = dense(s, return_step=True)
+    step = structured_step(s)
     size = float(jnp.max(jnp.abs(ref_step)))
     assert size > 1e-5  # a real step, accepted or not
     np.testing.assert_allclose(step, ref_step, rtol=0, atol=1e-5 * size)
-    got = jax.jit(pr.lm_step)(s)
+    got = lm_step(s)
     np.testing.assert_allclose(flat(got.weights), flat(ref.weights), rtol=0, atol=1e-5)
     np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
     np.testing.assert_allclose(got.loss, ref.loss, rtol=1e-5)
@@ -114,12 +120,12 @@ def test_structured_lm_step_equals_dense_step(obstacle_path, samples, damping):
 def test_structured_lm_step_on_a_fresh_and_a_rejecting_state(obstacle_path):
     s = pr.init(CFG, jax.random.PRNGKey(4))
     # nothing in the window: the ridge alone, a zero step, rejected (the loss cannot fall)
-    got, ref = pr.lm_step(s), dense_lm_step(s)
+    got, ref = lm_step(s), dense(s)
     np.testing.assert_allclose(flat(got.weights), flat(ref.weights), atol=1e-12)
     np.testing.assert_allclose(got.damping, ref.damping)
     # three pairs and almost no damping: the Gauss-Newton step overshoots and is rejected
     s = bookkept(CFG, obstacle_path, 6)._replace(damping=jnp.asarray(1e-6))
-    got, ref = pr.lm_step(s), dense_lm_step(s)
+    got, ref = lm_step(s), dense(s)
     assert float(ref.damping) > 1e-6  # rejected
     np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
     np.testing.assert_array_equal(flat(got.weights), flat(s.weights))
@@ -137,7 +143,7 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
                           obstacle_path[k])._replace(config=s.config)
         if int(ref.head) != int(s.head):  # a pair entered the window: the steps ran
             for _ in range(cfg.iterations):
-                ref = dense_lm_step(ref)
+                ref = dense(ref)
         np.testing.assert_allclose(flat(got.weights), flat(ref.weights), rtol=0, atol=1e-5)
         np.testing.assert_allclose(got.damping, ref.damping, rtol=1e-12)
         s = got
