@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ def test_paper_motions_are_eqs_9_and_10():
 
 def test_rectangle_path_is_a_closed_rectangle_at_constant_speed():
     t = jnp.linspace(0.0, 60.0, 6001)
-    pts = np.asarray(jnp.stack([sc.rectangle_path(x) for x in t[::10]]))
+    pts = np.asarray(jax.jit(jax.vmap(sc.rectangle_path))(t[::10]))
     np.testing.assert_allclose(pts[0], np.asarray(sc.rectangle_path(60.0)), atol=1e-9)
     speed = np.linalg.norm(np.diff(pts, axis=0), axis=1) / float(t[10] - t[0])
     perimeter = 2 * (sc.RECT_WIDTH + sc.RECT_HEIGHT)
