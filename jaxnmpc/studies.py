@@ -167,6 +167,10 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
                  collision_rate=float(collided.mean()), transient_s=MC_TRANSIENT,
                  rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * int(round(duration / 0.5)) / timing.run_s)
+    spread = meta["rms_tracking_m"]
+    tracking = (f"RMS tracking median {1e3 * spread['median']:.1f} mm, p95 "
+                f"{1e3 * spread['p95']:.1f} mm" if spread["scenes"] else
+                f"RMS tracking n/a (no sample at t >= {MC_TRANSIENT:g} s)")
     if _writes(log, "monte-carlo"):
         sw.write_table(rows, out / "monte_carlo", meta)
         plotting.distribution(out / "monte_carlo_tracking.png", [_mm(v) for v in rms],
@@ -175,10 +179,6 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
         plotting.distribution(out / "monte_carlo_clearance.png",
                               [_mm(r["min_clearance_m"]) for r in rows],
                               "minimum true clearance [mm]", f"{n} random scenes")
-        spread = meta["rms_tracking_m"]
-        tracking = (f"RMS tracking median {1e3 * spread['median']:.1f} mm, p95 "
-                    f"{1e3 * spread['p95']:.1f} mm" if spread["scenes"] else
-                f"RMS tracking n/a (no sample at t >= {MC_TRANSIENT:g} s)")
     log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; {tracking}; "
         f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s, total "
         f"{meta['total_s']:.1f} s")

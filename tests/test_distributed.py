@@ -109,21 +109,22 @@ def _assert_same_row(got: dict, want: dict, tol=1e-6):
             assert abs(x - y) <= tol * max(1.0, abs(y)), (k, x, y)
 
 
-@pytest.mark.xfail(strict=False, reason="seen once to fail under full-suite load: process 0 saw no "
-                   "heartbeat from process 1 for 30 s at the shutdown barrier (docs/scaling.md)")
 def test_two_processes_match_one_and_only_process_0_writes(procs, tmp_path):
     # 6 s: the table's tracking errors are taken after a 5-s transient, so they are finite.
     # Each of the 2 processes runs its 3 scenes as one call, so the reference runs its 6 in
     # calls of 3: the same program. (Across vmap widths the closed loop's solver turns
     # last-bit differences into 1e-5 differences in float32, ~1e-6 in float64.)
+    # The one-process reference runs first and fills a compilation cache, from which process 0
+    # loads the same local program (docs/scaling.md) instead of compiling it once more.
     common = ["monte-carlo", "--scenes", "6", "--duration", "6"]
+    cache = {"JAXNMPC_CACHE_DIR": str(tmp_path / "cache")}
+    procs.start("one", [*common, "--chunk", "3", "--out", str(tmp_path / "one")], **cache)
+    assert procs.wait("one", RUN_BOUND_S) == 0, procs.log("one")[-3000:]
     port = _free_port()
-    procs.start("one", [*common, "--chunk", "3", "--out", str(tmp_path / "one")])
     for i in range(2):
-        # three processes compile at once beside the other test worker: a generous heartbeat
         procs.start(f"p{i}", [*common, *_dist_args(i, 2, port, tmp_path / f"p{i}",
-                                                   heartbeat=120)])
-    for name in ("p0", "p1", "one"):
+                                                   heartbeat=120)], **cache)
+    for name in ("p0", "p1"):
         assert procs.wait(name, RUN_BOUND_S) == 0, procs.log(name)[-3000:]
 
     assert list((tmp_path / "p1").iterdir()) == []  # process 1 wrote nothing
