@@ -6,10 +6,15 @@ warm-started, take the first move) -> advance the plant, integrated more finely 
 controller's model and possibly with other parameters (`plant_params`), as a real plant would
 differ -> record. `sample` is all of it but the plant's motion, so another plant (MuJoCo:
 `mujoco_plant`) reuses it and gets the same Trace.
+
+`simulate` compiles one program per scene mode and step count. `pad` and `simulate_padded` run
+scenes of either mode and of up to a given number of steps in one compiled program (the mode a
+traced flag, the padded tail skipped): `jaxnmpc paper` compiles its two scenes once.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -101,11 +106,12 @@ def desired_horizon(scenario: Scenario, k, Np: int) -> jax.Array | None:
 
 def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Array,
            one_step: jax.Array, state: controller.ControllerState, V: jax.Array,
-           info: controller.StepInfo) -> Trace:
+           info: controller.StepInfo, tracked: jax.Array | None = None) -> Trace:
     """One row of the Trace at sample k: the plant state x (8,) before the move, the controller's
-    state after its step, and the predictions one_step (S + 1, 3) made at sample k - 1."""
+    state after its step, and the predictions one_step (S + 1, 3) made at sample k - 1.
+    tracked: the mode as a traced () bool (`simulate_padded`); None: the scenario's mode."""
     Np = info.target_path.shape[0]
-    tracked = scenario.mode == "target"
+    tracked = scenario.mode == "target" if tracked is None else tracked
     q = x[:4]
     tip = forward_kinematics(params, q)
     truth_s = scenario.sphere_centers[k]  # (S, 3)
@@ -116,7 +122,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
     h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
     live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
-                            jnp.array([tracked]) & (target.samples > 0)])
+                            jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve
     return Trace(
         t=k * scenario.T, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
@@ -134,8 +140,12 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
 
 
 def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measurement,
-           x: jax.Array, ctl: controller.ControllerState, key: jax.Array, k):
+           x: jax.Array, ctl: controller.ControllerState, key: jax.Array, k,
+           tracked: jax.Array | None = None):
     """Everything of sample k but the plant's motion: measure -> controller.step -> record.
+
+    tracked: the mode as a traced () bool, True for a target (`simulate_padded`); None: the
+    scenario's static mode.
 
     Returns:
       (controller state, key, V (4,) to hold over the period, the Trace row).
@@ -143,9 +153,14 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
     key, k_meas = jax.random.split(key)
     z = measure(k_meas, scenario, k, meas)
     one_step = controller.one_step_predictions(ctl)
-    ctl, V, info = controller.step(ctl, x, z, controller.World.from_scenario(scenario),
-                                   desired_horizon(scenario, k, ctl.config.Np))
-    return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info)
+    world = controller.World.from_scenario(scenario)
+    if tracked is None:
+        ctl, V, info = controller.step(ctl, x, z, world,
+                                       desired_horizon(scenario, k, ctl.config.Np))
+    else:
+        ctl, V, info = controller.step(ctl, x, z, world,
+                                       _horizon(scenario.desired, k, ctl.config.Np), tracked)
+    return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info, tracked)
 
 
 def check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
@@ -205,6 +220,90 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     init = initial_state(scenario, config, params, key, predictor_config)
     return jax.lax.scan(jax.checkpoint(step) if remat else step, init,
                         jnp.arange(scenario.steps))[1]
+
+
+# --- one program for scenes of either mode and any number of steps up to a length -----------------
+
+class Padded(NamedTuple):
+    """A scene in a shape that it shares with scenes of the other mode and of fewer steps, so
+    that one compiled `simulate_padded` runs them all. Built by `pad`.
+
+    scenario: the scene's arrays held at their last sample out to the shared length
+      (`scenario.steps`); its static mode is "path" for every padded scene, so that both modes
+      have one tree structure: `tracked` holds the scene's own.
+    tracked: () bool, True for a target scene (measured and predicted), False for a path.
+    steps: () int, the scene's own number of steps; the loop skips the steps from it on.
+    """
+
+    scenario: Scenario
+    tracked: jax.Array
+    steps: jax.Array
+
+
+def pad(scenario: Scenario, steps: int) -> Padded:
+    """The scene padded to `steps` >= scenario.steps control steps (see `Padded`)."""
+    if not isinstance(steps, (int, np.integer)) or steps < scenario.steps:
+        raise ValueError(f"pad: steps must be an int >= the scenario's {scenario.steps}, "
+                         f"got {steps!r}")
+    extra = steps - scenario.steps
+
+    def hold(a):  # the last sample repeated: finite, and never read by a step that is run
+        return jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)])
+
+    padded = scenario.replace(desired=hold(scenario.desired),
+                              sphere_centers=hold(scenario.sphere_centers), mode="path",
+                              steps=int(steps))
+    # one type per leaf whatever built it: a scene sampled from Python floats holds weakly typed
+    # arrays, which would key a program of their own
+    padded = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), padded)
+    return Padded(padded, jnp.asarray(scenario.mode == "target"),
+                  jnp.asarray(scenario.steps, jnp.int32))
+
+
+@functools.partial(jax.jit, static_argnames="plant_substeps")
+def _advance(scenario, params, plant, meas, tracked, state: LoopState, k, plant_substeps):
+    """One sample and the plant's motion over the period: (next LoopState, the Trace row).
+    Jitted so that `jax.eval_shape` of it and the loop's call share one trace."""
+    ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
+                              state.key, k, tracked)
+    x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
+    return LoopState(x_next, ctl, key), rec
+
+
+def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
+                    plant_params: ArmParams | None = None,
+                    predictor_config: pred.PredictorConfig | None = None,
+                    measurement: Measurement | None = None,
+                    plant_substeps: int = PLANT_SUBSTEPS) -> Trace:
+    """`simulate` of the scene that `padded` holds, in a program that scenes of either mode and
+    of up to `padded.scenario.steps` steps share; jit- and vmap-able.
+
+    The mode is a traced flag: the target's predictor is updated, and its prediction tracked,
+    under a branch (`lax.cond`), and so is each step, skipped from `padded.steps` on. Unbatched
+    (or batched with the flag and step count shared) a branch costs only the branch taken.
+
+    Returns:
+      a Trace of `padded.scenario.steps` rows: the first `padded.steps` are `simulate`'s for the
+      scene (to rounding), the rest zeros.
+    """
+    scenario, tracked, steps = padded
+    plant = params if plant_params is None else plant_params
+    meas = Measurement() if measurement is None else measurement
+    init = initial_state(scenario, config, params, key, predictor_config)
+
+    def run(state, k):
+        return _advance(scenario, params, plant, meas, tracked, state, k, plant_substeps)
+
+    ks = jnp.arange(scenario.steps)
+    row = jax.eval_shape(run, init, ks[0])[1]  # the jitted trace, reused by the loop below
+
+    def skip(state, k):
+        return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), row)
+
+    def step(state, k):
+        return jax.lax.cond(k < steps, run, skip, state, k)
+
+    return jax.lax.scan(step, init, ks)[1]
 
 
 # --- metrics (definitions in docs/metrics.md) -----------------------------------------------------

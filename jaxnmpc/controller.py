@@ -122,11 +122,18 @@ def one_step_predictions(state: ControllerState) -> jax.Array:
 
 
 def perceive(state: ControllerState, measurements: Measurements,
-             tracked: bool) -> ControllerState:
-    """Update each sphere's predictor, and the target's when it is tracked (static), with this
-    sample's measurement. A missing (NaN) or outlying one is skipped by the predictor."""
+             tracked: bool | jax.Array) -> ControllerState:
+    """Update each sphere's predictor, and the target's when it is tracked, with this sample's
+    measurement. A missing (NaN) or outlying one is skipped by the predictor.
+
+    tracked: a Python bool (static), or a traced () bool: a branch (`lax.cond`), so that the
+    target's update costs nothing in path mode unless a batch mixes the modes."""
     spheres = jax.vmap(pred.update)(state.spheres, measurements.spheres)
-    target = pred.update(state.target, measurements.target) if tracked else state.target
+    if isinstance(tracked, bool):
+        target = pred.update(state.target, measurements.target) if tracked else state.target
+    else:
+        target = jax.lax.cond(tracked, pred.update, lambda s, _: s, state.target,
+                              measurements.target)
     return state._replace(spheres=spheres, target=target)
 
 
@@ -163,18 +170,24 @@ def decide(state: ControllerState, x: jax.Array, target_path: jax.Array,
     return nmpc.solve(state.config, state.params, x, target_path, obstacles, state.solve)
 
 
-def _check(state: ControllerState, x, measurements: Measurements, world: World, desired):
+def _check(state: ControllerState, x, measurements: Measurements, world: World, desired,
+           track):
     S = state.spheres.samples.shape[0]
     Np = state.config.Np
     shapes = [("x", x, (8,)), ("Measurements.spheres", measurements.spheres, (S, 3)),
               ("World.sphere_radius", world.sphere_radius, (S,)),
               ("World.sphere_mask", world.sphere_mask, (S,))]
-    if desired is None:
+    if track is not None:
+        if desired is None:
+            raise ValueError("desired: required with track (the path followed when track is "
+                             "False)")
+        shapes.append(("track", track, ()))
+    if desired is None or track is not None:
         if measurements.target is None:
-            raise ValueError("Measurements.target: required when no desired path is given "
-                             "(target mode); pass NaN for a missing measurement")
+            raise ValueError("Measurements.target: required when the target may be tracked (no "
+                             "desired path, or track given); pass NaN for a missing measurement")
         shapes.append(("Measurements.target", measurements.target, (3,)))
-    else:
+    if desired is not None:
         shapes.append(("desired", desired, (Np, 3)))
     for name, value, shape in shapes:
         if jnp.shape(value) != shape:
@@ -182,7 +195,8 @@ def _check(state: ControllerState, x, measurements: Measurements, world: World, 
 
 
 def step(state: ControllerState, x: jax.Array, measurements: Measurements, world: World,
-         desired: jax.Array | None = None) -> tuple[ControllerState, jax.Array, StepInfo]:
+         desired: jax.Array | None = None, track: jax.Array | None = None
+         ) -> tuple[ControllerState, jax.Array, StepInfo]:
     """One sample of the controller: perceive -> horizon obstacles -> decide -> first move.
 
     Args:
@@ -192,15 +206,22 @@ def step(state: ControllerState, x: jax.Array, measurements: Measurements, world
       world: sphere radii and masks, static boxes.
       desired: (Np, 3) the path at t_k+1 .. t_k+Np (path mode); None to track the measured target
         instead (target mode, static: the two modes compile apart).
+      track: a traced () bool that picks the mode at run time, with `desired` given: True tracks
+        the measured target exactly as `desired=None` does, False follows `desired`. One
+        compiled step then serves both modes (docs/controller.md). None: the mode is static,
+        set by `desired`.
 
     Returns:
       (next state, V (4,) the voltages to hold over [t_k, t_k+1) [V], StepInfo). V is always
       finite: a solve that fails falls back on the shifted previous plan (`info.solve.fallback`).
     """
-    _check(state, x, measurements, world, desired)
-    tracked = desired is None
+    _check(state, x, measurements, world, desired, track)
+    tracked = desired is None if track is None else jnp.asarray(track)
     state = perceive(state, measurements, tracked)
-    sphere_paths, target_path, obstacles = horizon_obstacles(state, x, world, desired)
+    sphere_paths, target_path, obstacles = horizon_obstacles(
+        state, x, world, desired if track is None else None)
+    if track is not None:  # the target's prediction (target mode) or the given path
+        target_path = jnp.where(tracked, target_path, desired)
     result = decide(state, x, target_path, obstacles)
     return (state._replace(solve=result), result.U[0],
             StepInfo(result, sphere_paths, target_path, obstacles))

@@ -219,6 +219,38 @@ def training_time(path, times_ms, labels, title):
     _finish(fig, ax, path, "sample k", "training time per sample [ms]", title)
 
 
+def predictor_accuracy(path, truth, preds, errs, horizon, T, title):
+    """Fig. 8: the NN's predictions at k = 4 and 40 against the truth, and every predictor's
+    maximum error over the horizon per sample.
+
+    truth: (K, 3) the motion; preds: {name: (steps, horizon, 3)} with an "NN (increment
+    scaling)" entry; errs: {name: (steps,)} [m]; T: sampling period [s].
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    nn = "NN (increment scaling)"
+    steps = len(preds[nn])
+    for ax, k in zip(axes[:2], (min(4, steps - 1), min(40, steps - 1)), strict=True):
+        tk = (k + 1 + np.arange(horizon)) * T
+        for i, name in enumerate("xyz"):
+            ax.plot(tk, truth[k + 1:k + 1 + horizon, i], "-", color=f"C{i}", label=f"{name} true")
+            ax.plot(tk, preds[nn][k, :, i], "o--", color=f"C{i}", label=f"{name} NN")
+        ax.set_title(f"NN prediction at k = {k}")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("position [m]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    for name, e in errs.items():
+        axes[2].semilogy(np.arange(len(e)), np.maximum(e, 1e-7), label=name)
+    axes[2].set_xlabel("sample k")
+    axes[2].set_ylabel("max error over the horizon [m]")
+    axes[2].legend(fontsize=7)
+    axes[2].grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int = 10):
     """A 3-D animation of the run: the arm, the obstacles, the path and the predicted obstacles."""
     fig = plt.figure(figsize=(6, 5))

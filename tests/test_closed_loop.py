@@ -196,3 +196,26 @@ def test_bad_grid_names_the_axis():
 def test_the_controller_must_sample_at_the_scenes_period():
     with pytest.raises(ValueError, match=r"NMPCConfig\.T: .* T = 0\.5 s, got 0\.25"):
         cl.simulate(scene(), nmpc.NMPCConfig.paper(T=0.25), P, KEY)
+
+
+def test_padded_runs_of_both_modes_equal_their_own_runs(sim):
+    """A path scene and a shorter target scene, padded to one length, run in one compiled
+    program (as `jaxnmpc paper` runs its two scenes) and give `simulate`'s trace of each."""
+    shared = jax.jit(lambda padded, key: cl.simulate_padded(padded, CONFIG, P, key,
+                                                            predictor_config=PCFG,
+                                                            measurement=CLEAN))
+    path = scenarios.rectangle(duration=DURATION)  # the shapes of this module's `sim`
+    target = scenarios.moving_target(duration=DURATION - 2.0)
+    for s in (path, target):
+        padded = cl.pad(s, path.steps)
+        assert padded.scenario.desired.shape == path.desired.shape
+        trace, alone = shared(padded, KEY), sim(s, CONFIG, KEY, CLEAN)
+        n = s.steps
+        for name, a, b in zip(cl.Trace._fields, trace, alone, strict=True):
+            # float64: the two programs differ only in how XLA orders the same arithmetic
+            np.testing.assert_allclose(np.asarray(a)[:n], b, rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{s.mode}: {name}")
+            assert not np.any(np.asarray(a)[n:]), name  # the skipped tail
+    assert shared._cache_size() == 1
+    with pytest.raises(ValueError, match="pad: steps"):
+        cl.pad(path, path.steps - 1)

@@ -44,6 +44,14 @@ def test_bad_inputs_name_the_field():
         controller.step(s, X[:4], good, WORLD)
     with pytest.raises(ValueError, match="World.sphere_radius"):
         controller.step(s, X, good, WORLD._replace(sphere_radius=jnp.ones(2)))
+    path = jnp.zeros((CONFIG.Np, 3))
+    with pytest.raises(ValueError, match="desired: required with track"):
+        controller.step(s, X, good, WORLD, track=jnp.array(True))
+    with pytest.raises(ValueError, match=r"track: expected shape \(\)"):
+        controller.step(s, X, good, WORLD, desired=path, track=jnp.ones(2, bool))
+    with pytest.raises(ValueError, match="Measurements.target"):
+        controller.step(s, X, good._replace(target=None), WORLD, desired=path,
+                        track=jnp.array(False))
 
 
 def test_never_seen_sphere_is_left_out_and_never_seen_target_holds_the_tip():

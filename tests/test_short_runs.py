@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxnmpc import _io, cli
+from jaxnmpc import _io, cli, paper
 from jaxnmpc import closed_loop as cl
 from jaxnmpc.nmpc import NMPCConfig
 
@@ -188,7 +188,7 @@ def quick_solver():
     def clear():
         jax.clear_caches()
         batching._EXECUTABLES.clear()
-        cli._CLOSED_LOOPS.clear()
+        paper.clear_compiled()
 
     mp = pytest.MonkeyPatch()
     clear()
@@ -277,6 +277,6 @@ def test_paper_runs_the_paper_preset(quick_solver, tmp_path):
     run_cli(["paper", "--duration-rectangle", "0.5", "--duration-target", "0.5",
              "--predictor-steps", "1", "--no-animation"], tmp_path)
     settings = written(tmp_path)["metrics.json"]["settings"]
-    assert settings == {**cli._settings(NMPCConfig.paper()), "window": 100}
+    assert settings == {**paper.settings(NMPCConfig.paper()), "window": 100}
     assert settings["clearance_constraint"] == 1.0
     assert NMPCConfig.soft_only().clearance_constraint == 0.0

@@ -1,0 +1,299 @@
+"""The paper's experiments: the two closed-loop scenes (rectangle path, Figs. 4-7; moving
+target, Figs. 10-16) and the predictor study (Figs. 8-9), each writing its figures and metrics.
+Called by `jaxnmpc paper | simulate | predictor` and by experiments/.
+
+`run_paper` runs both scenes in one compiled closed loop (`closed_loop.simulate_padded`: the
+mode a traced flag, the shorter scene padded), so `jaxnmpc paper` compiles it once
+(docs/cache.md). Timing, plotting and file output happen here, outside every jitted function.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import cache, closed_loop, plotting, scenarios
+from jaxnmpc import predictor as pr
+from jaxnmpc._io import write_json
+from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.params import ArmParams
+
+SETTINGS = ("Np", "Nc", "T", "Q", "R", "clearance_constraint", "d_safe")
+
+
+def log_line(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# --- one closed-loop scene ------------------------------------------------------------------------
+
+_CLOSED_LOOPS: dict = {}  # compiled closed loops of this process, by function and signature
+
+
+def clear_compiled() -> None:
+    """Forget the closed loops compiled in this process (the next run compiles or loads)."""
+    _CLOSED_LOOPS.clear()
+
+
+def _float32(tree):
+    return jax.tree.map(
+        lambda x: jnp.asarray(x, jnp.float32) if getattr(x, "dtype", None) == jnp.float64 else x,
+        tree)
+
+
+def _compiled(fn, args, kwargs, name, steps, config, progress):
+    """fn compiled for these arguments, once per argument structure and shapes in this process:
+    a second run of the same shapes (other weights, noise, seed, or the other paper scene)
+    neither retraces nor recompiles. Returns (executable, trace_s, compile_s, loaded)."""
+    signature = (fn, jax.tree.structure((args, kwargs)),
+                 tuple(jax.typeof(x) for x in jax.tree.leaves((args, kwargs))))
+    if signature in _CLOSED_LOOPS:
+        progress(f"[{name}] the closed loop ({steps}) is already compiled")
+        return _CLOSED_LOOPS[signature], 0.0, 0.0, False
+    progress(f"[{name}] compiling the closed loop ({steps}, Np={config.Np}, Nc={config.Nc}) ...")
+    t0 = time.perf_counter()
+    lowered = jax.jit(fn).lower(*args, **kwargs)
+    trace_s = time.perf_counter() - t0
+    with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
+        run = _CLOSED_LOOPS[signature] = lowered.compile()
+    progress(f"[{name}] traced in {trace_s:.1f} s, {w.describe()}; running ...")
+    return run, trace_s, trace_s + w.seconds, w.loaded
+
+
+def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
+                   animate: bool = True, progress: Callable[[str], None] = log_line,
+                   plant: str = "builtin", length: int | None = None) -> dict:
+    """Simulate one scene, write its figures and return its metrics.
+
+    plant: "builtin" (`closed_loop.simulate`, one compiled scan) or "mujoco" (MuJoCo integrates
+    the arm between samples, `controller.step` decides every T: `mujoco_plant.simulate`).
+    length: with the built-in plant, run the scene padded to this many steps
+    (`closed_loop.simulate_padded`), in the program that scenes of either mode and of up to
+    `length` steps share; the trace and metrics are the scene's own.
+    """
+    params = _float32(ArmParams.paper())
+    scenario, config = _float32(scenario), _float32(config)
+    meas = closed_loop.Measurement(noise=jnp.float32(noise))
+    key = jax.random.PRNGKey(seed)
+    loaded, trace_s, compile_s = False, 0.0, 0.0
+    if plant == "mujoco":
+        from jaxnmpc import mujoco_plant
+
+        progress(f"[{name}] compiling the controller ({scenario.steps} steps, "
+                 f"Np={config.Np}, Nc={config.Nc}) ...")
+        t0 = time.perf_counter()
+        sample = mujoco_plant.compile_sample(scenario, config, params, key, measurement=meas)
+        compile_s = time.perf_counter() - t0
+        progress(f"[{name}] compiled in {compile_s:.1f} s; running (mujoco plant) ...")
+        t0 = time.perf_counter()
+        trace = mujoco_plant.simulate(scenario, config, params, key, measurement=meas,
+                                      sample=sample)
+    else:
+        if length is None:
+            fn, first = closed_loop.simulate, scenario
+        else:
+            fn, first = closed_loop.simulate_padded, closed_loop.pad(scenario, length)
+        steps = (f"{scenario.steps} steps" if length in (None, scenario.steps)
+                 else f"{scenario.steps} of {length} steps")
+        args, kwargs = (first, config, params, key), {"measurement": meas}
+        run, trace_s, compile_s, loaded = _compiled(fn, args, kwargs, name, steps, config,
+                                                    progress)
+        t0 = time.perf_counter()
+        trace = jax.block_until_ready(run(*args, **kwargs))
+    run_s = time.perf_counter() - t0
+    progress(f"[{name}] ran {scenario.duration:g} s of simulated time in {run_s:.2f} s")
+    trace = jax.tree.map(lambda x: np.asarray(x)[: scenario.steps], trace)  # a padded tail off
+    if not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(trace)
+               if np.issubdtype(x.dtype, np.floating)):
+        progress(f"[{name}] WARNING: non-finite values in the trace")
+    wall = {"plant": plant, "compile_s": compile_s, "trace_s": trace_s,
+            "loaded_from_cache": loaded, "run_s": run_s,
+            "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
+    m = closed_loop.metrics(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
+    write_json(out / f"{name}_metrics.json", m)
+    progress(f"[{name}] writing figures ...")
+    _figures(name, scenario, trace, config, params, out, animate, progress)
+    return m
+
+
+def _figures(name, scenario, trace, config, params, out: Path, animate, progress) -> None:
+    label = "rectangle path" if scenario.mode == "path" else "moving target"
+    plotting.scene(out / f"{name}_scene.png", scenario, trace, params,
+                   f"{label}: scene, desired and actual paths")
+    plotting.coordinates(out / f"{name}_obstacle_coordinates.png", trace.t, trace.spheres[:, 0],
+                         "moving obstacle, eq. (9)")
+    if scenario.mode == "target":
+        plotting.coordinates(out / f"{name}_target_coordinates.png", trace.t, trace.desired,
+                             "moving target, eq. (10)")
+    plotting.tracking(out / f"{name}_tracking.png", trace, f"{label}: desired vs actual")
+    plotting.avoidance(out / f"{name}_clearance.png", trace, float(config.d_safe),
+                       f"{label}: obstacle avoidance")
+    plotting.predictions(out / f"{name}_nn_obstacle.png", trace, scenario, 0,
+                         f"{label}: NN prediction of the moving obstacle")
+    if scenario.mode == "target":
+        plotting.predictions(out / f"{name}_nn_target.png", trace, scenario,
+                             scenario.sphere_radius.shape[0],
+                             f"{label}: NN prediction of the target")
+    plotting.joints(out / f"{name}_joints.png", trace, config, f"{label}: joints")
+    plotting.manipulability(out / f"{name}_manipulability.png", trace,
+                            f"{label}: distance to singularity")
+    if animate:
+        progress(f"[{name}] writing the animation ...")
+        plotting.animate(out / f"{name}.gif", scenario, trace, params, label)
+
+
+# --- the printed table ----------------------------------------------------------------------------
+
+def _cell(m: dict, key: str, scale: float) -> str:
+    """One metric for a printed table; a missing one says why (docs/metrics.md)."""
+    if key not in m:
+        return "-"
+    v = m[key]
+    if v is not None:
+        return f"{v * scale:.2f}" if isinstance(v, float) else str(v)
+    if m.get("nonfinite_steps"):
+        return "n/a (non-finite run)"
+    if key.startswith("capture") or key.endswith("after_capture_m"):
+        return "n/a (not captured)"
+    if key == "max_nn_horizon_error_after_k40_m":
+        return f"n/a (no sample at k >= {m['horizon_error_from_step']})"
+    return f"n/a (no sample at t >= {m['transient_s']:g} s)"
+
+
+SUMMARY_ROWS = [("RMS tracking error after 10 s [mm]", "rms_tracking_error_m", 1e3),
+                ("max tracking error after 10 s [mm]", "max_tracking_error_m", 1e3),
+                ("min true clearance [mm]", "min_clearance_m", 1e3),
+                ("steps in collision", "collision_steps", 1),
+                ("capture time [s]", "capture_time_s", 1),
+                ("max NN horizon error after k=40 [mm]", "max_nn_horizon_error_after_k40_m", 1e3),
+                ("max |qd| / bound", None, None), ("max |V| [V]", None, None),
+                ("min manipulability", "min_manipulability", 1),
+                ("ms per closed-loop step", "wall_ms_per_closed_loop_step", 1),
+                ("compile [s]", "compile_s", 1)]
+
+
+def summary(results: dict) -> str:
+    """The scenes' main metrics as a text table, one column per scene."""
+    rows = [("", *results)]
+    for label, key, scale in SUMMARY_ROWS:
+        row = [label]
+        for m in results.values():
+            if key is None and label.startswith("max |qd|"):
+                ratio = np.divide(np.asarray(m["max_joint_speed_rad_s"], float),
+                                  m["joint_speed_bound_rad_s"])
+                row.append(f"{np.max(ratio):.3f}" if np.isfinite(ratio).all() else "n/a")
+            elif key is None:
+                v = np.asarray(m["max_voltage_V"], float)
+                row.append(f"{np.max(v):.2f}" if np.isfinite(v).all() else "n/a")
+            else:
+                row.append(_cell(m, key, scale))
+        rows.append(tuple(row))
+    width = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, width, strict=True)) for r in rows)
+
+
+def settings(config) -> dict:
+    """The controller settings a metrics file records."""
+    return {name: float(getattr(config, name)) if name not in ("Np", "Nc")
+            else getattr(config, name) for name in SETTINGS}
+
+
+# --- both experiments -------------------------------------------------------------------------
+
+def run_paper(out: Path, Np: int = 5, Nc: int = 2, seed: int = 0,
+              duration_rectangle: float = 90.0, duration_target: float = 60.0,
+              predictor_steps: int = 200, animate: bool = True,
+              log: Callable[[str], None] = log_line) -> dict:
+    """Both scenes at `NMPCConfig.paper()` in one compiled closed loop, then the predictor
+    study: figures, `metrics.json` and the printed summary."""
+    t0 = time.perf_counter()
+    config = NMPCConfig.paper(Np=Np, Nc=Nc)
+    scenes = {"rectangle": scenarios.rectangle(duration=duration_rectangle),
+              "moving_target": scenarios.moving_target(duration=duration_target)}
+    length = max(s.steps for s in scenes.values())
+    results = {name: run_experiment(name, scene, config, out, seed=seed, animate=animate,
+                                    progress=log, length=length)
+               for name, scene in scenes.items()}
+    log("[predictor] Figs. 8-9: predictor accuracy and training time ...")
+    results_pred = run_predictor(out, steps=predictor_steps)
+    metrics = {"experiments": results, "predictor": results_pred,
+               "settings": {**settings(config), "window": 100}}
+    write_json(out / "metrics.json", metrics)
+    log("\n" + summary(results))
+    log(f"\nwrote {out}/ in {time.perf_counter() - t0:.0f} s")
+    return metrics
+
+
+# --- the predictor experiment (Figs. 8-9) ---------------------------------------------------------
+
+def _reduce(f, x) -> float | None:
+    """f(x) as a float; None for an empty window or a non-finite value."""
+    return closed_loop.finite_or_none(f(x)) if np.size(x) else None
+
+
+def _predictor_run(cfg, path, steps: int, horizon: int):
+    """One predictor fed the motion sample by sample: (max error over the horizon (steps,),
+    update time [ms] (steps,), predictions (steps, horizon, 3))."""
+    update = jax.jit(pr.update)
+    predict = jax.jit(pr.predict, static_argnums=1)
+    s = pr.init(cfg, jax.random.PRNGKey(0), jnp.float32)
+    jax.block_until_ready(update(s, path[0]))  # compile
+    e, ms, p = [], [], []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        s = jax.block_until_ready(update(s, path[k]))
+        ms.append(1e3 * (time.perf_counter() - t0))
+        ph = np.asarray(predict(s, horizon))
+        p.append(ph)
+        e.append(float(np.max(np.linalg.norm(ph - np.asarray(path[k + 1:k + 1 + horizon]),
+                                             axis=1))))
+    return np.array(e), np.array(ms), np.array(p)
+
+
+def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 100) -> dict:
+    """NN (this project's scaling and the paper's plain form) against constant-velocity and
+    constant-acceleration extrapolation on motions (9) and (10); training time per sample."""
+    T = 0.5
+    t = jnp.arange(steps + horizon + 1) * T
+    motions = {"obstacle_eq9": scenarios.paper_obstacle, "target_eq10": scenarios.paper_target}
+    kinds = {"NN (increment scaling)": pr.PredictorConfig(window=window),
+             "NN (paper's plain form)": pr.PredictorConfig(window=window, scaling="plain"),
+             "constant velocity": pr.PredictorConfig(kind="cv"),
+             "constant acceleration": pr.PredictorConfig(kind="ca")}
+    results = {}
+    for mname, fn in motions.items():
+        path = jax.vmap(fn)(t).astype(jnp.float32)
+        errs, times, preds = {}, {}, {}
+        for kname, cfg in kinds.items():
+            errs[kname], times[kname], preds[kname] = _predictor_run(cfg, path, steps, horizon)
+        after = slice(closed_loop.HORIZON_ERROR_FROM_STEP, None)  # empty for a short run
+        results[mname] = {k: {"horizon_error_from_step": closed_loop.HORIZON_ERROR_FROM_STEP,
+                              "max_horizon_error_after_k40_m": _reduce(np.max, v[after]),
+                              "median_horizon_error_after_k40_m": _reduce(np.median, v[after]),
+                              "median_update_ms": float(np.median(times[k]))}
+                          for k, v in errs.items()}
+        plotting.predictor_accuracy(out / f"predictor_{mname}.png", np.asarray(path), preds,
+                                    errs, horizon, T, f"predictions of {mname.replace('_', ' ')}")
+        plotting.training_time(out / f"predictor_{mname}_training_time.png",
+                               [times[k] for k in kinds if k.startswith("NN")],
+                               [k for k in kinds if k.startswith("NN")],
+                               f"training time per sample, {mname.replace('_', ' ')} "
+                               f"(N = {window})")
+    write_json(out / "predictor.json", results)
+    return results
+
+
+def report_predictor(results: dict, log: Callable[[str], None] = log_line) -> None:
+    """The predictor study's main figure per motion and method, one line each."""
+    for motion, rows in results.items():
+        log(f"\n{motion}: max 5-step error after k = 40")
+        for name, r in rows.items():
+            e = r["max_horizon_error_after_k40_m"]
+            err = (f"{1e3 * e:8.2f} mm" if e is not None
+                   else f"n/a (no sample at k >= {r['horizon_error_from_step']})")
+            log(f"  {name:26s} {err}   update {r['median_update_ms']:.3f} ms")
