@@ -85,10 +85,12 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
 
 def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
              log: Callable[[str], None] = print) -> dict:
-    """Metrics and time per step over (N_p, N_c) pairs: one compile per pair."""
+    """Metrics and time per step over (N_p, N_c) pairs: one compile per pair, which both paper
+    scenes share (each padded to the longer one's steps at this duration, docs/sweeps.md)."""
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
-    rows = sw.horizons(s, NMPCConfig.paper(), pairs, progress=log)
+    length = max(scene(name, duration).steps for name in ("rectangle", "moving_target"))
+    rows = sw.horizons(s, NMPCConfig.paper(), pairs, progress=log, length=length)
     for r in rows:
         r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
     if _writes(log, "sweep"):

@@ -1,5 +1,7 @@
 """Closed-loop sweeps: every point of a grid of traced settings in one compiled, vmapped call;
-horizons (array shapes) one compile per (N_p, N_c) pair, cached.
+horizons (array shapes) one compile per (N_p, N_c) pair, cached. With `length`, a scene runs
+padded in the program that scenes of either mode and of up to `length` steps share
+(`closed_loop.simulate_padded`), so a sweep of the other paper scene reuses it.
 
 Grid axes (any subset, one value per grid point):
   - any traced scalar of `NMPCConfig` (Q, R, d_safe, rho, clearance_constraint, ...);
@@ -80,6 +82,15 @@ def _run(shared, item) -> cl.Trace:
                        measurement=meas)
 
 
+def _run_padded(shared, item) -> cl.Trace:
+    *rest, tracked, steps = shared  # the mode and step count shared: real branches under vmap
+    config, params, key, pcfg, measurement = rest
+    point = {k: v for k, v in item.items() if k != "scene"}
+    scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
+    return cl.simulate_padded(cl.Padded(scenario, tracked, steps), cfg, params, key,
+                              plant_params=plant, predictor_config=pcfg, measurement=meas)
+
+
 def _shared(config, params, key, predictor_config, measurement, dtype):
     params = ArmParams.paper() if params is None else params
     return (config.astype(dtype), params.astype(dtype),
@@ -90,17 +101,31 @@ def _shared(config, params, key, predictor_config, measurement, dtype):
 
 def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray], *,
           params: ArmParams | None = None, key=None, predictor_config=None, measurement=None,
-          chunk: int | None = None, devices=None) -> tuple[cl.Trace, Timing]:
+          chunk: int | None = None, devices=None,
+          length: int | None = None) -> tuple[cl.Trace, Timing]:
     """Simulate the scenario at every grid point, vmapped (and sharded) in compiled chunks.
+
+    length: run the scene padded to this many steps (`closed_loop.pad`), in the program that
+      scenes of either mode and of up to `length` steps share; the traces are the scene's own.
 
     Returns:
       (Trace with a leading grid axis P, as NumPy arrays; Timing).
     """
     n = check_grid(points)
-    scenes = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), scenario)
-    return monte_carlo(scenes, config, points, params=params, key=key,
-                       predictor_config=predictor_config, measurement=measurement, chunk=chunk,
-                       devices=devices)
+    if length is None:
+        scenes = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), scenario)
+        return monte_carlo(scenes, config, points, params=params, key=key,
+                           predictor_config=predictor_config, measurement=measurement,
+                           chunk=chunk, devices=devices)
+    padded = cl.pad(scenario, length)
+    dtype = jnp.result_type(scenario.desired)
+    batch = {"scene": jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)),
+                                   padded.scenario),
+             **{k: np.asarray(v, dtype) for k, v in points.items()}}
+    shared = (*_shared(config, params, key, predictor_config, measurement, dtype),
+              padded.tracked, padded.steps)
+    traces, timing = map_batched(_run_padded, shared, batch, chunk=chunk, devices=devices)
+    return jax.tree.map(lambda x: x[:, : scenario.steps], traces), timing
 
 
 def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
@@ -125,7 +150,8 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
              pairs: Sequence[tuple[int, int]], points: Mapping[str, np.ndarray] | None = None,
              progress: Callable[[str], None] | None = None, **kwargs) -> list[dict]:
     """Sweep (N_p, N_c) pairs (one compile each, cached), each over `points` (default: the
-    config's own weights). Returns one row per pair and point, with compile and run times."""
+    config's own weights); `kwargs` go to `sweep` (`length=`: one program per pair for scenes of
+    both modes). Returns one row per pair and point, with compile and run times."""
     points = points or {"Q": np.array([float(config.Q)])}
     rows = []
     for i, (Np, Nc) in enumerate(pairs):

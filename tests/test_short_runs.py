@@ -272,10 +272,19 @@ def test_sweep_flags_property(quick_solver, tmp_path_factory, Q, R, duration):
     assert [r["Q"] for r in rows] == pytest.approx(Q)
 
 
-def test_paper_runs_the_paper_preset(quick_solver, tmp_path):
-    """`jaxnmpc paper` runs NMPCConfig.paper() and records its settings."""
-    run_cli(["paper", "--duration-rectangle", "0.5", "--duration-target", "0.5",
+def test_paper_runs_the_paper_preset(quick_solver, tmp_path, capsys):
+    """`jaxnmpc paper` runs NMPCConfig.paper() and records its settings; its two scenes, of
+    both modes and different lengths, share one compiled closed loop."""
+    run_cli(["paper", "--duration-rectangle", "1.0", "--duration-target", "0.5",
              "--predictor-steps", "1", "--no-animation"], tmp_path)
+    printed = capsys.readouterr().out
+    assert printed.count("compiling the closed loop") == 1
+    assert "[moving_target] the closed loop (1 of 2 steps) is already compiled" in printed
+    experiments = written(tmp_path)["metrics.json"]["experiments"]
+    assert experiments["moving_target"]["compile_s"] == 0.0
+    assert experiments["moving_target"]["duration_s"] == 0.5  # its own steps, not the padding
+    assert experiments["rectangle"]["duration_s"] == 1.0
+    assert "capture_time_s" in experiments["moving_target"]
     settings = written(tmp_path)["metrics.json"]["settings"]
     assert settings == {**paper.settings(NMPCConfig.paper()), "window": 100}
     assert settings["clearance_constraint"] == 1.0
