@@ -9,9 +9,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib import animation  # noqa: E402
+from PIL import Image  # noqa: E402
 
 from jaxnmpc.kinematics import link_segments  # noqa: E402
+
+GIF_COLORS = 64  # palette of each animation frame: lines and markers on white
 
 
 def _np(x):
@@ -284,9 +286,16 @@ def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int
         title_text.set_text(f"{title}  t = {float(trace.t[k]):.1f} s")
         return [arm_line, tip_line, *sph, *prd, title_text]
 
-    anim = animation.FuncAnimation(fig, draw, frames=range(0, K, every), blit=False)
-    anim.save(str(path), writer=animation.PillowWriter(fps=fps))
+    # Frames drawn once each and handed to Pillow: matplotlib's animation writers draw every
+    # frame twice (once to show it, once to save it), and the 3-D axes are most of the cost.
+    frames = []
+    for k in range(0, K, every):
+        draw(k)
+        fig.canvas.draw()
+        frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
+                      .quantize(colors=GIF_COLORS))
     plt.close(fig)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
 
 
 # --- studies: sweeps, sensitivities, tuning, Monte-Carlo ------------------------------------------
