@@ -213,7 +213,6 @@ def written(out) -> dict:
 # The rectangle's simulate (real solver, 12 steps) is in test_cli.py. sensitivity takes the
 # tuning objective so that tune, on one scene, reuses its two compiled programs.
 SHORTEST = {
-    "simulate-target": ["simulate", "--scenario", "moving_target", "--duration", "0.5"],
     "sweep-weights": ["sweep", "weights", "--Q", "0.5,2", "--R", "0.05", "--duration", "0.5"],
     "sweep-horizons": ["sweep", "horizons", "--pairs", "3:2", "--duration", "0.5"],
     "monte-carlo": ["monte-carlo", "--scenes", "2", "--duration", "0.5"],
@@ -229,15 +228,6 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
     assert "nan" not in printed.lower().replace("n/a", "")
     files = written(tmp_path)
     assert files and all(p.stat().st_size > 0 for p in tmp_path.glob("*.png"))
-    if name.startswith("simulate"):
-        m = next(iter(files.values()))
-        assert m["rms_tracking_error_m"] is None and m["transient_s"] == 10.0
-        assert m["max_nn_horizon_error_after_k40_m"] is None
-        assert m["horizon_error_from_step"] == 41
-        assert "n/a (no sample at t >= 10 s)" in printed
-        if name == "simulate-target":
-            assert m["capture_time_s"] is None and "n/a (not captured)" in printed
-            assert (tmp_path / "moving_target.gif").stat().st_size > 0
     if name.startswith("sweep"):
         table = next(iter(files.values()))
         assert all(r["rms_tracking_error_m"] is None for r in table["rows"])
@@ -276,8 +266,15 @@ def test_paper_runs_the_paper_preset(quick_solver, tmp_path, capsys):
     """`jaxnmpc paper` runs NMPCConfig.paper() and records its settings; its two scenes, of
     both modes and different lengths, share one compiled closed loop."""
     run_cli(["paper", "--duration-rectangle", "1.0", "--duration-target", "0.5",
-             "--predictor-steps", "1", "--no-animation"], tmp_path)
+             "--predictor-steps", "1"], tmp_path)
     printed = capsys.readouterr().out
+    # the target scene at its shortest (the rectangle's shortest simulate: test_cli.py)
+    m = written(tmp_path)["moving_target_metrics.json"]
+    assert m["rms_tracking_error_m"] is None and m["transient_s"] == 10.0
+    assert m["max_nn_horizon_error_after_k40_m"] is None and m["horizon_error_from_step"] == 41
+    assert m["capture_time_s"] is None and "n/a (not captured)" in printed
+    assert "n/a (no sample at t >= 10 s)" in printed
+    assert (tmp_path / "moving_target.gif").stat().st_size > 0
     assert printed.count("compiling the closed loop") == 1
     assert "[moving_target] the closed loop (1 of 2 steps) is already compiled" in printed
     experiments = written(tmp_path)["metrics.json"]["experiments"]
