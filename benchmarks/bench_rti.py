@@ -74,16 +74,16 @@ def rti(durations: dict) -> None:
                   f"{r['fallbacks']:6d} {r['mean_iterations']:5.2f}", flush=True)
 
 
-def sweep_tips(duration: float) -> np.ndarray:
+def sweep_tips(duration: float, chunk: int | None = None) -> np.ndarray:
     scene = f32(scenarios.rectangle(duration=duration))
     grid = sw.grid(Q=list(SWEEP_Q), R=[0.05])
-    trace, _ = sw.sweep(scene, f32(NMPCConfig.paper()), grid)
+    trace, _ = sw.sweep(scene, f32(NMPCConfig.paper()), grid, chunk=chunk)
     return np.asarray(trace.tip)
 
 
 def devices(duration: float) -> None:
     t0 = time.perf_counter()
-    one = sweep_tips(duration)
+    one, alone = sweep_tips(duration), sweep_tips(duration, chunk=1)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu"}
     code = ("import sys, json, jax; sys.path.insert(0, sys.argv[1]); import bench_rti; "
@@ -93,20 +93,26 @@ def devices(duration: float) -> None:
                          env=env, capture_output=True, text=True, check=True).stdout
     four = np.array(json.loads(next(x for x in out.splitlines()
                                     if x.startswith("RESULT"))[len("RESULT"):]))
-    diff = float(np.max(np.linalg.norm(one - four, axis=-1)))
-    print(f"\nQ sweep {SWEEP_Q} of the rectangle, {duration:g} s: max tip difference, 1 vs 4 "
-          f"devices: {1e3 * diff:.2e} mm (target <= {1e3 * TIP_TARGET_M:g} mm: "
-          f"{'met' if diff <= TIP_TARGET_M else 'missed'}); {time.perf_counter() - t0:.0f} s")
+    print(f"\nQ sweep {SWEEP_Q} of the rectangle, {duration:g} s: max tip difference against 4 "
+          f"devices (target <= {1e3 * TIP_TARGET_M:g} mm):")
+    for label, tips in (("1 device, the 3 runs vmapped", one),
+                        ("1 device, one run per call (chunk = 1)", alone)):
+        diff = float(np.max(np.linalg.norm(tips - four, axis=-1)))
+        print(f"  {label:40s} {1e3 * diff:.2e} mm "
+              f"({'met' if diff <= TIP_TARGET_M else 'missed'})")
+    print(f"  {time.perf_counter() - t0:.0f} s")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
+    ap.add_argument("--sweep-only", action="store_true")
     ap.add_argument("--rectangle", type=float, default=90.0)
     ap.add_argument("--target", type=float, default=60.0)
     ap.add_argument("--sweep-duration", type=float, default=30.0)
     args = ap.parse_args(argv)
     print(machine())
-    rti({"rectangle": args.rectangle, "moving_target": args.target})
+    if not args.sweep_only:
+        rti({"rectangle": args.rectangle, "moving_target": args.target})
     devices(args.sweep_duration)
 
 

@@ -96,7 +96,10 @@ def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
         return out, timing
     from jax.experimental import multihost_utils
 
+    from jaxnmpc import distributed
+
     t0 = time.perf_counter()
+    distributed.barrier("ran")  # the gather is a collective: every process must be at it
     out = jax.tree.map(lambda x: x[:n], multihost_utils.process_allgather(out, tiled=True))
     return out, timing._replace(devices=timing.devices * processes, processes=processes,
                                 batch=n, padded=timing.padded * processes,
@@ -128,12 +131,12 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
             _EXECUTABLES[key] = jax.jit(local).lower(shared, part).compile()
             compile_s += time.perf_counter() - t0
         if start == 0 and jax.process_count() > 1:
-            # the processes compile apart, one sooner than another: start running together,
-            # so that the run time is the run and not the wait for the slowest compile
-            from jax.experimental import multihost_utils
+            # the processes compile apart, one sooner than another (or loads from the cache):
+            # start running together, so that the run time is the run and not the wait
+            from jaxnmpc import distributed
 
             t0 = time.perf_counter()
-            multihost_utils.sync_global_devices("jaxnmpc.batching: compiled")
+            distributed.barrier("compiled")
             compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         outputs.append(jax.tree.map(np.asarray, _EXECUTABLES[key](shared, part)))

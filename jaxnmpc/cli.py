@@ -19,6 +19,7 @@ import numpy as np
 
 from jaxnmpc import cache
 from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.params import SAMPLING_PERIOD
 
 
 def _out_dir(value: str) -> Path:
@@ -45,7 +46,6 @@ def _positive(kind):
     return parse
 
 
-SAMPLING_PERIOD = 0.5  # [s] T of every scene the CLI builds
 # The defaults of NMPCConfig.paper(), read without building arrays (jax must not start before a
 # multi-process run has initialised it).
 PAPER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(NMPCConfig)}

@@ -15,6 +15,7 @@ cause, taken from the runtime's log.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import re
 import signal
@@ -130,6 +131,25 @@ def initialize(s: Settings) -> None:
             f"{e} Give --coordinator HOST:PORT, --num-processes and --process-id (or "
             f"{ENV['coordinator']}, {ENV['num_processes']}, {ENV['process_id']}), or run "
             "under SLURM / Open MPI") from None
+
+
+# [s] how long a barrier waits for the slowest process (its compile, its part of the run). A dead
+# peer is caught by the heartbeat long before; this bounds only a live process that is slow.
+BARRIER_TIMEOUT = 3600
+_barriers = itertools.count()
+
+
+def barrier(name: str, timeout: int = BARRIER_TIMEOUT) -> None:
+    """Wait until every process of the run reaches this point, through the coordination service.
+
+    Not a collective: on CPUs the first collective sets up gloo, which gives up when the
+    processes arrive more than 30 s apart (one compiling while another loaded the program from
+    the cache), so collectives come only after a barrier. Each call is a fresh barrier.
+    """
+    from jax._src import distributed as jax_distributed  # the runtime client: no public handle
+
+    jax_distributed.global_state.client.wait_at_barrier(f"jaxnmpc:{name}:{next(_barriers)}",
+                                                        int(timeout * 1000))
 
 
 def process() -> tuple[int, int]:

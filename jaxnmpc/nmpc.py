@@ -20,7 +20,7 @@ from jaxnmpc._pytree import pytree_dataclass
 from jaxnmpc._validate import as_array, check, check_int, concrete
 from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.kinematics import forward_kinematics
-from jaxnmpc.params import ArmParams
+from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
 _STATIC = ("Np", "Nc", "iterations", "qp_iterations", "substeps")
 DIFFERENTIATION = ("implicit", "unrolled")
@@ -73,7 +73,7 @@ class NMPCConfig:
     qp_iterations: int = 12
     substeps: int = 1
     differentiation: str = "implicit"
-    T: jax.Array = 0.5
+    T: jax.Array = SAMPLING_PERIOD
     Q: jax.Array = 1.0
     R: jax.Array = 0.05
     dp_min: jax.Array = 0.0

@@ -21,7 +21,7 @@ from jaxnmpc import cache, closed_loop, plotting, scenarios
 from jaxnmpc import predictor as pr
 from jaxnmpc._io import write_json
 from jaxnmpc.nmpc import NMPCConfig
-from jaxnmpc.params import ArmParams
+from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
 SETTINGS = ("Np", "Nc", "T", "Q", "R", "clearance_constraint", "d_safe")
 
@@ -258,7 +258,7 @@ def _predictor_run(cfg, path, steps: int, horizon: int):
 def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 100) -> dict:
     """NN (this project's scaling and the paper's plain form) against constant-velocity and
     constant-acceleration extrapolation on motions (9) and (10); training time per sample."""
-    T = 0.5
+    T = SAMPLING_PERIOD
     t = jnp.arange(steps + horizon + 1) * T
     motions = {"obstacle_eq9": scenarios.paper_obstacle, "target_eq10": scenarios.paper_target}
     kinds = {"NN (increment scaling)": pr.PredictorConfig(window=window),

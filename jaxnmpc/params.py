@@ -20,6 +20,9 @@ _POSITIVE = ("lengths", "masses", "R_a", "K_T", "J_m", "gear", "radii")
 _NONNEGATIVE = ("K_E", "B_m", "viscous", "coulomb", "g")
 
 
+SAMPLING_PERIOD = 0.5  # [s] T of the paper's experiments (Sec. 5)
+
+
 @pytree_dataclass
 class ArmParams:
     """Arm and motor parameters. All fields are traced leaves.

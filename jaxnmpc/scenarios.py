@@ -18,10 +18,12 @@ from jaxnmpc._pytree import pytree_dataclass
 from jaxnmpc._validate import check, concrete
 from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
 from jaxnmpc.kinematics import forward_kinematics
-from jaxnmpc.params import ArmParams
+from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
 REACH = 1.2  # l2 + l3 + l4 [m]
 LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <= 40)
+# [m] each coordinate of an unused (masked) sphere slot: far outside the arm's reach
+UNUSED_SPHERE_CENTRE = 10.0
 
 
 # eq. (9) as a family: r1 = a cos(w1 t) + b, r2 = c cos(w2 t), rotating at w2 about the base,
@@ -101,8 +103,8 @@ class Scenario:
                               f"t = {k * float(self.T):.1f} s", stacklevel=3)
 
     @classmethod
-    def from_functions(cls, *, q0, duration, T=0.5, desired, spheres=(), boxes=(), mode="path",
-                       qd0=None, max_spheres=None, max_boxes=None) -> Scenario:
+    def from_functions(cls, *, q0, duration, T=SAMPLING_PERIOD, desired, spheres=(), boxes=(),
+                       mode="path", qd0=None, max_spheres=None, max_boxes=None) -> Scenario:
         """Sample jnp-traceable functions of time at t_k = k T.
 
         Args:
@@ -119,7 +121,7 @@ class Scenario:
         obs = Obstacles.create(sphere_list, list(boxes), max_spheres, max_boxes)
         S = obs.sphere_mask.shape[0]
         centers = [jax.vmap(fn)(t) for fn, _ in spheres]
-        centers += [jnp.full((t.shape[0], 3), 10.0)] * (S - len(spheres))  # far-away padding
+        centers += [jnp.full((t.shape[0], 3), UNUSED_SPHERE_CENTRE)] * (S - len(spheres))
         centers = jnp.stack(centers, axis=1) if centers else jnp.zeros((t.shape[0], 0, 3))
         return cls(q0=jnp.asarray(q0, float), qd0=jnp.zeros(4) if qd0 is None else qd0,
                    desired=jax.vmap(desired)(t), sphere_centers=centers,
@@ -181,14 +183,14 @@ RECTANGLE_Q0 = (0.35, 0.45, -1.2, 0.55)
 TARGET_Q0 = (-0.3, -0.5, 0.3, 0.2)
 
 
-def rectangle(duration: float = 90.0, T: float = 0.5) -> Scenario:
+def rectangle(duration: float = 90.0, T: float = SAMPLING_PERIOD) -> Scenario:
     """Fig. 4: the rectangle path with the static cube and the moving sphere of eq. (9)."""
     return Scenario.from_functions(
         q0=RECTANGLE_Q0, duration=duration, T=T, desired=rectangle_path,
         spheres=[(paper_obstacle, SPHERE_RADIUS)], boxes=[paper_cube_rectangle()], mode="path")
 
 
-def moving_target(duration: float = 60.0, T: float = 0.5) -> Scenario:
+def moving_target(duration: float = 60.0, T: float = SAMPLING_PERIOD) -> Scenario:
     """Fig. 10: the target of eq. (10), the static cube and the moving sphere of eq. (9)."""
     return Scenario.from_functions(
         q0=TARGET_Q0, duration=duration, T=T, desired=paper_target,
@@ -205,7 +207,7 @@ def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
 
 
 def random_scenes(seed: int, n: int, duration: float = 30.0,
-                  T: float = 0.5) -> tuple[Scenario, jax.Array, jax.Array]:
+                  T: float = SAMPLING_PERIOD) -> tuple[Scenario, jax.Array, jax.Array]:
     """n random path-following scenes, stacked (leaves with a leading axis n); docs/scenarios.md.
 
     Each: a random reachable start pose; an ellipse through the start tip in a random vertical

@@ -168,7 +168,7 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
                  collision_rate=float(collided.mean()), transient_s=MC_TRANSIENT,
                  rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
-                 scenario_steps_per_s=n * int(round(duration / 0.5)) / timing.run_s)
+                 scenario_steps_per_s=n * scenes.steps / timing.run_s)
     spread = meta["rms_tracking_m"]
     tracking = (f"RMS tracking median {1e3 * spread['median']:.1f} mm, p95 "
                 f"{1e3 * spread['p95']:.1f} mm" if spread["scenes"] else
