@@ -28,6 +28,7 @@ SCALARS = ("T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "cle
            "move_weight", "terminal_weight", "clearance_temperature", "dp_smoothing",
            "merit_penalty", "tol", "prediction_margin", "margin_cap")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
+VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 
 
 @pytree_dataclass(static=_STATIC + ("differentiation",))
@@ -51,7 +52,8 @@ class NMPCConfig:
       qd_min, qd_max: (4,) joint-velocity bounds of eq. (8) [rad/s], on every predicted state.
       d_safe: [m] clearance bound of the optional hard constraint D_o >= d_safe.
       clearance_constraint: 1.0 turns that constraint on, 0.0 off (traced, so it sweeps).
-      move_weight: weight of sum |V(k+j) - V(k+j-1)|^2 / 24^2 (move suppression; paper: 0).
+      move_weight: weight of sum |(V(k+j) - V(k+j-1)) / h|^2, h half the voltage range
+        (move suppression; paper: 0).
       terminal_weight: extra weight on the last step's tracking term (paper: 0).
       clearance_temperature: soft-min temperature of D_o [m] (docs/geometry.md).
       dp_smoothing: eps [m] of D_p = sqrt(|e|^2 + eps^2) - eps, differentiable at e = 0.
@@ -80,8 +82,8 @@ class NMPCConfig:
     dp_max: jax.Array = 2.4
     do_min: jax.Array = 0.0
     do_max: jax.Array = 1.2
-    v_min: jax.Array = (-24.0,) * 4
-    v_max: jax.Array = (24.0,) * 4
+    v_min: jax.Array = (-VOLTAGE_BOUND,) * 4
+    v_max: jax.Array = (VOLTAGE_BOUND,) * 4
     qd_min: jax.Array = (-np.deg2rad(400.0),) * 4
     qd_max: jax.Array = (np.deg2rad(400.0),) * 4
     d_safe: jax.Array = 0.02

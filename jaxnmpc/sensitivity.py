@@ -44,8 +44,8 @@ def soft_min_clearance(trace: cl.Trace, temperature: float = 0.01) -> jax.Array:
 
 
 def effort(trace: cl.Trace) -> jax.Array:
-    """Mean squared voltage relative to the 24 V bound."""
-    return jnp.mean((trace.V / 24.0) ** 2)
+    """Mean squared voltage relative to the paper's 24 V bound (nmpc.VOLTAGE_BOUND)."""
+    return jnp.mean((trace.V / nmpc.VOLTAGE_BOUND) ** 2)
 
 
 def safe_tracking(trace: cl.Trace, d_min: float = 0.02, weight: float = 10.0) -> jax.Array:
