@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from jaxnmpc import nmpc
 from jaxnmpc import predictor as pred
-from jaxnmpc.geometry import Box, Obstacles, Sphere
+from jaxnmpc.geometry import Box, Obstacles
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -171,10 +171,9 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         target_path = desired
     seen = state.spheres.samples > 0
     margin = cfg.prediction_margin * jnp.minimum(state.spheres.error[:, :Np], cfg.margin_cap)
-    obstacles = Obstacles(
-        spheres=Sphere.__new__(Sphere).replace(center=jnp.swapaxes(sphere_paths, 0, 1),
-                                               radius=world.sphere_radius[None, :] + margin.T),
-        sphere_mask=world.sphere_mask & seen, boxes=world.boxes, box_mask=world.box_mask)
+    obstacles = Obstacles.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
+                                       world.sphere_radius[None, :] + margin.T,
+                                       world.sphere_mask & seen, world.boxes, world.box_mask)
     return sphere_paths, target_path, obstacles
 
 

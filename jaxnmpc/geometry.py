@@ -36,6 +36,12 @@ class Sphere:
         check("Sphere.center", self.center, shape=(3,))
         check("Sphere.radius", self.radius, shape=(), positive=True)
 
+    @classmethod
+    def stacked(cls, center, radius) -> Sphere:
+        """Spheres with leading axes, center (..., 3) and radius (...), as `Obstacles` and the
+        horizon hold them. Not validated: the fields may be traced."""
+        return cls.__new__(cls).replace(center=center, radius=radius)
+
 
 @pytree_dataclass
 class Box:
@@ -56,6 +62,13 @@ class Box:
         r = np.asarray(self.rotation)
         if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0:
             raise ValueError("Box.rotation: must be a proper rotation matrix (R^T R = I, det 1)")
+
+    @classmethod
+    def stacked(cls, center, half_extents, rotation) -> Box:
+        """Boxes with leading axes, center and half_extents (..., 3), rotation (..., 3, 3).
+        Not validated: the fields may be traced."""
+        return cls.__new__(cls).replace(center=center, half_extents=half_extents,
+                                        rotation=rotation)
 
 
 @pytree_dataclass
@@ -85,12 +98,8 @@ class Obstacles:
                              f"max_spheres={S} / max_boxes={K}")
         pad_s = [Sphere(np.zeros(3), 1.0)] * (S - len(spheres))
         pad_b = [Box(np.zeros(3), np.ones(3))] * (K - len(boxes))
-        empty_s = Sphere.__new__(Sphere)
-        object.__setattr__(empty_s, "center", jnp.zeros((0, 3)))
-        object.__setattr__(empty_s, "radius", jnp.zeros((0,)))
-        empty_b = Box.__new__(Box)
-        for name, shape in (("center", (0, 3)), ("half_extents", (0, 3)), ("rotation", (0, 3, 3))):
-            object.__setattr__(empty_b, name, jnp.zeros(shape))
+        empty_s = Sphere.stacked(jnp.zeros((0, 3)), jnp.zeros((0,)))
+        empty_b = Box.stacked(jnp.zeros((0, 3)), jnp.zeros((0, 3)), jnp.zeros((0, 3, 3)))
 
         def stack(items, empty):
             return jax.tree.map(lambda *x: jnp.stack(x), *items) if items else empty
@@ -101,6 +110,13 @@ class Obstacles:
             boxes=stack(list(boxes) + pad_b, empty_b),
             box_mask=jnp.arange(K) < len(boxes),
         )
+
+    @classmethod
+    def over_horizon(cls, centers, radius, sphere_mask, boxes: Box, box_mask) -> Obstacles:
+        """The obstacles a solve sees over its horizon: sphere centres (Np, S, 3), radii (S,) or
+        (Np, S) (a radius per step), static boxes. Not validated: the fields may be traced."""
+        return cls(spheres=Sphere.stacked(centers, radius), sphere_mask=sphere_mask,
+                   boxes=boxes, box_mask=box_mask)
 
     @property
     def count(self) -> int:

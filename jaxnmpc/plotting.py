@@ -47,9 +47,9 @@ def _boxes(scenario):
     mask = _np(scenario.box_mask)
     out = []
     for i in np.flatnonzero(mask):
-        out.append(type(scenario.boxes).__new__(type(scenario.boxes)).replace(
-            center=_np(scenario.boxes.center)[i], half_extents=_np(scenario.boxes.half_extents)[i],
-            rotation=_np(scenario.boxes.rotation)[i]))
+        out.append(type(scenario.boxes).stacked(_np(scenario.boxes.center)[i],
+                                                _np(scenario.boxes.half_extents)[i],
+                                                _np(scenario.boxes.rotation)[i]))
     return out
 
 

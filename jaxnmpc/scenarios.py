@@ -131,9 +131,8 @@ class Scenario:
 
     def obstacles(self, k) -> Obstacles:
         """The true obstacles at sample k."""
-        return Obstacles(spheres=Sphere.__new__(Sphere).replace(
-            center=self.sphere_centers[k], radius=self.sphere_radius),
-            sphere_mask=self.sphere_mask, boxes=self.boxes, box_mask=self.box_mask)
+        return Obstacles(spheres=Sphere.stacked(self.sphere_centers[k], self.sphere_radius),
+                         sphere_mask=self.sphere_mask, boxes=self.boxes, box_mask=self.box_mask)
 
     @property
     def duration(self) -> float:

@@ -96,9 +96,8 @@ def test_loop_free_box_distance_equals_golden_section():
     b[500:1000, 1:] = a[500:1000, 1:]  # parallel to the x axis
     rot = np.stack([rotation(*r.uniform(-np.pi, np.pi, 3)) for _ in range(B)])
     rot[:1000] = np.eye(3)
-    box = geo.Box.__new__(geo.Box).replace(
-        center=jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
-        half_extents=jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), rotation=jnp.asarray(rot))
+    box = geo.Box.stacked(jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
+                          jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), jnp.asarray(rot))
     ours = jax.jit(jax.vmap(geo.segment_box_distance))(a, b, box)
     ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
     assert float(jnp.mean(ours < 0)) > 0.03  # penetrating pairs are covered
