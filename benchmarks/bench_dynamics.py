@@ -11,7 +11,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _timing import compile_and_time, machine
+from _timing import machine, timed
 
 from jaxnmpc import dynamics as dyn
 from jaxnmpc.params import ArmParams
@@ -25,7 +25,7 @@ def main():
         x = jnp.asarray(rng.normal(size=(B, 8)) * 0.3, jnp.float32)
         V = jnp.asarray(rng.uniform(-24, 24, (B, 4)), jnp.float32)
         f = jax.jit(jax.vmap(lambda x, v: dyn.discrete_step(p, x, v, 0.5), (0, 0)))
-        c, t = compile_and_time(f, x, V, number=50 if B == 1 else 10)
+        c, t, _ = timed(f, x, V, number=50 if B == 1 else 10, repeats=5)
         print(f"discrete_step B={B:5d} float32: compile {c:.2f} s, "
               f"{t * 1e6:9.2f} us/call, {t / B * 1e6:7.3f} us per scenario-step")
 
@@ -53,7 +53,7 @@ def main():
         dq = float(jnp.max(jnp.abs(out[:, :4] - ref[:, :4])))
         dtip = float(jnp.max(jnp.linalg.norm(tip(out) - tip(ref), axis=1)))
         f = jax.jit(jax.vmap(lambda x, v, n=n: dyn.discrete_step(p, x, v, 0.5, n)))
-        _, t = compile_and_time(f, xs32, V32)
+        _, t, _ = timed(f, xs32, V32, repeats=5, number=10)
         print(f"{n:8d} {dq:15.2e} {dtip:14.2e} {t / 4096 * 1e6:15.3f}")
 
 

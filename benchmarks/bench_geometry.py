@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _timing import compile_and_time, machine
+from _timing import machine, timed
 
 from jaxnmpc import geometry as geo
 from jaxnmpc.params import ArmParams
@@ -30,8 +30,8 @@ def main():
         obs = scene(n_boxes)
         f = jax.jit(jax.vmap(lambda q, obs=obs: geo.clearance(p, q, obs)))
         g = jax.jit(jax.vmap(jax.grad(lambda q, obs=obs: geo.soft_clearance(p, q, obs, 0.005))))
-        cf, tf = compile_and_time(f, qs)
-        cg, tg = compile_and_time(g, qs)
+        cf, tf, _ = timed(f, qs, repeats=5, number=10)
+        cg, tg, _ = timed(g, qs, repeats=5, number=10)
         print(f"3 capsules x ({4 - n_boxes} spheres + {n_boxes} boxes), B={B}, float32: "
               f"clearance {tf / B * 1e6:.3f} us/eval (compile {cf:.2f} s), "
               f"gradient {tg / B * 1e6:.3f} us/eval (compile {cg:.2f} s)")

@@ -10,7 +10,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _timing import compile_and_time, machine
+from _timing import machine, timed
 
 from jaxnmpc import geometry as geo
 from jaxnmpc import nmpc
@@ -51,7 +51,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         solve.lower(config, params, x0, desired, obstacles).compile()
         compile_s = time.perf_counter() - t0
-        _, t = compile_and_time(solve, config, params, x0, desired, obstacles, repeats=3,
+        _, t, _ = timed(solve, config, params, x0, desired, obstacles, repeats=3,
                                 number=5 if B == 1 else 1)
         print(f"solve B={B:5d} float32: compile {compile_s:.1f} s, {t * 1e3:9.2f} ms per call, "
               f"{t / B * 1e3:8.3f} ms per solve")

@@ -17,7 +17,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _timing import compile_and_time, machine
+from _timing import machine, timed
 
 from jaxnmpc import predictor as pr
 
@@ -67,11 +67,11 @@ def measure(window: int, iterations: int, batches=(1, 256)):
         meas = jnp.broadcast_to(path[0] + 0.001, (B, 3))
         f = jax.jit(jax.vmap(pr.update))
         number = 20 if B == 1 else 3
-        c, t = compile_and_time(f, states, meas, number=number)
+        c, t, _ = timed(f, states, meas, number=number, repeats=5)
         rows.append((B, "call", c, t / B, cpu_time(f, states, meas, number=number) / B))
         g = jax.jit(_scanned)
         seq = jnp.broadcast_to(path[:SCAN, None, :], (SCAN, B, 3))
-        c, t = compile_and_time(g, states, seq, repeats=3, number=2 if B == 1 else 1)
+        c, t, _ = timed(g, states, seq, repeats=3, number=2 if B == 1 else 1)
         per = SCAN * B
         rows.append((B, "scan", c, t / per, cpu_time(g, states, seq, repeats=3, number=1) / per))
     return rows

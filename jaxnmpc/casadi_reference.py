@@ -1,16 +1,24 @@
-"""The NMPC problem of `nmpc.py` written a second time, in CasADi symbolics, for IPOPT.
+"""The NMPC problem of `nmpc.py` written a second time, in CasADi symbolics, for the peers of
+`jaxnmpc bench` (IPOPT, CasADi's SQP, the same compiled to C).
 
 It is what a CasADi user would write, and an independent check of the JAX model: the dynamics
 are not the closed-form terms of `dynamics.py` but the Lagrangian, derived here by CasADi's
 algorithmic differentiation from the kinetic energy of the thin rods (docs/model.md):
-M = d^2 T / d qd^2 and C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq. Cost (5), the voltage box (7)
-as variable bounds, the velocity box (8) and the optional clearance bound as constraints, with
-exact first and second derivatives. Needs `pip install casadi` (the `bench` and `test` extras).
+M = d^2 T / d qd^2 and C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq. The geometry is
+`geometry.py`'s loop-free capsule-box distance (closed-form candidates) written once more.
+Cost (5), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
+bound as constraints, with exact first and second derivatives. Needs `pip install casadi` (the
+`bench` and `test` extras).
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import casadi as ca
@@ -69,45 +77,73 @@ def rk4(f: ca.Function, x, V, dt, substeps: int):
     return x
 
 
-def _segment_point(a, b, c):
-    ab, ac = b - a, c - a
-    t = ca.fmin(ca.fmax(ca.dot(ac, ab) / ca.dot(ab, ab), 0.0), 1.0)
-    e = ac - t * ab
-    return ca.sqrt(ca.dot(e, e))
+# --- geometry: geometry.py's distances, in symbolics ----------------------------------------------
+
+SQRT_FLOOR = 1e-24  # [m^2] under each root: a finite derivative at 0, the value off by <= 1e-12 m
 
 
-def _box_sdf(point, center, half, rot):
-    local = rot.T @ (point - center)
-    excess = ca.fabs(local) - half
+def _norm(sq):
+    return ca.sqrt(sq + SQRT_FLOOR)
+
+
+def segment_point_distance(a, b, p):
+    """Distance from point p to segment [a, b] (3-vectors); a == b is allowed."""
+    ab, ap = b - a, p - a
+    denom = ca.dot(ab, ab)
+    ok = denom > 0
+    t = ca.fmin(ca.fmax(ca.if_else(ok, ca.dot(ap, ab) / ca.if_else(ok, denom, 1.0), 0.0), 0.0),
+                1.0)
+    r = ap - t * ab
+    return _norm(ca.dot(r, r))
+
+
+def _local_sdf(x, h):
+    """Signed distance of a point x in box coordinates to the box [-h, h]."""
+    excess = ca.fabs(x) - h
     pos = ca.fmax(excess, 0.0)
-    outside = ca.sqrt(ca.dot(pos, pos) + 1e-18)  # the 1e-9 m keeps the derivative finite
-    inside = ca.fmin(ca.mmax(excess), 0.0)
-    return outside + inside
+    return _norm(ca.dot(pos, pos)) + ca.fmin(ca.mmax(excess), 0.0)
 
 
-GOLDEN_ITERATIONS = 32  # golden-section steps: bracket 0.618^32 = 2e-7 of the segment
+def _ratio(num, den):
+    ok = ca.fabs(den) > 0
+    return ca.if_else(ok, num / ca.if_else(ok, den, 1.0), 0.0)
 
 
-def _segment_box(a, b, center, half, rot, iterations=GOLDEN_ITERATIONS):
-    """Golden-section minimum of the box's signed distance along [a, b], as in geometry.py.
-    The trial points are constants selected by comparisons, so the derivative is that of the
-    distance at the (fixed) minimiser, as there."""
-    ratio = 0.6180339887498949
+def box_candidates(a, d, h) -> list:
+    """The 51 points of [0, 1] where the box's signed distance along a + s d can be smallest,
+    in box coordinates (a, d, h: 3-vectors): as `geometry._box_candidates`, whose docstring
+    derives them (ends, breakpoints, the stationary point of the quadratic piece after each
+    start, crossings of two of the six lines)."""
+    c = [a[i] - h[i] for i in range(3)] + [-a[i] - h[i] for i in range(3)]
+    m = [d[i] for i in range(3)] + [-d[i] for i in range(3)]
+    breaks = [_ratio(-c[i], m[i]) for i in range(6)]
+    stationary = []
+    for r, start in enumerate([0.0] + breaks):
+        num, den = 0.0, 0.0
+        for i in range(6):
+            value = c[i] + m[i] * start
+            # a line on its own breakpoint counts when it rises
+            live = (m[i] > 0) if r == i + 1 else ca.logic_or(value > 0,
+                                                              ca.logic_and(value == 0, m[i] > 0))
+            num += ca.if_else(live, c[i] * m[i], 0.0)
+            den += ca.if_else(live, m[i] * m[i], 0.0)
+        stationary.append(_ratio(-num, den))
+    crossings = [_ratio(c[j] - c[i], m[i] - m[j]) for i in range(6) for j in range(6)]
+    return [ca.fmin(ca.fmax(s, 0.0), 1.0) for s in [0.0, 1.0] + breaks + stationary + crossings]
 
-    def f(s):
-        return _box_sdf(a + s * (b - a), center, half, rot)
 
-    lo, hi, x1, x2 = 0.0, 1.0, 1 - ratio, ratio
-    f1, f2 = f(x1), f(x2)
-    for _ in range(iterations):
-        left = f1 < f2
-        lo, hi = ca.if_else(left, lo, x1), ca.if_else(left, x2, hi)
-        xn = ca.if_else(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
-        fn = f(xn)
-        x1, x2 = ca.if_else(left, xn, x2), ca.if_else(left, x1, xn)
-        f1, f2 = ca.if_else(left, fn, f2), ca.if_else(left, f1, fn)
-    return ca.fmin(f(0.5 * (lo + hi)), ca.fmin(f(0.0), f(1.0)))
+def segment_box_distance(a, b, center, half, rot):
+    """min over s in [0, 1] of the box's signed distance at a + s (b - a), as
+    `geometry.segment_box_distance`: the least value over the closed-form candidates. rot: (3, 3)
+    box-to-world. Its derivative is that of the candidate attaining the minimum, whose position
+    is itself a closed form of the segment: exact first and second derivatives."""
+    la = rot.T @ (a - center)
+    ld = rot.T @ (b - center) - la
+    values = [_local_sdf(la + s * ld, half) for s in box_candidates(la, ld, half)]
+    return ca.mmin(ca.vertcat(*values))
 
+
+# --- the problem ---------------------------------------------------------------------------------
 
 class Problem(NamedTuple):
     """One NMPC instance in NumPy float64."""
@@ -121,86 +157,204 @@ class Problem(NamedTuple):
     box_rotation: np.ndarray  # (K, 3, 3)
 
 
-class IpoptSolver:
-    """The NLP built once for given shapes, solved for each problem's numbers (parameters)."""
+def parameters(problem: Problem) -> np.ndarray:
+    """The problem's numbers in the order of `Model.p`."""
+    return np.concatenate([np.ravel(x) for x in problem])
 
-    def __init__(self, config: NMPCConfig, params: ArmParams, S: int, K: int,
-                 tol: float = 1e-8, max_iter: int = 200):
+
+class Model(NamedTuple):
+    """The NLP in U, for problems of fixed shapes (Np, Nc, S spheres, K boxes)."""
+
+    U: ca.SX | ca.MX  # (4 Nc,) decision variables, moves in sequence [V]
+    p: ca.SX | ca.MX  # the problem's numbers (`parameters`)
+    cost: ca.SX | ca.MX  # () eq. (5) and the optional terms, as `nmpc.prediction_cost`
+    constraints: ca.SX | ca.MX  # (Np * 9,) `nmpc.constraints` row-major: c <= 0
+    g: ca.SX | ca.MX  # the NLP's constraints: each step's qd (4) and, when on, D_o
+    lbg: np.ndarray
+    ubg: np.ndarray
+    lbx: np.ndarray  # (4 Nc,) voltage box (7)
+    ubx: np.ndarray
+
+
+def _scalars(config: NMPCConfig) -> dict:
+    return {k: float(np.asarray(getattr(config, k))) for k in (
+        "T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "move_weight",
+        "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
+
+
+def _soft_min(d, tau):
+    """-tau log sum exp(-d / tau), shifted by the minimum so that nothing underflows."""
+    dmin = ca.mmin(d)
+    return dmin - tau * ca.log(ca.sum1(ca.exp(-(d - dmin) / tau)))
+
+
+def stage(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
+    """One horizon step as an SX function: (x (8,), V (4,), desired (3,), sphere centres (3 S,),
+    radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,) row-major) ->
+    (next state (8,), D_p, smooth D_o)."""
+    f = state_derivative(params)
+    x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
+    sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
+    bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
+    c = _scalars(config)
+    radii = _np(params.radii)
+    x1 = rk4(f, x, V, c["T"], config.substeps)
+    pts = joint_positions(params, x1[:4])
+    e = pts[3] - des
+    eps = c["dp_smoothing"]
+    d = []
+    for link in range(1, 4):  # links 2-4 (geometry.py: link 1 cannot move)
+        a, b = pts[link - 1], pts[link]
+        for s in range(S):
+            d.append(segment_point_distance(a, b, sph[3 * s: 3 * s + 3]) - radii[link] - rad[s])
+        for k in range(K):
+            rot = ca.reshape(br[9 * k: 9 * k + 9], 3, 3).T  # row-major in
+            d.append(segment_box_distance(a, b, bc[3 * k: 3 * k + 3], bh[3 * k: 3 * k + 3], rot)
+                     - radii[link])
+    do = _soft_min(ca.vertcat(*d), c["clearance_temperature"])
+    return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br],
+                       [x1, ca.sqrt(ca.dot(e, e) + eps**2) - eps, do])
+
+
+def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> Model:
+    """Cost, constraints and bounds of `nmpc.py`'s problem. sym: ca.SX inlines every step into
+    one expression graph; ca.MX calls the SX `stage` function once per step, so that derivatives
+    (and generated C) are made per step and shared across the horizon."""
+    Np, Nc = config.Np, config.Nc
+    step = stage(config, params, S, K)
+    U = sym.sym("U", 4 * Nc)
+    x0, des = sym.sym("x0", 8), sym.sym("desired", 3 * Np)
+    sph, rad = sym.sym("spheres", 3 * Np * S), sym.sym("radius", S)
+    bc, bh, br = sym.sym("box_c", 3 * K), sym.sym("box_h", 3 * K), sym.sym("box_R", 9 * K)
+    c = _scalars(config)
+    qd_lo, qd_hi = _np(config.qd_min), _np(config.qd_max)
+    track_den = np.exp(c["dp_max"]) - np.exp(c["dp_min"])
+    avoid_den = np.exp(-c["do_min"]) - np.exp(-c["do_max"])
+    clearance_on = c["clearance_constraint"] > 0
+    x, J, g, lbg, ubg, cons = x0, 0, [], [], [], []
+    for j in range(Np):
+        v = U[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
+        x, dp, do = step(x, v, des[3 * j: 3 * j + 3], sph[3 * j * S: 3 * (j + 1) * S], rad,
+                         bc, bh, br)
+        track = (ca.exp(dp) - np.exp(c["dp_min"])) / track_den
+        avoid = (ca.exp(-do) - np.exp(-c["do_max"])) / avoid_den
+        weight = c["Q"] + (c["terminal_weight"] if j == Np - 1 else 0.0)
+        J += weight * track + c["R"] * avoid
+        qd = x[4:]
+        cons += [qd - qd_hi, qd_lo - qd, c["d_safe"] - do if clearance_on else -1.0 + 0 * do]
+        g.append(qd)
+        lbg += list(qd_lo)
+        ubg += list(qd_hi)
+        if clearance_on:
+            g.append(do)
+            lbg.append(c["d_safe"])
+            ubg.append(np.inf)
+    scale = 0.5 * (_np(config.v_max) - _np(config.v_min))  # nmpc._voltage_scale
+    for j in range(1, Nc):
+        dU = (U[4 * j: 4 * j + 4] - U[4 * j - 4: 4 * j]) / scale
+        J += c["move_weight"] * ca.dot(dU, dU)
+    return Model(U=U, p=ca.vertcat(x0, des, sph, rad, bc, bh, br), cost=J,
+                 constraints=ca.vertcat(*cons), g=ca.vertcat(*g), lbg=np.array(lbg),
+                 ubg=np.array(ubg), lbx=np.tile(_np(config.v_min), Nc),
+                 ubx=np.tile(_np(config.v_max), Nc))
+
+
+# --- the solvers --------------------------------------------------------------------------------
+
+class Warm(NamedTuple):
+    """A solve's primal and dual solution, to warm-start the next one."""
+
+    U: np.ndarray  # (Nc, 4) [V]
+    lam_x: np.ndarray  # (4 Nc,) multipliers of the voltage box
+    lam_g: np.ndarray  # multipliers of Model.g
+
+
+class Solver:
+    """An `nlpsol` of the Model built once; `solve` per problem, warm-started.
+
+    compiled: generate the whole solver as C (`Function.generate`), build it with the system C
+    compiler (`$CC`, else `cc`, -O1) and load it back (`external`): what an embedded user ships.
+    The shared object is kept in `cache_dir` under a hash of the NLP, the options and the CasADi
+    version, so a later run loads it; `build_s` is this run's time to get it (codegen and
+    compiler, or the load), `cached` says which.
+    """
+
+    def __init__(self, m: Model, plugin: str, options: dict, compiled: bool = False,
+                 cache_dir: Path | None = None, name: str = "nmpc"):
         t0 = time.perf_counter()
-        Np, Nc = config.Np, config.Nc
-        self.Np, self.Nc, self.S, self.K = Np, Nc, S, K
-        f = state_derivative(params)
-        U = ca.SX.sym("U", 4 * Nc)
-        x0, des = ca.SX.sym("x0", 8), ca.SX.sym("desired", 3 * Np)
-        sph, rad = ca.SX.sym("spheres", 3 * Np * S), ca.SX.sym("radius", S)
-        bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
-        c = {k: float(np.asarray(getattr(config, k))) for k in (
-            "T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "move_weight",
-            "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
-        radii = _np(params.radii)
-        x, J, g, lbg, ubg = x0, 0, [], [], []
-        qd_lo, qd_hi = _np(config.qd_min), _np(config.qd_max)
-        for j in range(Np):
-            v = U[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
-            x = rk4(f, x, v, c["T"], config.substeps)
-            pts = joint_positions(params, x[:4])
-            e = pts[3] - des[3 * j: 3 * j + 3]
-            eps = c["dp_smoothing"]
-            dp = ca.sqrt(ca.dot(e, e) + eps**2) - eps
-            d = []
-            for link in range(1, 4):
-                a, b = pts[link - 1], pts[link]
-                for s in range(S):
-                    centre = sph[3 * (j * S + s): 3 * (j * S + s) + 3]
-                    d.append(_segment_point(a, b, centre) - radii[link] - rad[s])
-                for k in range(K):
-                    rot = ca.reshape(br[9 * k: 9 * k + 9], 3, 3).T  # row-major in
-                    d.append(_segment_box(a, b, bc[3 * k: 3 * k + 3], bh[3 * k: 3 * k + 3], rot)
-                             - radii[link])
-            tau = c["clearance_temperature"]
-            dd = ca.vertcat(*d)
-            dmin = ca.mmin(dd)  # shifted log-sum-exp: the same soft-min, no underflow
-            do = dmin - tau * ca.log(ca.sum1(ca.exp(-(dd - dmin) / tau)))
-            track = (ca.exp(dp) - np.exp(c["dp_min"])) / (np.exp(c["dp_max"]) - np.exp(c["dp_min"]))
-            avoid = (ca.exp(-do) - np.exp(-c["do_max"])) / (np.exp(-c["do_min"])
-                                                             - np.exp(-c["do_max"]))
-            J += c["Q"] * track + c["R"] * avoid
-            if j == Np - 1:
-                J += c["terminal_weight"] * track
-            g.append(x[4:])
-            lbg += list(qd_lo)
-            ubg += list(qd_hi)
-            if c["clearance_constraint"] > 0:
-                g.append(do)
-                lbg.append(c["d_safe"])
-                ubg.append(np.inf)
-        for j in range(1, Nc):
-            dU = (U[4 * j: 4 * j + 4] - U[4 * j - 4: 4 * j]) / 24.0
-            J += c["move_weight"] * ca.dot(dU, dU)
-        p = ca.vertcat(x0, des, sph, rad, bc, bh, br)
-        nlp = {"x": U, "p": p, "f": J, "g": ca.vertcat(*g)}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.tol": tol, "ipopt.max_iter": max_iter}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        self.cost = ca.Function("cost", [U, p], [J])
-        self.lbx = np.tile(_np(config.v_min), Nc)
-        self.ubx = np.tile(_np(config.v_max), Nc)
-        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        self.model, self.plugin, self.compiled, self.cached = m, plugin, compiled, False
+        self.n = m.U.shape[0]
+        self.cost = ca.Function("cost", [m.U, m.p], [m.cost])
+        if compiled:
+            self.solver, self.cached = _build_c(m, plugin, options, name, cache_dir)
+            self.first_build_s = build_seconds(compiled_path(m, plugin, options, name,
+                                                             cache_dir or "."))
+        else:
+            self.solver = ca.nlpsol(name, plugin, _nlp(m), options)
         self.build_s = time.perf_counter() - t0
 
-    def parameters(self, pr: Problem) -> np.ndarray:
-        return np.concatenate([pr.x0, pr.desired.ravel(), pr.spheres.ravel(), pr.radius,
-                               pr.box_center.ravel(), pr.box_half.ravel(),
-                               pr.box_rotation.ravel()])
-
-    def solve(self, pr: Problem, U0: np.ndarray) -> tuple[np.ndarray, dict]:
-        """(U (Nc, 4), {"success", "iterations", "status"}) warm-started at U0."""
-        out = self.solver(x0=np.ravel(U0), p=self.parameters(pr), lbx=self.lbx, ubx=self.ubx,
-                          lbg=self.lbg, ubg=self.ubg)
+    def solve(self, problem: Problem, warm: Warm | None = None) -> tuple[Warm, dict]:
+        """(solution, {"success", "iterations", "status"}); cold from U = 0 without `warm`.
+        The compiled solver reports no statistics: its success is None (judged by the referee)."""
+        args = dict(p=parameters(problem), lbx=self.model.lbx, ubx=self.model.ubx,
+                    lbg=self.model.lbg, ubg=self.model.ubg)
+        if warm is None:
+            args["x0"] = np.zeros(self.n)
+        else:
+            args.update(x0=np.ravel(warm.U), lam_x0=warm.lam_x, lam_g0=warm.lam_g)
+        out = self.solver(**args)
+        sol = Warm(np.asarray(out["x"]).reshape(-1, 4), np.asarray(out["lam_x"]).ravel(),
+                   np.asarray(out["lam_g"]).ravel())
+        if self.compiled:
+            return sol, {"success": None, "iterations": None, "status": "compiled"}
         st = self.solver.stats()
-        return (np.asarray(out["x"]).reshape(self.Nc, 4),
-                {"success": bool(st["success"]), "iterations": int(st["iter_count"]),
-                 "status": st["return_status"]})
+        return sol, {"success": bool(st["success"]), "iterations": int(st["iter_count"]),
+                     "status": st["return_status"]}
 
-    def objective(self, pr: Problem, U: np.ndarray) -> float:
-        return float(self.cost(np.ravel(U), self.parameters(pr)))
+    def objective(self, problem: Problem, U: np.ndarray) -> float:
+        return float(self.cost(np.ravel(U), parameters(problem)))
+
+
+C_FLAGS = ("-O1", "-fPIC", "-shared")  # -O2 takes minutes longer on this much generated code
+
+
+def _nlp(m: Model) -> dict:
+    return {"x": m.U, "p": m.p, "f": m.cost, "g": m.g}
+
+
+def compiled_path(m: Model, plugin: str, options: dict, name: str, cache_dir: Path) -> Path:
+    """Where the shared object of this solver is (or would be) cached."""
+    nlp = ca.Function("nlp", [m.U, m.p], [m.cost, m.g])
+    key = "\n".join([ca.__version__, plugin, repr(sorted(options.items())), " ".join(C_FLAGS),
+                     nlp.serialize()])
+    return Path(cache_dir) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"
+
+
+def _build_c(m: Model, plugin: str, options: dict, name: str, cache_dir: Path | None):
+    """(the solver compiled to C and loaded back, whether the shared object was cached)."""
+    cache_dir = Path(cache_dir or tempfile.mkdtemp())
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    lib = compiled_path(m, plugin, options, name, cache_dir)
+    cached = lib.exists()
+    if not cached:
+        t0 = time.perf_counter()
+        solver = ca.nlpsol(name, plugin, _nlp(m), options)
+        with tempfile.TemporaryDirectory() as tmp:
+            cwd = os.getcwd()
+            os.chdir(tmp)  # generate writes into the working directory
+            try:
+                solver.generate(f"{name}.c", {"with_header": False})
+            finally:
+                os.chdir(cwd)
+            partial = lib.with_suffix(f".{os.getpid()}.tmp")
+            subprocess.run([os.environ.get("CC", "cc"), *C_FLAGS, str(Path(tmp) / f"{name}.c"),
+                            "-o", str(partial), "-lm"], check=True, capture_output=True)
+            partial.replace(lib)
+        lib.with_suffix(".build_s").write_text(f"{time.perf_counter() - t0:.1f}")
+    return ca.external(name, str(lib)), cached
+
+
+def build_seconds(lib: Path) -> float | None:
+    """The seconds the cached shared object took to generate and compile, where recorded."""
+    path = Path(lib).with_suffix(".build_s")
+    return float(path.read_text()) if path.exists() else None

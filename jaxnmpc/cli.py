@@ -389,7 +389,7 @@ def _ints(value):
 
 
 def _sections(value):
-    from jaxnmpc.benchmark import SECTIONS
+    from jaxnmpc.bench import SECTIONS
 
     names = tuple(v.strip() for v in value.split(","))
     unknown = [n for n in names if n not in SECTIONS]
@@ -482,9 +482,9 @@ def cmd_tune(args):
 
 
 def cmd_bench(args):
-    from jaxnmpc import benchmark
+    from jaxnmpc import bench
 
-    benchmark.run(args.out, quick=args.quick, problems=args.problems, batches=args.batches,
+    bench.run(args.out, quick=args.quick, problems=args.problems, batches=args.batches,
                   sections=args.sections, log=_log)
 
 
@@ -577,12 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
     tun.add_argument("--out", type=_out_dir, default=Path("out"))
     tun.set_defaults(func=cmd_tune)
 
-    ben = sub.add_parser("bench", help="jaxnmpc against SciPy SLSQP and CasADi + IPOPT")
+    ben = sub.add_parser("bench", help="jaxnmpc against CasADi SQP (also compiled to C), "
+                                       "IPOPT and SciPy SLSQP")
     ben.add_argument("--quick", action="store_true", help="a few problems, small batches")
     ben.add_argument("--problems", type=_positive(int), default=None)
     ben.add_argument("--batches", type=_ints, default=None, help="jaxnmpc batch sizes, 1,16,...")
     ben.add_argument("--sections", type=_sections, default=None,
-                     help="comma-separated: compare, loop, predictor, growth, scaleout "
+                     help="comma-separated: compare, loop, throughput, predictor, growth, "
+                          "scaleout "
                           "(default: all, or the quick set)")
     ben.add_argument("--out", type=_out_dir, default=Path("benchmarks"))
     ben.set_defaults(func=cmd_bench)

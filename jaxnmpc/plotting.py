@@ -370,32 +370,38 @@ def distribution(path, values, xlabel, title, bins=30):
 
 
 def benchmark(out: Path, res: dict) -> None:
-    """results/solvers.png: time per solve against batch size (log-log) beside the reference
-    solvers, and the distribution of cost gaps to the best solver."""
+    """results/solvers.png: jaxnmpc's time per solve against batch size (log-log) with each peer
+    as a horizontal line (closed-loop problems, warm), and the distribution of cost gaps to the
+    best answer."""
     if "compare" not in res:
         return
-    s = res["compare"]["summary"]
-    j = s["jaxnmpc"]
+    c = res["compare"]
+    s = c["closed_loop"]["summary"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    B = [1] + [int(b) for b in j["amortised_s"]]
-    t = [j["median_s"]] + list(j["amortised_s"].values())
-    axes[0].loglog(B, np.array(t) * 1e3, "o-", label="jaxnmpc (amortised)")
-    for k, label, style in (("slsqp_exact", "SLSQP exact gradients", "--"),
-                            ("slsqp_fd", "SLSQP finite differences", ":"),
-                            ("ipopt", "CasADi + IPOPT", "-.")):
-        axes[0].axhline(s[k]["median_s"] * 1e3, linestyle=style, color="k", label=label)
+    rows = c.get("amortised", {})
+    B = [1] + [int(b) for b in rows]
+    t = [s["jaxnmpc/warm"]["median_s"]] + [r["per_solve_s"] for r in rows.values()]
+    axes[0].loglog(B, np.array(t) * 1e3, "o-", color="C0", label="jaxnmpc (amortised)")
+    styles = ["--", ":", "-.", (0, (5, 1)), (0, (1, 1)), (0, (3, 1, 1, 1))]
+    peers = [k for k in c["peers"] if k != "jaxnmpc"]
+    for i, key in enumerate(peers):
+        axes[0].axhline(s[f"{key}/warm"]["median_s"] * 1e3, linestyle=styles[i % len(styles)],
+                        color=f"C{i + 1}", label=c["peers"][key]["label"])
     axes[0].set_xlabel("batch size B")
     axes[0].set_ylabel("time per solve [ms]")
     axes[0].legend(fontsize=7)
     axes[0].grid(alpha=0.3, which="both")
-    cost = res["compare"]["per_problem"]["cost"]
-    best = np.min(np.array([cost[k] for k in cost]), axis=0)
-    for k in cost:
-        gap = np.maximum(np.array(cost[k]) / best - 1, 1e-9)
+    cost = c["closed_loop"]["per_problem"]["cost"]
+    n = max(len(v) for v in cost.values())
+    best = np.full(n, np.inf)
+    for v in cost.values():
+        best[:len(v)] = np.minimum(best[:len(v)], v)
+    for k, v in cost.items():
+        gap = np.maximum(np.array(v) / best[:len(v)] - 1, 1e-9)
         axes[1].hist(np.log10(gap), bins=30, alpha=0.5, label=k)
-    axes[1].set_xlabel("log10 (cost / best - 1)")
+    axes[1].set_xlabel("log10 (cost / best - 1), closed-loop problems")
     axes[1].set_ylabel("problems")
-    axes[1].legend(fontsize=7)
+    axes[1].legend(fontsize=6)
     axes[1].grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "results" / "solvers.png", dpi=110)

@@ -1,75 +1,39 @@
-"""The CasADi + IPOPT reference against the JAX model, and a smoke run of `jaxnmpc bench`."""
+"""A smoke run of `jaxnmpc bench` and its timing helper."""
 
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
-from test_nmpc import instance
 
-from jaxnmpc import casadi_reference as cr
-from jaxnmpc import cli, dynamics, nmpc
-from jaxnmpc.params import ArmParams
-
-P = ArmParams.paper()
+from jaxnmpc import cli
+from jaxnmpc.bench.timing import executable, timed
 
 
-def test_lagrangian_dynamics_match_the_closed_form():
-    """CasADi derives M, C and G from the rods' kinetic energy by AD: a second derivation."""
-    f = cr.state_derivative(P)
-    r = np.random.default_rng(0)
-    for _ in range(5):
-        x, V = r.normal(size=8) * np.r_[np.ones(4), 0.5 * np.ones(4)], r.normal(size=4) * 10
-        a = np.asarray(f(x, V)).ravel()
-        b = np.asarray(dynamics.state_derivative(P, jnp.asarray(x), jnp.asarray(V)))
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)
-
-
-@pytest.fixture(scope="module")
-def ipopt():
-    config = nmpc.NMPCConfig.soft_only(clearance_constraint=1.0)
-    return config, cr.IpoptSolver(config, P, 1, 1)
-
-
-def problem(seed):
-    x0, d, o = instance(seed)
-    return cr.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, o.spheres.radius,
-                                                 o.boxes.center, o.boxes.half_extents,
-                                                 o.boxes.rotation))), (x0, d, o)
-
-
-def test_casadi_cost_equals_jax_cost(ipopt):
-    config, solver = ipopt
-    r = np.random.default_rng(1)
-    cost = jax.jit(nmpc.cost)
-    for seed in range(3):
-        pr, (x0, d, o) = problem(seed)
-        U = r.uniform(-24, 24, (2, 4))
-        np.testing.assert_allclose(solver.objective(pr, U),
-                                   float(cost(config, P, jnp.asarray(U), x0, d, o)), rtol=1e-10)
-
-
-def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start(ipopt):
-    config, solver = ipopt
-    pr, (x0, d, o) = problem(2)
-    U, stats = solver.solve(pr, np.zeros((2, 4)))
-    assert stats["success"], stats
-    pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
-    assert float(jnp.max(nmpc.constraints(config, pred))) <= 1e-6
-    assert np.all(np.abs(U) <= 24 + 1e-8)
-    assert solver.objective(pr, U) <= solver.objective(pr, np.zeros((2, 4)))
+def test_timed_compiles_apart_and_returns_the_result():
+    f = jax.jit(lambda x: jnp.sin(x) * 2)
+    x = jnp.arange(3.0)
+    compile_s, run_s, out = timed(f, x, repeats=3, number=2)
+    assert compile_s > 0 and run_s > 0
+    np.testing.assert_allclose(out, np.sin(np.arange(3.0)) * 2)
+    c, exe = executable(f, x)
+    assert c > 0
+    assert timed(exe, x)[0] == 0.0  # an executable has nothing left to compile
 
 
 def test_bench_quick_smoke(tmp_path):
-    code = cli.main(["bench", "--quick", "--problems", "3", "--batches", "1", "--sections",
+    code = cli.main(["bench", "--quick", "--problems", "3", "--batches", "1,2", "--sections",
                      "compare,predictor", "--out", str(tmp_path)])
     assert code == 0
-    s = json.loads((tmp_path / "results" / "solvers.json").read_text())["summary"]
-    assert set(s) >= {"jaxnmpc", "slsqp_exact", "slsqp_fd", "ipopt", "speedup"}
-    for k in ("jaxnmpc", "slsqp_exact", "slsqp_fd", "ipopt"):
-        assert np.isfinite(s[k]["median_s"]) and s[k]["median_s"] > 0
-    assert s["jaxnmpc"]["max_violation"] <= 1e-3
+    res = json.loads((tmp_path / "results" / "solvers.json").read_text())
+    s = res["closed_loop"]["summary"]
+    assert {f"{k}/{start}" for k in ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases",
+                                     "sqp_qrqp") for start in ("cold", "warm")} <= set(s)
+    assert set(res["random"]["summary"]) >= {"jaxnmpc/cold", "ipopt/cold"}
+    for r in s.values():
+        assert np.isfinite(r["median_s"]) and r["median_s"] > 0
+    assert s["jaxnmpc/warm"]["max_violation"] <= 1e-3
+    assert set(res["amortised"]) == {"2"}
     report = (tmp_path / "REPORT.md").read_text()
-    assert "CasADi + IPOPT" in report and "Predictor update" in report
+    assert "CasADi + IPOPT" in report and "Predictor update" in report and "acados" in report
     assert (tmp_path / "results" / "solvers.png").stat().st_size > 0

@@ -4,31 +4,12 @@ import numpy as np
 import pytest
 import scipy.optimize as so
 
-from jaxnmpc import geometry as geo
 from jaxnmpc import nmpc
-from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.bench.problems import random_problem as instance  # shared with the benchmark
 from jaxnmpc.params import ArmParams
 
 P = ArmParams.paper()
-BASE = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
-                            [geo.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
 TIGHT = dict(qd_min=(-0.05, -0.05, -0.3, -0.3), qd_max=(0.05, 0.05, 0.3, 0.3))
-
-
-def instance(seed, tight=False):
-    """A realistic problem: a random reachable pose, a desired path nearby, the sphere close."""
-    r = np.random.default_rng(seed)
-    q = r.uniform([-0.5, -0.6, -0.5, -0.5], [0.5, 0.3, 1.2, 1.0])
-    scale = np.array([0.03, 0.03, 0.2, 0.2]) if tight else np.array([0.05, 0.05, 0.5, 0.5])
-    qd = r.uniform(-1, 1, 4) * scale
-    x0 = jnp.asarray(np.concatenate([q, qd]))
-    tip = forward_kinematics(P, x0[:4])
-    desired = ((tip + jnp.asarray(r.normal(size=3)) * 0.05)[None, :]
-               + jnp.arange(1, 6)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
-    centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
-    obstacles = BASE.replace(spheres=BASE.spheres.replace(
-        center=jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3))))
-    return x0, desired, obstacles
 
 
 def stack(items):

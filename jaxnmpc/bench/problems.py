@@ -1,0 +1,134 @@
+"""The benchmark's problems and their referee.
+
+Two sets of the closed-loop kind (1 sphere, 1 box, the paper's horizons): the problems a
+closed-loop rectangle run posed (harvested from its Trace), and random ones from the generator
+the tests use (`random_problem`). The referee judges every solver's answer in float64 by
+`nmpc.py`'s own cost and constraints.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnmpc import closed_loop as cl
+from jaxnmpc import geometry as geo
+from jaxnmpc import nmpc, scenarios
+from jaxnmpc.bench.timing import timed
+from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.params import ArmParams
+
+FEASIBLE = 1e-3  # [rad/s or m] largest violation that counts as feasible
+RANDOM_OBSTACLES = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
+                                        [geo.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
+
+
+class Problems(NamedTuple):
+    """n NMPC problems, stacked."""
+
+    x0: jax.Array  # (n, 8) states
+    desired: jax.Array  # (n, Np, 3) the path ahead [m]
+    obstacles: geo.Obstacles  # sphere centres (n, Np, S, 3), every other leaf with a leading n
+
+    def __len__(self) -> int:
+        return self.x0.shape[0]
+
+    def at(self, i) -> tuple:
+        """Problem i as (x0, desired, obstacles), the arguments of `nmpc.solve`."""
+        return self.x0[i], self.desired[i], jax.tree.map(lambda x: x[i], self.obstacles)
+
+    def take(self, idx) -> Problems:
+        return jax.tree.map(lambda x: x[idx], self)
+
+
+def f32(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32)
+                        if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
+
+
+def f64(tree):
+    return jax.tree.map(lambda x: np.asarray(x, np.float64)
+                        if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x),
+                        tree)
+
+
+def random_problem(seed: int, tight: bool = False, params: ArmParams | None = None):
+    """A realistic problem: a random reachable pose, a desired path nearby, the sphere close.
+
+    Returns (x0 (8,), desired (5, 3), Obstacles with centres (5, 1, 3)) in JAX's default float.
+    tight: velocity bounds close to the start's speeds (for tests of active constraints).
+    """
+    params = ArmParams.paper() if params is None else params
+    r = np.random.default_rng(seed)
+    q = r.uniform([-0.5, -0.6, -0.5, -0.5], [0.5, 0.3, 1.2, 1.0])
+    scale = np.array([0.03, 0.03, 0.2, 0.2]) if tight else np.array([0.05, 0.05, 0.5, 0.5])
+    qd = r.uniform(-1, 1, 4) * scale
+    x0 = jnp.asarray(np.concatenate([q, qd]))
+    tip = forward_kinematics(params, x0[:4])
+    desired = ((tip + jnp.asarray(r.normal(size=3)) * 0.05)[None, :]
+               + jnp.arange(1, 6)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
+    centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
+    base = RANDOM_OBSTACLES
+    obstacles = base.replace(spheres=base.spheres.replace(
+        center=jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3))))
+    return x0, desired, obstacles
+
+
+def random_problems(n: int, seed0: int = 10_000) -> Problems:
+    """n random problems (seeds seed0 ...: apart from the tests' seeds), float32."""
+    items = [random_problem(seed0 + i) for i in range(n)]
+    return f32(Problems(*jax.tree.map(lambda *x: jnp.stack(x), *items)))
+
+
+def from_trace(scene: scenarios.Scenario, trace: cl.Trace, Np: int) -> Problems:
+    """The problems a closed-loop run posed: its states, the path ahead and the predicted
+    spheres, one per sampling instant."""
+    n = trace.q.shape[0]
+    idx = np.arange(n)[:, None] + 1 + np.arange(Np)[None, :]
+    centres = jnp.swapaxes(trace.predicted_spheres, 1, 2)  # (n, Np, S, 3)
+    obstacles = jax.vmap(lambda c: geo.Obstacles(
+        spheres=geo.Sphere.__new__(geo.Sphere).replace(center=c, radius=scene.sphere_radius),
+        sphere_mask=scene.sphere_mask, boxes=scene.boxes, box_mask=scene.box_mask))(centres)
+    return Problems(jnp.concatenate([trace.q, trace.qd], axis=1),
+                    jnp.asarray(np.asarray(scene.desired)[idx]), obstacles)
+
+
+def harvest(n: int, config: nmpc.NMPCConfig, log=print) -> tuple[Problems, dict]:
+    """n problems from the first n steps of a rectangle run at `config` (the jitted closed loop),
+    and that run's timing {"compile_s", "step_s"}, float32."""
+    scene = f32(scenarios.rectangle(duration=n * float(config.T)))
+    params = f32(ArmParams.paper())
+    compile_s, run_s, trace = timed(jax.jit(cl.simulate), scene, config, params,
+                                    jax.random.PRNGKey(0))
+    log(f"[bench] closed-loop run for the problems: compiled in {compile_s:.1f} s, "
+        f"{1e3 * run_s / n:.1f} ms per step")
+    return from_trace(scene, trace, config.Np), {"compile_s": compile_s, "step_s": run_s / n}
+
+
+def casadi_problem(problems: Problems, i):
+    """Problem i as `casadi_reference.Problem` (float64, live slots only)."""
+    from jaxnmpc.casadi_reference import Problem
+
+    x0, desired, o = f64(problems.at(i))
+    s, k = o.sphere_mask, o.box_mask
+    return Problem(x0=x0, desired=desired, spheres=o.spheres.center[:, s],
+                   radius=o.spheres.radius[s], box_center=o.boxes.center[k],
+                   box_half=o.boxes.half_extents[k], box_rotation=o.boxes.rotation[k])
+
+
+def referee(config: nmpc.NMPCConfig):
+    """judge(U (Nc, 4), x0, desired, obstacles) -> (cost, max violation) in float64 by
+    `nmpc.py`: the one judge of every solver. Call under `jax.enable_x64`."""
+    params = f64(ArmParams.paper())
+    cfg = f64(config)
+
+    @jax.jit
+    def judge(U, x0, desired, obstacles):
+        pred = nmpc.predict(cfg, params, U, x0, desired, obstacles)
+        return (nmpc.prediction_cost(cfg, pred, U),
+                jnp.max(jnp.maximum(nmpc.constraints(cfg, pred), 0.0)))
+
+    return judge

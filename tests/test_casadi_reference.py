@@ -1,0 +1,130 @@
+"""The CasADi model of the benchmark's peers against the JAX model it restates."""
+
+import casadi as ca
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnmpc import casadi_reference as cr
+from jaxnmpc import dynamics, nmpc
+from jaxnmpc import geometry as geo
+from jaxnmpc.bench.problems import random_problem
+from jaxnmpc.params import ArmParams
+
+P = ArmParams.paper()
+
+
+def test_lagrangian_dynamics_match_the_closed_form():
+    """CasADi derives M, C and G from the rods' kinetic energy by AD: a second derivation."""
+    f = cr.state_derivative(P)
+    r = np.random.default_rng(0)
+    for _ in range(5):
+        x, V = r.normal(size=8) * np.r_[np.ones(4), 0.5 * np.ones(4)], r.normal(size=4) * 10
+        a = np.asarray(f(x, V)).ravel()
+        b = np.asarray(dynamics.state_derivative(P, jnp.asarray(x), jnp.asarray(V)))
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)
+
+
+def _rotation(r):
+    q, _ = np.linalg.qr(r.normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def _segments(r, n):
+    """Segments around a box: random, degenerate (a point), axis-parallel (breakpoints and
+    crossings meet), through the box, touching a face."""
+    for i in range(n):
+        a = r.normal(size=3) * 0.4
+        kind = i % 5
+        if kind == 0:
+            b = a + r.normal(size=3) * 0.3
+        elif kind == 1:
+            b = a.copy()
+        elif kind == 2:
+            b = a.copy()
+            b[i % 3] += 0.5
+        elif kind == 3:
+            b = -a
+        else:
+            a = np.array([0.1, 0.0, 0.0]) + np.array([0.0, -0.3, 0.0])
+            b = a + np.array([0.0, 0.6, 0.0])
+        yield a, b
+
+
+def test_segment_box_distance_equals_geometry():
+    a, b, c, h = (ca.SX.sym(n, 3) for n in "abch")
+    R = ca.SX.sym("R", 3, 3)
+    symbolic = ca.Function("d", [a, b, c, h, R], [cr.segment_box_distance(a, b, c, h, R)])
+    reference = jax.jit(geo.segment_box_distance)
+    r = np.random.default_rng(0)
+    for i, (A, B) in enumerate(_segments(r, 400)):
+        rot = np.eye(3) if i % 3 == 0 else _rotation(r)
+        C, H = r.normal(size=3) * 0.2 * (i % 5 != 4), r.uniform(0.02, 0.3, 3)
+        if i % 5 == 4:
+            H = np.array([0.1, 0.2, 0.2])  # the segment touches the face x = 0.1
+        want = float(reference(jnp.asarray(A), jnp.asarray(B), geo.Box(C, H, rot)))
+        got = float(symbolic(A, B, C, H, rot))
+        assert abs(got - want) <= 1e-9, (i, got, want)
+
+
+def test_segment_point_distance_equals_geometry():
+    a, b, p = (ca.SX.sym(n, 3) for n in "abp")
+    symbolic = ca.Function("d", [a, b, p], [cr.segment_point_distance(a, b, p)])
+    r = np.random.default_rng(1)
+    for A, B in _segments(r, 100):
+        p0 = r.normal(size=3) * 0.4
+        want = float(geo.segment_point_distance(jnp.asarray(A), jnp.asarray(B), jnp.asarray(p0)))
+        assert abs(float(symbolic(A, B, p0)) - want) <= 1e-9
+
+
+def problem(seed):
+    x0, d, o = random_problem(seed)
+    return cr.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, o.spheres.radius,
+                                                 o.boxes.center, o.boxes.half_extents,
+                                                 o.boxes.rotation))), (x0, d, o)
+
+
+CONFIGS = {"paper": nmpc.NMPCConfig.paper(),
+           "soft_only": nmpc.NMPCConfig.soft_only(),
+           "extras": nmpc.NMPCConfig.paper(move_weight=0.3, terminal_weight=2.0,
+                                           v_min=(-12.0,) * 4, Nc=3)}
+
+
+@pytest.mark.parametrize("sym", [ca.SX, ca.MX], ids=["SX", "MX"])
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_casadi_cost_and_constraints_equal_nmpc(name, sym):
+    """The whole problem: cost = nmpc.prediction_cost and constraints = nmpc.constraints, on
+    random voltages, to 1e-9."""
+    config = CONFIGS[name]
+    m = cr.model(config, P, 1, 1, sym=sym)
+    f = ca.Function("f", [m.U, m.p], [m.cost, m.constraints])
+    r = np.random.default_rng(2)
+    lo, hi = np.asarray(config.v_min), np.asarray(config.v_max)
+    for seed in range(4):
+        pr, (x0, d, o) = problem(seed)
+        U = r.uniform(lo, hi, (config.Nc, 4))
+        J, c = f(U.ravel(), cr.parameters(pr))
+        pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
+        assert abs(float(J) - float(nmpc.prediction_cost(config, pred, jnp.asarray(U)))) <= 1e-9
+        np.testing.assert_allclose(np.asarray(c).ravel(),
+                                   np.asarray(nmpc.constraints(config, pred)).ravel(),
+                                   rtol=0, atol=1e-9)
+
+
+def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start():
+    from jaxnmpc.bench import ipopt
+
+    config = nmpc.NMPCConfig.paper()
+    solver = cr.Solver(cr.model(config, P, 1, 1), "ipopt", ipopt.OPTIONS)
+    pr, (x0, d, o) = problem(2)
+    sol, stats = solver.solve(pr)
+    assert stats["success"], stats
+    pred = nmpc.predict(config, P, jnp.asarray(sol.U), x0, d, o)
+    assert float(jnp.max(nmpc.constraints(config, pred))) <= 1e-6
+    assert np.all(np.abs(sol.U) <= 24 + 1e-8)
+    assert solver.objective(pr, sol.U) <= solver.objective(pr, np.zeros((2, 4)))
+    # warm-started at its own solution it stays there
+    again, stats = solver.solve(pr, sol)
+    assert stats["success"], stats
+    np.testing.assert_allclose(again.U, sol.U, atol=1e-5)
