@@ -15,8 +15,8 @@ def paper_params():
 # The files that compile longest go first, so that the two test workers (pyproject addopts) end
 # together instead of one waiting on a long file drawn last.
 LONGEST_FIRST = ("test_sensitivity.py", "test_distributed.py", "test_closed_loop.py",
-                 "test_mujoco_plant.py",
-                 "test_nmpc_unrolled.py", "test_nmpc.py", "test_benchmark.py", "test_cli.py")
+                 "test_mujoco_plant.py", "test_nmpc_unrolled.py", "test_nmpc.py",
+                 "test_benchmark.py", "test_casadi_reference.py", "test_cli.py")
 
 
 def pytest_collection_modifyitems(items):
