@@ -335,9 +335,12 @@ def _build_c(m: Model, plugin: str, options: dict, name: str, cache_dir: Path | 
     cache_dir = Path(cache_dir or tempfile.mkdtemp())
     cache_dir.mkdir(parents=True, exist_ok=True)
     lib = compiled_path(m, plugin, options, name, cache_dir)
+    _wait_for_other_build(lib)
     cached = lib.exists()
     if not cached:
         t0 = time.perf_counter()
+        marker = lib.with_suffix(".building")
+        marker.write_text(str(os.getpid()))
         solver = ca.nlpsol(name, plugin, _nlp(m), options)
         with tempfile.TemporaryDirectory() as tmp:
             cwd = os.getcwd()
@@ -351,7 +354,20 @@ def _build_c(m: Model, plugin: str, options: dict, name: str, cache_dir: Path | 
                             "-o", str(partial), "-lm"], check=True, capture_output=True)
             partial.replace(lib)
         lib.with_suffix(".build_s").write_text(f"{time.perf_counter() - t0:.1f}")
+        marker.unlink(missing_ok=True)
     return ca.external(name, str(lib)), cached
+
+
+def _wait_for_other_build(lib: Path, poll_s: float = 5.0) -> None:
+    """If another live process is building this shared object, wait for it (minutes of C
+    compiler are not to be spent twice)."""
+    marker = lib.with_suffix(".building")
+    while marker.exists() and not lib.exists():
+        try:
+            os.kill(int(marker.read_text()), 0)
+        except (ValueError, ProcessLookupError, PermissionError):
+            return  # a stale marker: build here
+        time.sleep(poll_s)
 
 
 def build_seconds(lib: Path) -> float | None:
