@@ -16,19 +16,22 @@ SECTIONS = ("compare", "loop", "throughput", "predictor", "growth", "scaleout")
 PEERS = ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases", "sqp_qrqp", "sqp_c")
 # The interpreted CasADi peers take about a second per solve here (the exact Hessian of the
 # expanded model): they run on the first problems of each set only.
-SLOW = {"ipopt": 30, "sqp_qpoases": 20, "sqp_qrqp": 20}
+SLOW = {"ipopt": 20, "sqp_qpoases": 10, "sqp_qrqp": 10}
 # quick: one batch size, few problems, the slow peers on a handful, the C build only when it is
 # cached, and the sections that only recompile at other sizes left out
 QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 3 for k in SLOW},
              compiled_c="cached", loop_peers=(), loop_duration=60.0,
              windows=(25, 100), iterations=(2,), sections=("compare", "predictor"))
-FULL = dict(problems=200, random=200, batches=(1, 16, 256, 1024, 4096), limits=SLOW,
+# full: within 15 minutes on this shared 2-core machine, so the sizes that only recompile
+# (batches, windows, horizons) are few, and the scale-out (a subprocess compiling per device
+# count) runs on request only (--sections scaleout)
+FULL = dict(problems=200, random=200, batches=(1, 256, 1024), limits=SLOW,
             # the interpreted SQP is left out of the loop: the compiled one is the same solver
             compiled_c="build", loop_peers=("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_c"),
             loop_duration=60.0,
-            loop_batches={"float32": (256,), "float64": (1,)},
-            windows=(25, 100, 400), iterations=(1, 2), pairs=((10, 2), (20, 2)),
-            devices=(1, 2), sections=SECTIONS)
+            loop_batches={"float32": (256,)}, windows=(25, 400), iterations=(1, 2),
+            pairs=((10, 2),), devices=(1, 2),
+            sections=("compare", "loop", "throughput", "predictor", "growth"))
 
 
 def _plan(quick, problems, batches, sections) -> dict:
