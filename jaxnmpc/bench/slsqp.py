@@ -17,7 +17,12 @@ FTOL = 1e-10
 
 
 def make(config: nmpc.NMPCConfig, problems, log=print) -> Peer:
-    """Build (jit and compile on problem 0) under jax.enable_x64."""
+    """Build (jit and compile on problem 0) in float64, whatever the caller's setting."""
+    with jax.enable_x64(True):
+        return _make(config, problems)
+
+
+def _make(config: nmpc.NMPCConfig, problems) -> Peer:
     import scipy.optimize as so
 
     t0 = time.perf_counter()
