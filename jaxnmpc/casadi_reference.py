@@ -295,14 +295,22 @@ class Solver:
 
     def solve(self, problem: Problem, warm: Warm | None = None) -> tuple[Warm, dict]:
         """(solution, {"success", "iterations", "status"}); cold from U = 0 without `warm`.
-        The compiled solver reports no statistics: its success is None (judged by the referee)."""
+        The compiled solver reports no statistics: its success is None (judged by the referee),
+        False where it returned an error."""
         args = dict(p=parameters(problem), lbx=self.model.lbx, ubx=self.model.ubx,
                     lbg=self.model.lbg, ubg=self.model.ubg)
         if warm is None:
             args["x0"] = np.zeros(self.n)
         else:
             args.update(x0=np.ravel(warm.U), lam_x0=warm.lam_x, lam_g0=warm.lam_g)
-        out = self.solver(**args)
+        try:
+            out = self.solver(**args)
+        except RuntimeError:
+            # the generated C returns an error code where the interpreted solver reports a
+            # failure: hold the start (the warm start, or U = 0) as a failed solve
+            start = warm or Warm(np.zeros((self.n // 4, 4)), np.zeros(self.n),
+                                 np.zeros(self.model.lbg.shape[0]))
+            return start, {"success": False, "iterations": None, "status": "error"}
         sol = Warm(np.asarray(out["x"]).reshape(-1, 4), np.asarray(out["lam_x"]).ravel(),
                    np.asarray(out["lam_g"]).ravel())
         if self.compiled:
