@@ -56,13 +56,16 @@ def summarise(runs: dict, cost: dict, viol: dict) -> dict:
         gap = cost[k] / best[:m] - 1
         feasible = viol[k] <= FEASIBLE
         t = np.asarray(r["times"])
+        # the compiled solver says nothing but errors: its success is the referee's alone
         reported = [s for s in r["success"] if s is not None]
+        errors = int(sum(s is False for s in r["success"])) if None in r["success"] else None
         out[k] = {"problems": m, "median_s": float(np.median(t)),
                   "p95_s": float(np.percentile(t, 95)),
                   "within_1e-3_of_best": float(np.mean(feasible & (gap <= WITHIN))),
                   "median_gap": float(np.median(gap)), "max_gap": float(np.max(gap)),
                   "max_violation": float(np.max(viol[k])), "feasible": float(np.mean(feasible)),
-                  "success": float(np.mean(reported)) if reported else None}
+                  "success": (float(np.mean(reported)) if reported and errors is None
+                              else None), "errors": errors}
     return out
 
 

@@ -58,7 +58,9 @@ def _solver_table(c: dict, name: str) -> list[str]:
         lines.append(f"| {c['peers'][peer]['label']} | {start} | {r['problems']} | "
                      f"{_ms(r['median_s'])} | {_ms(r['p95_s'])} | "
                      f"{_pct(r['within_1e-3_of_best'])} | {r['max_gap']:.2g} | "
-                     f"{r['max_violation']:.2g} | {_pct(r['feasible'])} | {_pct(r['success'])} |")
+                     f"{r['max_violation']:.2g} | {_pct(r['feasible'])} | "
+                     + (_pct(r["success"]) if r.get("errors") is None
+                        else f"{r['errors']} errors") + " |")
     return lines
 
 
