@@ -114,7 +114,9 @@ class Obstacles:
     @classmethod
     def over_horizon(cls, centers, radius, sphere_mask, boxes: Box, box_mask) -> Obstacles:
         """The obstacles a solve sees over its horizon: sphere centres (Np, S, 3), radii (S,) or
-        (Np, S) (a radius per step), static boxes. Not validated: the fields may be traced."""
+        (Np, S), held as (Np, S) (a radius per step: every horizon has the same structure, so
+        one compiled solve serves them all); static boxes. Not validated: may be traced."""
+        radius = jnp.broadcast_to(radius, jnp.shape(centers)[:-1])
         return cls(spheres=Sphere.stacked(centers, radius), sphere_mask=sphere_mask,
                    boxes=boxes, box_mask=box_mask)
 

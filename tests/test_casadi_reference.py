@@ -80,7 +80,8 @@ def test_segment_point_distance_equals_geometry():
 
 def problem(seed):
     x0, d, o = random_problem(seed)
-    return cr.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, o.spheres.radius,
+    radius = o.spheres.radius[0]  # (Np, S), the same at every step: CasADi's model takes (S,)
+    return cr.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, radius,
                                                  o.boxes.center, o.boxes.half_extents,
                                                  o.boxes.rotation))), (x0, d, o)
 

@@ -72,8 +72,9 @@ def random_problem(seed: int, tight: bool = False, params: ArmParams | None = No
                + jnp.arange(1, 6)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
     centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
     base = RANDOM_OBSTACLES
-    obstacles = base.replace(spheres=base.spheres.replace(
-        center=jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3))))
+    obstacles = geo.Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
+                                           base.spheres.radius, base.sphere_mask, base.boxes,
+                                           base.box_mask)
     return x0, desired, obstacles
 
 
@@ -89,9 +90,8 @@ def from_trace(scene: scenarios.Scenario, trace: cl.Trace, Np: int) -> Problems:
     n = trace.q.shape[0]
     idx = np.arange(n)[:, None] + 1 + np.arange(Np)[None, :]
     centres = jnp.swapaxes(trace.predicted_spheres, 1, 2)  # (n, Np, S, 3)
-    obstacles = jax.vmap(lambda c: geo.Obstacles(
-        spheres=geo.Sphere.__new__(geo.Sphere).replace(center=c, radius=scene.sphere_radius),
-        sphere_mask=scene.sphere_mask, boxes=scene.boxes, box_mask=scene.box_mask))(centres)
+    obstacles = jax.vmap(lambda c: geo.Obstacles.over_horizon(
+        c, scene.sphere_radius, scene.sphere_mask, scene.boxes, scene.box_mask))(centres)
     return Problems(jnp.concatenate([trace.q, trace.qd], axis=1),
                     jnp.asarray(np.asarray(scene.desired)[idx]), obstacles)
 
@@ -114,8 +114,14 @@ def casadi_problem(problems: Problems, i):
 
     x0, desired, o = f64(problems.at(i))
     s, k = o.sphere_mask, o.box_mask
+    radius = np.asarray(o.spheres.radius)
+    if radius.ndim == 2:  # a radius per horizon step; the CasADi model holds one per sphere
+        if not np.all(radius == radius[:1]):
+            raise ValueError("obstacles.spheres.radius: varies over the horizon (a prediction "
+                             "margin), which the CasADi model does not take")
+        radius = radius[0]
     return Problem(x0=x0, desired=desired, spheres=o.spheres.center[:, s],
-                   radius=o.spheres.radius[s], box_center=o.boxes.center[k],
+                   radius=radius[s], box_center=o.boxes.center[k],
                    box_half=o.boxes.half_extents[k], box_rotation=o.boxes.rotation[k])
 
 

@@ -15,9 +15,9 @@ from jaxnmpc import nmpc, scenarios
 from jaxnmpc import predictor as pred
 from jaxnmpc.bench.problems import f32
 from jaxnmpc.bench.timing import executable, timed
-from jaxnmpc.geometry import Obstacles, Sphere
+from jaxnmpc.geometry import Obstacles
 from jaxnmpc.nmpc import NMPCConfig
-from jaxnmpc.params import ArmParams
+from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
 
 def closed_loop_throughput(batches: dict, steps=10, log=print) -> list[dict]:
@@ -94,9 +94,8 @@ def growth(pairs, log=print) -> list[dict]:
 
 def rectangle_start(Np: int):
     """The rectangle's start: its first state, the path ahead, the sphere of eq. (9) ahead."""
-    scene = f32(scenarios.rectangle(duration=Np * 0.5 + 0.5))
+    scene = f32(scenarios.rectangle(duration=(Np + 1) * SAMPLING_PERIOD))
     x0 = jnp.concatenate([scene.q0, scene.qd0])
-    obstacles = Obstacles(spheres=Sphere.__new__(Sphere).replace(
-        center=scene.sphere_centers[1:Np + 1], radius=scene.sphere_radius),
-        sphere_mask=scene.sphere_mask, boxes=scene.boxes, box_mask=scene.box_mask)
+    obstacles = Obstacles.over_horizon(scene.sphere_centers[1:Np + 1], scene.sphere_radius,
+                                       scene.sphere_mask, scene.boxes, scene.box_mask)
     return x0, scene.desired[1:Np + 1], obstacles
