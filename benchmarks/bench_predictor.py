@@ -11,7 +11,6 @@ Run: python benchmarks/bench_predictor.py [--windows 25,50,100,200,400] [--itera
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
@@ -48,14 +47,7 @@ def _scanned(states, meas):
 def cpu_time(fn, *args, repeats: int = 5, number: int = 10):
     """Median process CPU seconds per call (all threads), after a warm-up call."""
     jax.block_until_ready(fn(*args))
-    runs = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        for _ in range(number):
-            out = fn(*args)
-        jax.block_until_ready(out)
-        runs.append((time.process_time() - t0) / number)
-    return statistics.median(runs)
+    return timed(fn, *args, repeats=repeats, number=number, clock=time.process_time)[1]
 
 
 def measure(window: int, iterations: int, batches=(1, 256)):

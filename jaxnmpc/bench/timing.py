@@ -8,13 +8,14 @@ import time
 import jax
 
 
-def timed(fn, *args, repeats: int = 1, number: int = 1):
+def timed(fn, *args, repeats: int = 1, number: int = 1, clock=time.perf_counter):
     """(compile_s, run_s, out) of fn(*args).
 
     A jitted fn (one with `.lower`) is lowered and compiled first, and that time is compile_s;
     anything else (a compiled executable, a peer's solve) has compile_s = 0. The run is then
     timed `repeats` times, each over `number` calls blocked on their result: run_s is the median
-    seconds per call, out the last call's result.
+    seconds per call by `clock` (wall time; `time.process_time` for the CPU time of all threads),
+    out the last call's result.
     """
     compile_s = 0.0
     if hasattr(fn, "lower"):
@@ -23,11 +24,11 @@ def timed(fn, *args, repeats: int = 1, number: int = 1):
         compile_s = time.perf_counter() - t0
     runs = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(number):
             out = fn(*args)
         jax.block_until_ready(out)
-        runs.append((time.perf_counter() - t0) / number)
+        runs.append((clock() - t0) / number)
     return compile_s, statistics.median(runs), out
 
 
