@@ -2,7 +2,7 @@
 against the built-in plant (paper settings, float32).
 
 1. `controller.step` at B = 1 (jitted, warm: predictors trained on 40 samples of the rectangle
-   scene, the solve warm-started) against `nmpc.solve` alone plus the predictor updates alone on
+   scene, the solve warm-started) against `solver.solve` alone plus the predictor updates alone on
    the same inputs, the three called in turn (a shared machine's load then falls on all alike),
    median and min of many rounds. Target: step <= solve + updates + 0.2 ms.
 2. The rectangle run with MuJoCo integrating the arm (Python loop: jitted sample, mj_step) against
@@ -24,8 +24,7 @@ import numpy as np
 from _timing import machine
 
 from jaxnmpc import closed_loop as cl
-from jaxnmpc import controller, dynamics, nmpc, scenarios
-from jaxnmpc import predictor as pr
+from jaxnmpc import controller, dynamics, metrics, predictor, scenarios, solver
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -70,18 +69,18 @@ def step_against_parts(calls: int, warm_samples: int = 40):
     z = controller.Measurements(spheres=scene.sphere_centers[k])
     desired = scene.desired[k + 1: k + 1 + Np]
     # the parts on the same inputs: the updates, then the solve on what they predict
-    updates = jax.jit(jax.vmap(pr.update))
+    updates = jax.jit(jax.vmap(predictor.update))
     perceived = controller.perceive(ctl, z, tracked=False)
     _, target_path, obstacles = controller.horizon_obstacles(perceived, x, world, desired)
     t0 = time.perf_counter()
-    solve = jax.jit(nmpc.solve)
+    solve = jax.jit(solver.solve)
     jax.block_until_ready(solve(config, params, x, target_path, obstacles, ctl.solve))
-    print(f"[nmpc.solve] compile {time.perf_counter() - t0:.1f} s")
+    print(f"[solver.solve] compile {time.perf_counter() - t0:.1f} s")
     t = interleaved({"step": lambda: step(ctl, x, z, world, desired),
                      "solve": lambda: solve(config, params, x, target_path, obstacles, ctl.solve),
                      "update": lambda: updates(ctl.spheres, z.spheres)}, calls)
     print(f"B = 1, {calls} rounds of the three called in turn: median (min) ms")
-    for name, label in (("step", "controller.step"), ("solve", "nmpc.solve alone"),
+    for name, label in (("step", "controller.step"), ("solve", "solver.solve alone"),
                         ("update", "sphere predictor update alone")):
         print(f"  {label:32s} {1e3 * t[name][0]:8.3f} ({1e3 * t[name][1]:.3f})")
     for i, stat in enumerate(("median", "min")):
@@ -103,8 +102,8 @@ def plants(duration: float):
     ref = jax.tree.map(np.asarray, jax.block_until_ready(sim(scene, config, params, key)))
     w_builtin = time.perf_counter() - t0
     tr, c_mj, w_mj = mujoco_plant.timed(scene, config, params, key)
-    m_ref = cl.metrics(ref, config, "path")
-    m_mj = cl.metrics(tr, config, "path")
+    m_ref = metrics.summary(ref, config, "path")
+    m_mj = metrics.summary(tr, config, "path")
     diff = np.linalg.norm(tr.tip - ref.tip, axis=1)
     print(f"\nrectangle, {duration:.0f} s ({scene.steps} samples), paper settings, float32")
     print(f"{'':34s} {'built-in':>10s} {'MuJoCo':>10s}")

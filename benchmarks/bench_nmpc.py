@@ -13,7 +13,7 @@ import numpy as np
 from _timing import machine, timed
 
 from jaxnmpc import geometry as geo
-from jaxnmpc import nmpc
+from jaxnmpc import nmpc, solver
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -45,7 +45,7 @@ def main(argv=None):
     print(machine())
     params = ArmParams.paper().astype(jnp.float32)
     config = nmpc.NMPCConfig.paper().astype(jnp.float32)
-    solve = jax.jit(jax.vmap(nmpc.solve, in_axes=(None, None, 0, 0, 0)))
+    solve = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
     for B in map(int, args.batches.split(",")):
         x0, desired, obstacles = problems(params, B)
         t0 = time.perf_counter()

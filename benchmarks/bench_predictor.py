@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import predictor as pr
+from jaxnmpc import predictor
 
 SCAN = 50  # updates per call in the scanned variant
 
@@ -31,8 +31,8 @@ def warm_state(cfg, n_objects: int):
     fill_to = cfg.window + 4
 
     def fill(key):
-        s = pr.init(cfg, key, jnp.float32)
-        return jax.lax.fori_loop(0, fill_to, lambda k, s: pr.update(s, path[k]), s)
+        s = predictor.init(cfg, key, jnp.float32)
+        return jax.lax.fori_loop(0, fill_to, lambda k, s: predictor.update(s, path[k]), s)
 
     keys = jax.random.split(jax.random.PRNGKey(0), n_objects)
     return jax.jit(jax.vmap(fill))(keys), path[fill_to:]
@@ -40,7 +40,7 @@ def warm_state(cfg, n_objects: int):
 
 def _scanned(states, meas):
     """SCAN updates of every object in one call: meas (SCAN, B, 3)."""
-    step = jax.vmap(pr.update)
+    step = jax.vmap(predictor.update)
     return jax.lax.scan(lambda s, m: (step(s, m), None), states, meas)[0]
 
 
@@ -52,12 +52,12 @@ def cpu_time(fn, *args, repeats: int = 5, number: int = 10):
 
 def measure(window: int, iterations: int, batches=(1, 256)):
     """Rows (B, how, compile s, wall s per update of one object, CPU s per object-update)."""
-    cfg = pr.PredictorConfig(window=window, iterations=iterations)
+    cfg = predictor.PredictorConfig(window=window, iterations=iterations)
     rows = []
     for B in batches:
         states, path = warm_state(cfg, B)
         meas = jnp.broadcast_to(path[0] + 0.001, (B, 3))
-        f = jax.jit(jax.vmap(pr.update))
+        f = jax.jit(jax.vmap(predictor.update))
         number = 20 if B == 1 else 3
         c, t, _ = timed(f, states, meas, number=number, repeats=5)
         rows.append((B, "call", c, t / B, cpu_time(f, states, meas, number=number) / B))

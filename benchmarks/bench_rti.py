@@ -27,7 +27,7 @@ import numpy as np
 from _timing import machine
 
 from jaxnmpc import closed_loop as cl
-from jaxnmpc import scenarios
+from jaxnmpc import metrics, scenarios
 from jaxnmpc import sweep as sw
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
@@ -50,7 +50,7 @@ def closed_loop_row(scene, config, params, key) -> dict:
     trace = jax.block_until_ready(run(scene, config, params, key))
     run_s = time.perf_counter() - t0
     trace = jax.tree.map(np.asarray, trace)
-    m = cl.metrics(trace, config, scene.mode, T=float(scene.T))
+    m = metrics.summary(trace, config, scene.mode, T=float(scene.T))
     return {"compile_s": compile_s, "ms_per_step": 1e3 * run_s / scene.steps,
             "rms_mm": 1e3 * m["rms_tracking_error_m"], "min_clearance_mm":
             1e3 * m["min_clearance_m"], "capture_s": m.get("capture_time_s"),

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnmpc import closed_loop as cl
-from jaxnmpc import plotting, scenarios
+from jaxnmpc import metrics, plotting, scenarios
 from jaxnmpc import sweep as sw
 from jaxnmpc._io import write_json
 from jaxnmpc.cache import enable_compilation_cache
@@ -68,7 +68,7 @@ def paper_scenes(log):
         for label, on in RUNS.items():
             cfg = base.replace(prediction_margin=jnp.float32(on))
             trace = jax.tree.map(np.asarray, run(scene, cfg, params, key, measurement=meas))
-            m = cl.metrics(trace, cfg, scene.mode, transient=TRANSIENT, T=float(scene.T))
+            m = metrics.summary(trace, cfg, scene.mode, transient=TRANSIENT, T=float(scene.T))
             d_safe = float(cfg.d_safe)
             forecasts = trace.predicted_spheres[:, 0]
             est, actual = estimate_from_trace(forecasts, trace.spheres[:, 0],

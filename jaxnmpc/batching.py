@@ -22,7 +22,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-_EXECUTABLES: dict = {}
+_EXECUTABLES: dict = {}  # one compiled program per (function, shapes, devices)
+
+
+def clear_compiled() -> None:
+    """Forget every program `map_batched` compiled (as `jax.clear_caches` does for jit's)."""
+    _EXECUTABLES.clear()
 
 
 class Timing(NamedTuple):

@@ -249,7 +249,7 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> M
             g.append(do)
             lbg.append(c["d_safe"])
             ubg.append(np.inf)
-    scale = 0.5 * (_np(config.v_max) - _np(config.v_min))  # nmpc._voltage_scale
+    scale = 0.5 * (_np(config.v_max) - _np(config.v_min))  # nmpc.voltage_scale
     for j in range(1, Nc):
         dU = (U[4 * j: 4 * j + 4] - U[4 * j - 4: 4 * j]) / scale
         J += c["move_weight"] * ca.dot(dU, dU)

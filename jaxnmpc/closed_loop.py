@@ -21,8 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import controller, dynamics, nmpc
-from jaxnmpc import predictor as pred
+from jaxnmpc import controller, dynamics, nmpc, predictor
 from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics, manipulability
@@ -125,7 +124,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve
     return Trace(
-        t=k * scenario.T, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
+        t=jnp.asarray(k, jnp.result_type(scenario.T)) * scenario.T, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
         clearance=clearance(plant, q, scenario.obstacles(k)),
         dp=jnp.linalg.norm(tip - truth_t),
@@ -174,7 +173,7 @@ def check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
 
 
 def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
-                  key: jax.Array, predictor_config: pred.PredictorConfig | None = None
+                  key: jax.Array, predictor_config: predictor.PredictorConfig | None = None
                   ) -> LoopState:
     """The loop's state at t = 0: the scenario's initial pose, a fresh controller."""
     check_period(scenario, config)
@@ -190,7 +189,7 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
 
 def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
              plant_params: ArmParams | None = None,
-             predictor_config: pred.PredictorConfig | None = None,
+             predictor_config: predictor.PredictorConfig | None = None,
              measurement: Measurement | None = None,
              plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False) -> Trace:
     """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
@@ -272,7 +271,7 @@ def _advance(scenario, params, plant, meas, tracked, state: LoopState, k, plant_
 
 def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
                     plant_params: ArmParams | None = None,
-                    predictor_config: pred.PredictorConfig | None = None,
+                    predictor_config: predictor.PredictorConfig | None = None,
                     measurement: Measurement | None = None,
                     plant_substeps: int = PLANT_SUBSTEPS) -> Trace:
     """`simulate` of the scene that `padded` holds, in a program that scenes of either mode and
@@ -294,7 +293,7 @@ def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, 
     def run(state, k):
         return _advance(scenario, params, plant, meas, tracked, state, k, plant_substeps)
 
-    ks = jnp.arange(scenario.steps)
+    ks = jnp.arange(scenario.steps, dtype=steps.dtype)
     row = jax.eval_shape(run, init, ks[0])[1]  # the jitted trace, reused by the loop below
 
     def skip(state, k):
@@ -304,110 +303,3 @@ def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, 
         return jax.lax.cond(k < steps, run, skip, state, k)
 
     return jax.lax.scan(step, init, ks)[1]
-
-
-# --- metrics (definitions in docs/metrics.md) -----------------------------------------------------
-
-CAPTURE_RADIUS = 0.02  # [m]
-CAPTURE_HOLD = 5.0  # [s]
-HORIZON_ERROR_FROM_STEP = 41  # the predictors' error is judged after k = 40 (the paper's Fig. 8)
-
-
-def _period(t: np.ndarray, T) -> float:
-    """The sampling period: given, or read off the first two instants of the trace."""
-    if T is not None:
-        return float(T)
-    if t.shape[0] < 2:
-        raise ValueError("T: a trace of one sampling instant needs the sampling period T")
-    return float(t[1] - t[0])
-
-
-def finite_or_none(x) -> float | None:
-    """A float, or None where it is not finite (a run that produced non-finite values)."""
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def _finite_list(x) -> list:
-    return [finite_or_none(v) for v in np.ravel(x)]
-
-
-def _rms(x):
-    return np.sqrt(np.mean(x**2))
-
-
-def _over(window: np.ndarray, x: np.ndarray, reduce) -> float | None:
-    """reduce(x[window]); None for an empty window (a run that does not reach it)."""
-    return finite_or_none(reduce(x[window])) if window.any() else None
-
-
-def capture_time(trace: Trace, radius=CAPTURE_RADIUS, hold=CAPTURE_HOLD,
-                 T: float | None = None) -> float | None:
-    """First t with D_p <= radius after which D_p stays <= radius for `hold` s; None if that
-    never happens within the run (a run shorter than `hold` included)."""
-    dp, t = np.asarray(trace.dp), np.asarray(trace.t)
-    n_hold = int(round(hold / _period(t, T)))
-    inside = dp <= radius  # False where dp is NaN
-    for k in range(len(dp) - n_hold):
-        if inside[k: k + n_hold + 1].all():
-            return float(t[k])
-    return None
-
-
-def metrics(trace: Trace, config: nmpc.NMPCConfig, mode: str, transient: float = 10.0,
-            wall: dict | None = None, T: float | None = None) -> dict:
-    """The closed-loop figures of merit as plain floats (docs/metrics.md).
-
-    A figure over a window the run does not reach (after the transient, after k = 40, after
-    capture) is None, and the window is recorded beside it; so is any figure that comes out
-    non-finite (`nonfinite_steps` counts the instants with a non-finite value). Nothing
-    returned is NaN, so it serialises as strict JSON.
-
-    Args:
-      trace: one run's Trace, leading axis K >= 1. config: the controller (its bounds).
-      mode: "path" or "target". transient: [s] excluded from the tracking errors.
-      wall: timings to add. T: sampling period [s] (default: read off trace.t, K >= 2).
-    """
-    t = np.asarray(trace.t)
-    T = _period(t, T)
-    dp = np.asarray(trace.dp)
-    clear = np.asarray(trace.clearance)
-    after = t >= transient
-    checked = [dp, clear, trace.qd, trace.V, trace.manipulability, trace.horizon_error,
-               trace.violation]
-    finite = np.all(np.stack([np.all(np.isfinite(np.reshape(x, (t.shape[0], -1))), axis=1)
-                              for x in checked]), axis=0)
-    out = {
-        "duration_s": float(t[-1] + T),
-        "transient_s": float(transient),
-        "rms_tracking_error_m": _over(after, dp, _rms),
-        "max_tracking_error_m": _over(after, dp, np.max),
-        "final_tracking_error_m": finite_or_none(dp[-1]),
-        "initial_tracking_error_m": finite_or_none(dp[0]),
-        "min_clearance_m": finite_or_none(np.min(clear)),
-        "collision_steps": int(np.sum(clear <= 0)),
-        "max_joint_speed_rad_s": _finite_list(np.max(np.abs(trace.qd), axis=0)),
-        "joint_speed_bound_rad_s": np.asarray(config.qd_max).tolist(),
-        "max_voltage_V": _finite_list(np.max(np.abs(trace.V), axis=0)),
-        "voltage_bound_V": np.asarray(config.v_max).tolist(),
-        "min_manipulability": finite_or_none(np.min(trace.manipulability)),
-        "fallback_steps": int(np.sum(trace.fallback)),
-        "converged_fraction": float(np.mean(trace.converged)),
-        "max_predicted_violation": finite_or_none(np.max(trace.violation)),
-        "nonfinite_steps": int(np.sum(~finite)),
-    }
-    # the objects a predictor serves: the spheres, and the target when it is predicted
-    h = np.asarray(trace.horizon_error)
-    late = np.arange(t.shape[0]) >= HORIZON_ERROR_FROM_STEP
-    h = h[late][:, : h.shape[1] - (mode != "target")]
-    out["horizon_error_from_step"] = HORIZON_ERROR_FROM_STEP
-    out["max_nn_horizon_error_after_k40_m"] = finite_or_none(np.max(h)) if h.size else None
-    if mode == "target":
-        tc = capture_time(trace, T=T)
-        out["capture_radius_m"], out["capture_hold_s"] = CAPTURE_RADIUS, CAPTURE_HOLD
-        out["capture_time_s"] = tc
-        post = t >= tc if tc is not None else np.zeros_like(t, bool)
-        out["rms_distance_after_capture_m"] = _over(post, dp, _rms)
-    if wall:
-        out.update(wall)
-    return out

@@ -23,8 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc import nmpc
-from jaxnmpc import predictor as pred
+from jaxnmpc import nmpc, predictor, solver
 from jaxnmpc.geometry import Box, Obstacles
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
@@ -40,9 +39,9 @@ class ControllerState(NamedTuple):
 
     config: nmpc.NMPCConfig  # the NMPC (static Np, Nc, iteration counts; traced weights)
     params: ArmParams  # the controller's model of the arm
-    spheres: pred.PredictorState  # one predictor per sphere slot: every leaf has a leading (S,)
-    target: pred.PredictorState  # the target's predictor (left untouched when a path is given)
-    solve: nmpc.SolveResult  # the previous sample's solve, U (Nc, 4): the warm start
+    spheres: predictor.PredictorState  # one per sphere slot: every leaf has a leading (S,)
+    target: predictor.PredictorState  # the target's predictor (left untouched when a path is given)
+    solve: solver.SolveResult  # the previous sample's solve, U (Nc, 4): the warm start
 
 
 class Measurements(NamedTuple):
@@ -80,14 +79,14 @@ class World(NamedTuple):
 class StepInfo(NamedTuple):
     """What one `step` decided and why (for logging, plots and metrics)."""
 
-    solve: nmpc.SolveResult  # this sample's solve; V = solve.U[0]
+    solve: solver.SolveResult  # this sample's solve; V = solve.U[0]
     sphere_paths: jax.Array  # (S, Np, 3) predicted sphere centres at t_k+1 .. t_k+Np
     target_path: jax.Array  # (Np, 3) the path the solve tracked (predicted target or desired)
     obstacles: Obstacles  # the solve's obstacles: sphere centres (Np, S, 3) over the horizon
 
 
 def init(config: nmpc.NMPCConfig, params: ArmParams,
-         predictor_config: pred.PredictorConfig | None = None, *, spheres: int,
+         predictor_config: predictor.PredictorConfig | None = None, *, spheres: int,
          key: jax.Array, dtype=None) -> ControllerState:
     """A fresh controller: untrained predictors, a zero-voltage warm start.
 
@@ -104,15 +103,15 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
     if isinstance(spheres, bool) or not isinstance(spheres, int) or spheres < 0:
         raise ValueError(f"init: spheres must be an int >= 0, got {spheres!r}")
     dtype = dtype or jnp.result_type(float)
-    pcfg = pred.PredictorConfig() if predictor_config is None else predictor_config
+    pcfg = predictor.PredictorConfig() if predictor_config is None else predictor_config
     if pcfg.error_horizon < config.Np:  # each sphere scores the N_p lead times of its margin
         pcfg = dataclasses.replace(pcfg, error_horizon=config.Np)
     keys = jax.random.split(key, spheres + 1)
     return ControllerState(
         config=config, params=params,
-        spheres=jax.vmap(lambda k: pred.init(pcfg, k, dtype))(keys[:spheres]),
-        target=pred.init(pcfg, keys[spheres], dtype),
-        solve=nmpc.initial_guess(config, dtype))
+        spheres=jax.vmap(lambda k: predictor.init(pcfg, k, dtype))(keys[:spheres]),
+        target=predictor.init(pcfg, keys[spheres], dtype),
+        solve=solver.initial_guess(config, dtype))
 
 
 # --- the stages of one step ---------------------------------------------------------------------
@@ -120,8 +119,8 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
 def one_step_predictions(state: ControllerState) -> jax.Array:
     """Each object's prediction of this sample made at the previous one, (S + 1, 3): spheres,
     then the target. Call it before `step` to score the predictors against the truth."""
-    return jnp.concatenate([jax.vmap(pred.one_step)(state.spheres),
-                            pred.one_step(state.target)[None]])
+    return jnp.concatenate([jax.vmap(predictor.one_step)(state.spheres),
+                            predictor.one_step(state.target)[None]])
 
 
 def perceive(state: ControllerState, measurements: Measurements,
@@ -131,11 +130,11 @@ def perceive(state: ControllerState, measurements: Measurements,
 
     tracked: a Python bool (static), or a traced () bool: a branch (`lax.cond`), so that the
     target's update costs nothing in path mode unless a batch mixes the modes."""
-    spheres = jax.vmap(pred.update)(state.spheres, measurements.spheres)
+    spheres = jax.vmap(predictor.update)(state.spheres, measurements.spheres)
     if isinstance(tracked, bool):
-        target = pred.update(state.target, measurements.target) if tracked else state.target
+        target = predictor.update(state.target, measurements.target) if tracked else state.target
     else:
-        target = jax.lax.cond(tracked, pred.update, lambda s, _: s, state.target,
+        target = jax.lax.cond(tracked, predictor.update, lambda s, _: s, state.target,
                               measurements.target)
     return state._replace(spheres=spheres, target=target)
 
@@ -162,10 +161,10 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     if L < Np:
         raise ValueError(f"PredictorConfig.error_horizon: the spheres' predictors score {L} lead "
                          f"times, the NMPC needs N_p = {Np} (build the state with controller.init)")
-    sphere_paths = jax.vmap(lambda s: pred.predict(s, Np))(state.spheres)
+    sphere_paths = jax.vmap(lambda s: predictor.predict(s, Np))(state.spheres)
     if desired is None:
         tip = forward_kinematics(state.params, x[:4])
-        target_path = jnp.where(state.target.samples > 0, pred.predict(state.target, Np),
+        target_path = jnp.where(state.target.samples > 0, predictor.predict(state.target, Np),
                                 jnp.broadcast_to(tip, (Np, 3)))
     else:
         target_path = desired
@@ -178,9 +177,9 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
 
 
 def decide(state: ControllerState, x: jax.Array, target_path: jax.Array,
-           obstacles: Obstacles) -> nmpc.SolveResult:
+           obstacles: Obstacles) -> solver.SolveResult:
     """The NMPC solve from the plant state x (8,), warm-started from the previous sample's."""
-    return nmpc.solve(state.config, state.params, x, target_path, obstacles, state.solve)
+    return solver.solve(state.config, state.params, x, target_path, obstacles, state.solve)
 
 
 def _check(state: ControllerState, x, measurements: Measurements, world: World, desired,

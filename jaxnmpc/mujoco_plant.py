@@ -20,8 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, nmpc
-from jaxnmpc import predictor as pred
+from jaxnmpc import closed_loop, nmpc, predictor
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
@@ -182,7 +181,7 @@ def move_obstacles(data, scenario: Scenario, k: int) -> None:
 
 
 def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
-                   key: jax.Array, predictor_config: pred.PredictorConfig | None = None,
+                   key: jax.Array, predictor_config: predictor.PredictorConfig | None = None,
                    measurement: closed_loop.Measurement | None = None):
     """`closed_loop.sample` (measure -> controller.step -> record) compiled ahead of time for
     this scene's shapes: the controller part of `simulate`, to time its compilation apart."""
@@ -194,7 +193,7 @@ def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParam
 
 
 def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
-             predictor_config: pred.PredictorConfig | None = None,
+             predictor_config: predictor.PredictorConfig | None = None,
              measurement: closed_loop.Measurement | None = None, timestep: float = TIMESTEP,
              sample=None) -> closed_loop.Trace:
     """The closed loop with MuJoCo integrating the arm between samples: the same Trace (and so

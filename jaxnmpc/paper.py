@@ -17,8 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, closed_loop, plotting, scenarios
-from jaxnmpc import predictor as pr
+from jaxnmpc import cache, closed_loop, metrics, plotting, predictor, scenarios
 from jaxnmpc._io import write_json
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
@@ -114,7 +113,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     wall = {"plant": plant, "compile_s": compile_s, "trace_s": trace_s,
             "loaded_from_cache": loaded, "run_s": run_s,
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
-    m = closed_loop.metrics(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
+    m = metrics.summary(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
     write_json(out / f"{name}_metrics.json", m)
     progress(f"[{name}] writing figures ...")
     _figures(name, scenario, trace, config, params, out, animate, progress)
@@ -221,27 +220,27 @@ def run_paper(out: Path, Np: int = 5, Nc: int = 2, seed: int = 0,
                for name, scene in scenes.items()}
     log("[predictor] Figs. 8-9: predictor accuracy and training time ...")
     results_pred = run_predictor(out, steps=predictor_steps)
-    metrics = {"experiments": results, "predictor": results_pred,
-               "settings": {**settings(config), "window": 100}}
-    write_json(out / "metrics.json", metrics)
+    report = {"experiments": results, "predictor": results_pred,
+              "settings": {**settings(config), "window": 100}}
+    write_json(out / "metrics.json", report)
     log("\n" + summary(results))
     log(f"\nwrote {out}/ in {time.perf_counter() - t0:.0f} s")
-    return metrics
+    return report
 
 
 # --- the predictor experiment (Figs. 8-9) ---------------------------------------------------------
 
 def _reduce(f, x) -> float | None:
     """f(x) as a float; None for an empty window or a non-finite value."""
-    return closed_loop.finite_or_none(f(x)) if np.size(x) else None
+    return metrics.finite_or_none(f(x)) if np.size(x) else None
 
 
 def _predictor_run(cfg, path, steps: int, horizon: int):
     """One predictor fed the motion sample by sample: (max error over the horizon (steps,),
     update time [ms] (steps,), predictions (steps, horizon, 3))."""
-    update = jax.jit(pr.update)
-    predict = jax.jit(pr.predict, static_argnums=1)
-    s = pr.init(cfg, jax.random.PRNGKey(0), jnp.float32)
+    update = jax.jit(predictor.update)
+    predict = jax.jit(predictor.predict, static_argnums=1)
+    s = predictor.init(cfg, jax.random.PRNGKey(0), jnp.float32)
     jax.block_until_ready(update(s, path[0]))  # compile
     e, ms, p = [], [], []
     for k in range(steps):
@@ -259,20 +258,20 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
     """NN (this project's scaling and the paper's plain form) against constant-velocity and
     constant-acceleration extrapolation on motions (9) and (10); training time per sample."""
     T = SAMPLING_PERIOD
-    t = jnp.arange(steps + horizon + 1) * T
+    t = scenarios.sample_times(steps + horizon + 1, T)
     motions = {"obstacle_eq9": scenarios.paper_obstacle, "target_eq10": scenarios.paper_target}
-    kinds = {"NN (increment scaling)": pr.PredictorConfig(window=window),
-             "NN (paper's plain form)": pr.PredictorConfig(window=window, scaling="plain"),
-             "constant velocity": pr.PredictorConfig(kind="cv"),
-             "constant acceleration": pr.PredictorConfig(kind="ca")}
+    kinds = {"NN (increment scaling)": predictor.PredictorConfig(window=window),
+             "NN (paper's plain form)": predictor.PredictorConfig(window=window, scaling="plain"),
+             "constant velocity": predictor.PredictorConfig(kind="cv"),
+             "constant acceleration": predictor.PredictorConfig(kind="ca")}
     results = {}
     for mname, fn in motions.items():
         path = jax.vmap(fn)(t).astype(jnp.float32)
         errs, times, preds = {}, {}, {}
         for kname, cfg in kinds.items():
             errs[kname], times[kname], preds[kname] = _predictor_run(cfg, path, steps, horizon)
-        after = slice(closed_loop.HORIZON_ERROR_FROM_STEP, None)  # empty for a short run
-        results[mname] = {k: {"horizon_error_from_step": closed_loop.HORIZON_ERROR_FROM_STEP,
+        after = slice(metrics.HORIZON_ERROR_FROM_STEP, None)  # empty for a short run
+        results[mname] = {k: {"horizon_error_from_step": metrics.HORIZON_ERROR_FROM_STEP,
                               "max_horizon_error_after_k40_m": _reduce(np.max, v[after]),
                               "median_horizon_error_after_k40_m": _reduce(np.median, v[after]),
                               "median_update_ms": float(np.median(times[k]))}

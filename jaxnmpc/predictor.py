@@ -237,11 +237,11 @@ def predict(state: PredictorState, horizon: int) -> jax.Array:
 
 def window_loss(weights: MLP, state: PredictorState) -> jax.Array:
     """Half the sum of squared scaled one-step errors over the valid window pairs."""
-    r = _residuals(weights, state)
+    r = window_residuals(weights, state)
     return 0.5 * jnp.sum(r * r)
 
 
-def _residuals(weights: MLP, state: PredictorState) -> jax.Array:
+def window_residuals(weights: MLP, state: PredictorState) -> jax.Array:
     """Masked one-step errors of the window, flattened pair-major: (3N,)."""
     return _forward(weights, state.inputs, state.targets, state.valid)[1].reshape(-1)
 
@@ -344,6 +344,12 @@ def _lm_iteration(fit: _Fit, X: jax.Array, Y: jax.Array, valid: jax.Array) -> _F
     return kept._replace(damping=lam)
 
 
+def lm_increment(state: PredictorState) -> MLP:
+    """The Levenberg-Marquardt step of the window at the state's weights and damping, as
+    MLP-shaped increments, not applied (`lm_step` applies it when it lowers the loss)."""
+    return _lm_solve(_fit(state), state.inputs, state.valid)
+
+
 def lm_step(state: PredictorState) -> PredictorState:
     """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
     finite) is rejected, keeping the weights and raising the damping."""
@@ -367,7 +373,9 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     safe_meas = jnp.where(finite, measurement, pred)
     jump = jnp.sqrt(jnp.sum((safe_meas - pred) ** 2))
     far = jump > cfg.outlier_gate
-    outlier = finite & ~first & far & (state.streak + 1 < cfg.outlier_patience)
+    patience = cfg.outlier_patience  # traced, so of the caller's dtype: compare in it
+    streak = (state.streak + 1).astype(jnp.result_type(patience))
+    outlier = finite & ~first & far & (streak < patience)
     accept = finite & ~outlier
     # After `outlier_patience` rejections in a row the object really moved: restart the history.
     restart = accept & (first | (state.streak > 0) & far)
@@ -391,10 +399,11 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
                      jnp.concatenate([accept[None], state.real[:2]]))
     if cfg.error_horizon:
         state = _score(state, safe_meas, accept)
+    count = lambda flag: flag.astype(state.samples.dtype)  # noqa: E731
     state = state._replace(
         history=history, real=real, origin=origin, inputs=inputs, targets=targets, valid=valid,
-        head=head, samples=state.samples + accept, skipped=state.skipped + ~finite,
-        rejected=state.rejected + outlier, streak=jnp.where(outlier, state.streak + 1, 0),
+        head=head, samples=state.samples + count(accept), skipped=state.skipped + count(~finite),
+        rejected=state.rejected + count(outlier), streak=jnp.where(outlier, state.streak + 1, 0),
         informed=jnp.where(restart, False, state.informed | accept))
     if cfg.kind == "mlp" and cfg.iterations > 0:
         fit = jax.lax.fori_loop(

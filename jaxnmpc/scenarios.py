@@ -32,6 +32,11 @@ EQ9_NAMES = ("a", "w1", "b", "c", "w2", "w3", "z0")
 EQ9 = (0.1, 0.06 * np.pi, 0.5, 0.2, 0.01 * np.pi, 0.05 * np.pi, -0.1)
 
 
+def sample_times(n: int, T) -> jax.Array:
+    """(n,) the sampling instants k T, k = 0..n-1 [s], in T's floating dtype."""
+    return jnp.arange(n, dtype=jnp.result_type(T)) * T
+
+
 def eq9_family(t, p=EQ9, phase=0.0):
     """A moving obstacle of the eq. (9) family: t [s], p (7,) as EQ9_NAMES, phase [rad] of the
     rotation about the base -> (3,) [m]. Differentiable in p."""
@@ -116,7 +121,7 @@ class Scenario:
         check("Scenario.T", T, shape=(), positive=True)
         check("Scenario.duration", duration, shape=(), positive=True)
         steps = int(round(duration / T))
-        t = jnp.arange(steps + 1 + LOOKAHEAD) * T
+        t = sample_times(steps + 1 + LOOKAHEAD, T)
         sphere_list = [Sphere(np.zeros(3), r) for _, r in spheres]
         obs = Obstacles.create(sphere_list, list(boxes), max_spheres, max_boxes)
         S = obs.sphere_mask.shape[0]
@@ -199,7 +204,7 @@ def moving_target(duration: float = 60.0, T: float = SAMPLING_PERIOD) -> Scenari
 def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
     """The same scene with the spheres moving `speed` times as fast: centres c(speed * t),
     linearly interpolated between samples and held at the last one beyond the arrays' end."""
-    t = jnp.arange(scenario.sphere_centers.shape[0]) * scenario.T
+    t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
     flat = scenario.sphere_centers.reshape(t.shape[0], -1)
     scaled = jax.vmap(lambda col: jnp.interp(speed * t, t, col), in_axes=1, out_axes=1)(flat)
     return scenario.replace(sphere_centers=scaled.reshape(scenario.sphere_centers.shape))

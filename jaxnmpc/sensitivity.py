@@ -25,7 +25,7 @@ from jaxnmpc import closed_loop as cl
 from jaxnmpc import nmpc
 from jaxnmpc.batching import map_batched
 from jaxnmpc.params import ArmParams
-from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family
+from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
 
 GROUPS = ("Q", "R", "plant", "model", "q0", "obstacle")
 
@@ -70,7 +70,7 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
     if "q0" in theta:
         scenario = scenario.replace(q0=theta["q0"])
     if "obstacle" in theta:
-        t = jnp.arange(scenario.sphere_centers.shape[0]) * scenario.T
+        t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
         path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
     trace = cl.simulate(scenario, config, model, key, plant_params=plant, remat=True,

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, nmpc
+from jaxnmpc import cache, metrics, nmpc
 from jaxnmpc import closed_loop as cl
 from jaxnmpc._io import write_csv, write_json
 from jaxnmpc.batching import Timing, map_batched
@@ -180,18 +180,18 @@ def table(traces: cl.Trace, config: nmpc.NMPCConfig, mode: str,
           points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0,
           T: float | None = None) -> list[dict]:
     """One tidy row per batch element: the grid values and the closed-loop metrics
-    (`closed_loop.metrics`; T the sampling period, needed for one-step runs)."""
+    (`metrics.summary`; T the sampling period, needed for one-step runs)."""
     n = traces.t.shape[0]
     rows = []
     for i in range(n):
         tr = jax.tree.map(lambda x, i=i: x[i], traces)
-        m = cl.metrics(tr, config, mode, transient, T=T)
+        m = metrics.summary(tr, config, mode, transient, T=T)
         row = {k: float(v[i]) for k, v in (points or {}).items()}
         row.update({k: m[k] for k in SCALAR_METRICS if k in m})
-        row["max_joint_speed_ratio"] = cl.finite_or_none(np.max(
+        row["max_joint_speed_ratio"] = metrics.finite_or_none(np.max(
             np.asarray(m["max_joint_speed_rad_s"], float)
             / np.asarray(m["joint_speed_bound_rad_s"])))
-        row["max_voltage_V"] = cl.finite_or_none(np.max(np.asarray(m["max_voltage_V"], float)))
+        row["max_voltage_V"] = metrics.finite_or_none(np.max(np.asarray(m["max_voltage_V"], float)))
         rows.append(row)
     return rows
 

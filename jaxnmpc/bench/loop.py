@@ -1,6 +1,6 @@
 """Section 2: each peer as the controller of the rectangle scene, host-side, one sample at a
 time: the same measurements, predictors, plant and metrics as `closed_loop`, with the peer's
-solve in place of `nmpc.solve`."""
+solve in place of `solver.solve`."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
-TRANSIENT = 10.0  # [s] excluded from the tracking error, as in `closed_loop.metrics`
+TRANSIENT = 10.0  # [s] excluded from the tracking error, as in `metrics.summary`
 
 
 def _stages(scene: scenarios.Scenario, params: ArmParams):

@@ -1,4 +1,4 @@
-"""jaxnmpc itself: `nmpc.solve` at B = 1 (full SQP, cold or warm-started), in RTI mode (one SQP
+"""jaxnmpc itself: `solver.solve` at B = 1 (full SQP, cold or warm-started), in RTI mode (one SQP
 iteration from the warm start, `iterations=1`), and vmapped over batches (amortised)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import nmpc
+from jaxnmpc import nmpc, solver
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import Problems, f32
 from jaxnmpc.bench.timing import executable, timed
@@ -18,8 +18,8 @@ def make(config: nmpc.NMPCConfig, problems: Problems, rti: bool = False, log=pri
     """The B = 1 solve compiled once (float32), as a Peer."""
     params = f32(ArmParams.paper())
     cfg = config.replace(iterations=1) if rti else config
-    cold = nmpc.initial_guess(cfg, jnp.float32)
-    compile_s, exe = executable(jax.jit(nmpc.solve), cfg, params, *problems.at(0), cold)
+    cold = solver.initial_guess(cfg, jnp.float32)
+    compile_s, exe = executable(jax.jit(solver.solve), cfg, params, *problems.at(0), cold)
 
     def solve(problems, i, state):
         result = exe(cfg, params, *problems.at(i), cold if state is None else state)
@@ -36,7 +36,7 @@ def amortised(config: nmpc.NMPCConfig, problems: Problems, batches, log=print) -
     """{B: {"compile_s", "per_solve_s"}}: the vmapped solve on the problems tiled to B, cold
     starts (every lane runs until the slowest converges, so warm starts change little)."""
     params = f32(ArmParams.paper())
-    batched = jax.jit(jax.vmap(nmpc.solve, in_axes=(None, None, 0, 0, 0)))
+    batched = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
     out = {}
     for B in batches:
         if B == 1:

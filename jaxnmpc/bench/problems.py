@@ -37,7 +37,7 @@ class Problems(NamedTuple):
         return self.x0.shape[0]
 
     def at(self, i) -> tuple:
-        """Problem i as (x0, desired, obstacles), the arguments of `nmpc.solve`."""
+        """Problem i as (x0, desired, obstacles), the arguments of `solver.solve`."""
         return self.x0[i], self.desired[i], jax.tree.map(lambda x: x[i], self.obstacles)
 
     def take(self, idx) -> Problems:
@@ -69,7 +69,7 @@ def random_problem(seed: int, tight: bool = False, params: ArmParams | None = No
     x0 = jnp.asarray(np.concatenate([q, qd]))
     tip = forward_kinematics(params, x0[:4])
     desired = ((tip + jnp.asarray(r.normal(size=3)) * 0.05)[None, :]
-               + jnp.arange(1, 6)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
+               + jnp.arange(1.0, 6.0)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
     centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
     base = RANDOM_OBSTACLES
     obstacles = geo.Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),

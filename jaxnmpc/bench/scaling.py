@@ -11,8 +11,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc import nmpc, scenarios
-from jaxnmpc import predictor as pred
+from jaxnmpc import predictor, scenarios, solver
 from jaxnmpc.bench.problems import f32
 from jaxnmpc.bench.timing import executable, timed
 from jaxnmpc.geometry import Obstacles
@@ -61,13 +60,14 @@ def scale_out(device_counts, batch=16, steps=10, log=print) -> list[dict]:
 
 def predictor_scaling(windows, iterations, log=print) -> list[dict]:
     """One predictor update against the window N and LM iterations per sample, the window full."""
-    path = jax.vmap(scenarios.paper_obstacle)(jnp.arange(420) * 0.5).astype(jnp.float32)
-    update = jax.jit(pred.update)
+    t = scenarios.sample_times(420, SAMPLING_PERIOD)
+    path = jax.vmap(scenarios.paper_obstacle)(t).astype(jnp.float32)
+    update = jax.jit(predictor.update)
     rows = []
     for N in windows:
         for it in iterations:
-            cfg = pred.PredictorConfig(window=N, iterations=it)
-            s = pred.init(cfg, jax.random.PRNGKey(0), jnp.float32)
+            cfg = predictor.PredictorConfig(window=N, iterations=it)
+            s = predictor.init(cfg, jax.random.PRNGKey(0), jnp.float32)
             compile_s, exe = executable(update, s, path[0])
             for k in range(N + 1):  # fill the window
                 s = exe(s, path[k])
@@ -81,7 +81,7 @@ def predictor_scaling(windows, iterations, log=print) -> list[dict]:
 def growth(pairs, log=print) -> list[dict]:
     """B = 1 solve time against N_p and N_c at the rectangle's start."""
     params = f32(ArmParams.paper())
-    solve = jax.jit(nmpc.solve)
+    solve = jax.jit(solver.solve)
     rows = []
     for Np, Nc in pairs:
         config = f32(NMPCConfig.paper(Np=Np, Nc=Nc))

@@ -1,8 +1,10 @@
-"""SciPy SLSQP with exact JAX gradients (float64, jitted): the reference point."""
+"""SciPy SLSQP with exact JAX gradients (float64, jitted): the reference point of the benchmark,
+and the tests' independent check of the solver's optima."""
 
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -16,6 +18,49 @@ MAX_ITER = 200
 FTOL = 1e-10
 
 
+class Functions(NamedTuple):
+    """Jitted functions of the flat moves u (Nc * 4,), each called as fn(config, u, x0, desired,
+    obstacles): the problem is an argument, so one compile serves every problem of one shape."""
+
+    cost: object  # () eq. (5)
+    grad: object  # (Nc * 4,)
+    constraints: object  # (Np * 9,) g(u) >= 0, SciPy's sign
+    jac: object  # (Np * 9, Nc * 4)
+
+
+def functions(params: ArmParams) -> Functions:
+    def cost(config, u, x0, d, o):
+        return nmpc.cost(config, params, u.reshape(config.Nc, 4), x0, d, o)
+
+    def cons(config, u, x0, d, o):
+        pred = nmpc.predict(config, params, u.reshape(config.Nc, 4), x0, d, o)
+        return -nmpc.constraints(config, pred).reshape(-1)
+
+    return Functions(jax.jit(cost), jax.jit(jax.grad(cost, argnums=1)), jax.jit(cons),
+                     jax.jit(jax.jacfwd(cons, argnums=1)))
+
+
+def box(config: nmpc.NMPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The voltage bounds (7) of the flat moves: (lo, hi), each (Nc * 4,)."""
+    return (np.tile(np.asarray(config.v_min, float), config.Nc),
+            np.tile(np.asarray(config.v_max, float), config.Nc))
+
+
+def minimize(fns: Functions, config: nmpc.NMPCConfig, u0, data, ftol=FTOL, maxiter=MAX_ITER):
+    """One SLSQP run from u0 (Nc * 4,) on the problem data (x0, desired, obstacles); SciPy's
+    OptimizeResult."""
+    import scipy.optimize as so
+
+    def call(fn):
+        return lambda u: np.asarray(fn(config, u, *data))
+
+    return so.minimize(
+        lambda u: float(fns.cost(config, u, *data)), u0, method="SLSQP", jac=call(fns.grad),
+        bounds=list(zip(*box(config), strict=True)),
+        constraints=[{"type": "ineq", "fun": call(fns.constraints), "jac": call(fns.jac)}],
+        options={"maxiter": maxiter, "ftol": ftol})
+
+
 def make(config: nmpc.NMPCConfig, problems, log=print) -> Peer:
     """Build (jit and compile on problem 0) in float64, whatever the caller's setting."""
     with jax.enable_x64(True):
@@ -23,38 +68,17 @@ def make(config: nmpc.NMPCConfig, problems, log=print) -> Peer:
 
 
 def _make(config: nmpc.NMPCConfig, problems) -> Peer:
-    import scipy.optimize as so
-
     t0 = time.perf_counter()
-    params = f64(ArmParams.paper())
+    fns = functions(f64(ArmParams.paper()))
     cfg = f64(config)
-    Nc = config.Nc
-
-    def flat_cost(u, x0, d, o):
-        return nmpc.cost(cfg, params, u.reshape(Nc, 4), x0, d, o)
-
-    def cons(u, x0, d, o):
-        pred = nmpc.predict(cfg, params, u.reshape(Nc, 4), x0, d, o)
-        return -nmpc.constraints(cfg, pred).reshape(-1)
-
-    f, g = jax.jit(flat_cost), jax.jit(jax.grad(flat_cost))
-    c, cj = jax.jit(cons), jax.jit(jax.jacfwd(cons))
-    lo = np.tile(np.asarray(config.v_min, float), Nc)
-    hi = np.tile(np.asarray(config.v_max, float), Nc)
-    bounds = list(zip(lo, hi, strict=True))
-    u0 = np.zeros(4 * Nc)
-    for fn in (f, g, c, cj):  # compile outside the timing
-        jax.block_until_ready(fn(u0, *f64(problems.at(0))))
+    lo, hi = box(config)
+    u0 = np.zeros(4 * config.Nc)
+    for fn in fns:  # compile outside the timing
+        jax.block_until_ready(fn(cfg, u0, *f64(problems.at(0))))
 
     def solve(problems, i, state):
-        data = f64(problems.at(i))
-        u = u0 if state is None else state
-        r = so.minimize(lambda u: float(f(u, *data)), u, method="SLSQP",
-                        jac=lambda u: np.asarray(g(u, *data)), bounds=bounds,
-                        constraints=[{"type": "ineq", "fun": lambda u: np.asarray(c(u, *data)),
-                                      "jac": lambda u: np.asarray(cj(u, *data))}],
-                        options={"maxiter": MAX_ITER, "ftol": FTOL})
+        r = minimize(fns, cfg, u0 if state is None else state, f64(problems.at(i)))
         u = np.clip(r.x, lo, hi)
-        return u.reshape(Nc, 4), bool(r.success), u
+        return u.reshape(config.Nc, 4), bool(r.success), u
 
     return Peer("slsqp", "SciPy SLSQP, exact JAX gradients", solve, time.perf_counter() - t0)
