@@ -5,9 +5,9 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import finite_or_null, strict
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_short_runs import finite_or_null, strict
 
 from jaxnmpc import cli
 

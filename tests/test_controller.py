@@ -6,14 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import controller, nmpc, scenarios
-from jaxnmpc import predictor as pr
+from jaxnmpc import controller, nmpc, predictor, scenarios
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
 P = ArmParams.paper()
 CONFIG = nmpc.NMPCConfig.soft_only()
-PCFG = pr.PredictorConfig(window=5, kind="cv")  # constant velocity: predictions known exactly
+PCFG = predictor.PredictorConfig(window=5, kind="cv")  # constant velocity: exact predictions
 SCENE = scenarios.moving_target(duration=2.0)
 WORLD = controller.World.from_scenario(SCENE)
 X = jnp.concatenate([SCENE.q0, SCENE.qd0])

@@ -10,9 +10,14 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 
 from jaxnmpc import closed_loop as cl  # noqa: E402
-from jaxnmpc import dynamics, kinematics, nmpc, scenarios  # noqa: E402
+from jaxnmpc import (  # noqa: E402
+    dynamics,
+    kinematics,
+    nmpc,
+    predictor,  # noqa: E402
+    scenarios,
+)
 from jaxnmpc import mujoco_plant as mp  # noqa: E402
-from jaxnmpc import predictor as pr  # noqa: E402
 from jaxnmpc.params import ArmParams  # noqa: E402
 
 P = ArmParams.paper()
@@ -95,7 +100,7 @@ def test_timestep_must_divide_the_period():
 
 DURATION = 20.0
 CONFIG = nmpc.NMPCConfig.paper()
-PCFG = pr.PredictorConfig(window=20)
+PCFG = predictor.PredictorConfig(window=20)
 
 
 @pytest.fixture(scope="module")

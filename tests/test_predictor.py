@@ -4,23 +4,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import predictor as pr
-from jaxnmpc import scenarios
+from jaxnmpc import predictor, scenarios
 
 T = 0.5
 HORIZON = 5
-CFG = pr.PredictorConfig(window=40)  # a smaller window keeps the tests quick
+CFG = predictor.PredictorConfig(window=40)  # a smaller window keeps the tests quick
 
 
 def run(cfg, path, key=0):
     """Feed `path` (K, 3) and return the final state and the max horizon error at each k."""
 
     def go(path):
-        s = pr.init(cfg, jax.random.PRNGKey(key))
+        s = predictor.init(cfg, jax.random.PRNGKey(key))
 
         def body(s, k):
-            s = pr.update(s, path[k])
-            pred = pr.predict(s, HORIZON)
+            s = predictor.update(s, path[k])
+            pred = predictor.predict(s, HORIZON)
             truth = jax.lax.dynamic_slice(path, (k + 1, 0), (HORIZON, 3))
             return s, jnp.max(jnp.linalg.norm(pred - truth, axis=1))
 
@@ -31,12 +30,12 @@ def run(cfg, path, key=0):
 
 @pytest.fixture(scope="module")
 def obstacle_path():
-    t = jnp.arange(96) * T
+    t = scenarios.sample_times(96, T)
     return jax.vmap(scenarios.paper_obstacle)(t)
 
 
 def test_learns_straight_line():
-    t = jnp.arange(40)[:, None] * T
+    t = scenarios.sample_times(40, T)[:, None]
     path = jnp.array([[0.3, -0.2, 0.1]]) + t * jnp.array([[0.02, 0.01, -0.015]])
     _, err = run(CFG, path)
     assert float(jnp.max(err[10:])) < 1e-4
@@ -44,18 +43,18 @@ def test_learns_straight_line():
 
 def test_beats_constant_velocity_on_paper_obstacle(obstacle_path):
     _, err_nn = run(CFG, obstacle_path)
-    _, err_cv = run(pr.PredictorConfig(kind="cv", window=40), obstacle_path)
-    _, err_ca = run(pr.PredictorConfig(kind="ca", window=40), obstacle_path)
+    _, err_cv = run(predictor.PredictorConfig(kind="cv", window=40), obstacle_path)
+    _, err_ca = run(predictor.PredictorConfig(kind="ca", window=40), obstacle_path)
     after = slice(41, None)
     assert float(jnp.max(err_nn[after])) < float(jnp.max(err_cv[after])) / 3
     assert float(jnp.max(err_nn[after])) < float(jnp.max(err_ca[after]))
 
 
 def test_lm_step_never_increases_window_loss(obstacle_path):
-    s = pr.init(CFG, jax.random.PRNGKey(3))
-    update = jax.jit(pr.update)
-    step = jax.jit(pr.lm_step)
-    loss = jax.jit(pr.window_loss)
+    s = predictor.init(CFG, jax.random.PRNGKey(3))
+    update = jax.jit(predictor.update)
+    step = jax.jit(predictor.lm_step)
+    loss = jax.jit(predictor.window_loss)
     for k in range(30):
         s = update(s, obstacle_path[k])
         if k > 4:
@@ -68,7 +67,7 @@ def dense_lm_step(state, return_step=False):
     """Reference: the Levenberg-Marquardt step as first written, with the dense (3N, 133)
     Jacobian from autodiff and a dense 133 x 133 solve; optionally also the step (133,)."""
     flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
-    res = lambda th: pr._residuals(unravel(th), state)  # noqa: E731
+    res = lambda th: predictor.window_residuals(unravel(th), state)  # noqa: E731
     r, J = res(flat), jax.jacfwd(res)(flat)
     JtJ, lam = J.T @ J, state.damping
     A = JtJ + lam * (jnp.diag(jnp.diag(JtJ)) + jnp.eye(flat.size))
@@ -87,18 +86,18 @@ def flat(weights):
 
 # jitted once for every state of the tests below (eagerly, each call dispatches op by op)
 dense = jax.jit(dense_lm_step, static_argnames="return_step")
-lm_step = jax.jit(pr.lm_step)
-structured_step = jax.jit(lambda s: flat(pr._lm_solve(pr._fit(s), s.inputs, s.valid)))
+lm_step = jax.jit(predictor.lm_step)
+structured_step = jax.jit(lambda s: flat(predictor.lm_increment(s)))
 
 
 def bookkept(cfg, path, samples, key=2):
     """The state an update hands its LM steps: `samples - 1` full updates, then the last
     measurement's window bookkeeping alone."""
-    s = pr.init(cfg, jax.random.PRNGKey(key))
+    s = predictor.init(cfg, jax.random.PRNGKey(key))
     for k in range(samples - 1):
-        s = jax.jit(pr.update)(s, path[k % path.shape[0]])
-    bare = pr.PredictorConfig(window=cfg.window, iterations=0)
-    s = jax.jit(pr.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
+        s = jax.jit(predictor.update)(s, path[k % path.shape[0]])
+    bare = predictor.PredictorConfig(window=cfg.window, iterations=0)
+    s = jax.jit(predictor.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
     return s._replace(config=cfg)
 
 
@@ -118,7 +117,7 @@ def test_structured_lm_step_equals_dense_step(obstacle_path, samples, damping):
 
 
 def test_structured_lm_step_on_a_fresh_and_a_rejecting_state(obstacle_path):
-    s = pr.init(CFG, jax.random.PRNGKey(4))
+    s = predictor.init(CFG, jax.random.PRNGKey(4))
     # nothing in the window: the ridge alone, a zero step, rejected (the loss cannot fall)
     got, ref = lm_step(s), dense(s)
     np.testing.assert_allclose(flat(got.weights), flat(ref.weights), atol=1e-12)
@@ -134,12 +133,12 @@ def test_structured_lm_step_on_a_fresh_and_a_rejecting_state(obstacle_path):
 def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
     """`update` runs its iterations on a carry that reuses each trial's forward pass: the result
     must be that of the dense steps run one after another on the updated window."""
-    cfg = pr.PredictorConfig(window=40, iterations=3)
-    bookkeeping = jax.jit(pr.update)
-    s = pr.init(cfg, jax.random.PRNGKey(5))
+    cfg = predictor.PredictorConfig(window=40, iterations=3)
+    bookkeeping = jax.jit(predictor.update)
+    s = predictor.init(cfg, jax.random.PRNGKey(5))
     for k in range(45):
-        got = jax.jit(pr.update)(s, obstacle_path[k])
-        ref = bookkeeping(s._replace(config=pr.PredictorConfig(window=40, iterations=0)),
+        got = jax.jit(predictor.update)(s, obstacle_path[k])
+        ref = bookkeeping(s._replace(config=predictor.PredictorConfig(window=40, iterations=0)),
                           obstacle_path[k])._replace(config=s.config)
         if int(ref.head) != int(s.head):  # a pair entered the window: the steps ran
             for _ in range(cfg.iterations):
@@ -150,8 +149,8 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
 
 
 def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
-    update = jax.jit(pr.update)
-    s = pr.init(CFG, jax.random.PRNGKey(0))
+    update = jax.jit(predictor.update)
+    s = predictor.init(CFG, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
     before = s
@@ -164,17 +163,17 @@ def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(s.valid, before.valid)
     # the history rolled on with the model's own predictions
-    np.testing.assert_allclose(s.history[0], pr.predict(before, 3)[-1], atol=1e-12)
+    np.testing.assert_allclose(s.history[0], predictor.predict(before, 3)[-1], atol=1e-12)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(s))
     # and tracking resumes when measurements come back
     for k in range(23, 40):
         s = update(s, obstacle_path[k])
-    assert float(jnp.linalg.norm(pr.predict(s, 1)[0] - obstacle_path[40])) < 2e-3
+    assert float(jnp.linalg.norm(predictor.predict(s, 1)[0] - obstacle_path[40])) < 2e-3
 
 
 def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path):
-    update = jax.jit(pr.update)
-    s = pr.init(CFG, jax.random.PRNGKey(0))
+    update = jax.jit(predictor.update)
+    s = predictor.init(CFG, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
     jump = jnp.array([[1.0, 0.0, 0.0]])
@@ -188,14 +187,14 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path):
 
 
 def test_weights_stay_finite_under_garbage():
-    update = jax.jit(pr.update)
-    s = pr.init(CFG, jax.random.PRNGKey(0))
+    update = jax.jit(predictor.update)
+    s = predictor.init(CFG, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     for _ in range(30):
         s = update(s, jnp.asarray(rng.normal(size=3) * 1e6))
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(s.weights))
-    assert bool(jnp.all(jnp.isfinite(pr.predict(s, HORIZON))))
-    fresh = pr.reset(s, jax.random.PRNGKey(1))
+    assert bool(jnp.all(jnp.isfinite(predictor.predict(s, HORIZON))))
+    fresh = predictor.reset(s, jax.random.PRNGKey(1))
     np.testing.assert_array_equal(fresh.weights.W2, 0.0)
 
 
@@ -204,9 +203,9 @@ def test_vmap_equals_loop_and_is_deterministic(obstacle_path):
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
 
     def feed(key, path):
-        s = pr.init(CFG, key)
-        s = jax.lax.fori_loop(0, path.shape[0], lambda k, s: pr.update(s, path[k]), s)
-        return pr.predict(s, HORIZON)
+        s = predictor.init(CFG, key)
+        s = jax.lax.fori_loop(0, path.shape[0], lambda k, s: predictor.update(s, path[k]), s)
+        return predictor.predict(s, HORIZON)
 
     batched = jax.jit(jax.vmap(feed))(keys, paths)
     single = jax.jit(feed)
@@ -216,13 +215,13 @@ def test_vmap_equals_loop_and_is_deterministic(obstacle_path):
 
 
 def test_baselines_are_exact_on_their_own_motions():
-    t = jnp.arange(12)[:, None] * T
+    t = scenarios.sample_times(12, T)[:, None]
     quad = (0.1 + 0.02 * t + 0.003 * t**2) * jnp.ones((1, 3))
-    _, err = run(pr.PredictorConfig(kind="ca", window=8), quad)
+    _, err = run(predictor.PredictorConfig(kind="ca", window=8), quad)
     assert float(jnp.max(err[4:])) < 1e-12
 
 
-SCORED = pr.PredictorConfig(window=20, error_horizon=4, error_window=6)
+SCORED = predictor.PredictorConfig(window=20, error_horizon=4, error_window=6)
 
 
 def brute_force_error(forecasts, measured, accepted, L, W):
@@ -256,10 +255,10 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
 
     def go(path):
         def body(s, z):
-            s = pr.update(s, z)
-            return s, (pr.predict(s, L), s.error, s.samples)
+            s = predictor.update(s, z)
+            return s, (predictor.predict(s, L), s.error, s.samples)
 
-        return jax.lax.scan(body, pr.init(SCORED, jax.random.PRNGKey(0)), path)[1]
+        return jax.lax.scan(body, predictor.init(SCORED, jax.random.PRNGKey(0)), path)[1]
 
     forecasts, error, samples = jax.tree.map(np.asarray, jax.jit(jax.vmap(go))(paths))
     assert np.all(np.isfinite(error))
@@ -280,4 +279,4 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
                                          ("error_window", 0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
-        pr.PredictorConfig(**{field: value})
+        predictor.PredictorConfig(**{field: value})

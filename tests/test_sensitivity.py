@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import nmpc, scenarios
-from jaxnmpc import predictor as pr
+from jaxnmpc import nmpc, predictor, scenarios
 from jaxnmpc import sensitivity as se
 from jaxnmpc.params import ArmParams
 from jaxnmpc.tune import tune
@@ -18,7 +17,7 @@ from jaxnmpc.tune import tune
 P = ArmParams.paper()
 # a converged solve: finite differences see the solution, not an iteration budget's rounding
 CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14)
-PCFG = pr.PredictorConfig(window=10)
+PCFG = predictor.PredictorConfig(window=10)
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)
 EQ9 = jnp.asarray(scenarios.EQ9)

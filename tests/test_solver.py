@@ -1,0 +1,164 @@
+"""The SQP solve (jaxnmpc/solver.py): optima against multi-start SLSQP, bounds held, batching,
+fallback on bad input, and its implicit derivative against central differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import P, compiled_programs, gradient_check, stack
+
+from jaxnmpc import nmpc, solver
+from jaxnmpc.bench import slsqp
+from jaxnmpc.bench.problems import random_problem as instance  # shared with the benchmark
+
+TIGHT = dict(qd_min=(-0.05, -0.05, -0.3, -0.3), qd_max=(0.05, 0.05, 0.3, 0.3))
+
+# jitted once: called eagerly, every solve would compile its SQP loop again (~10 s each)
+_solve = jax.jit(solver.solve)
+_predict = jax.jit(nmpc.predict)
+
+
+FNS = slsqp.functions(P)  # compiled once for every instance: the data are arguments
+STARTS = (np.zeros(8), np.full(8, 12.0), np.full(8, -12.0))  # SLSQP's, besides our solution
+
+
+def best_slsqp(config, x0, desired, obstacles, starts):
+    """The best feasible of SLSQP runs from each start (None if none is feasible)."""
+    data = (x0, desired, obstacles)
+    best = None
+    for u0 in starts:
+        r = slsqp.minimize(FNS, config, u0, data, ftol=1e-12)
+        feasible = np.all(np.asarray(FNS.constraints(config, r.x, *data)) >= -1e-6)
+        if feasible and (best is None or r.fun < best.fun):
+            best = r
+    return best
+
+
+N_TEST = 8  # instances per batch: one compiled batched solve serves every test
+
+
+@pytest.fixture(scope="module")
+def batched_solve():
+    return jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
+
+
+@pytest.fixture(scope="module")
+def single_solve():
+    return _solve
+
+
+def batch(problems):
+    return [stack([p[i] for p in problems]) for i in range(3)]
+
+
+def against_slsqp(batched_solve, config, problems):
+    """Cold-started solves against multi-start SLSQP on the same cost and constraints: per
+    instance the relative gap to the best SLSQP, the gain of SLSQP started from our solution,
+    the max violation, the fallback flag and whether a velocity bound is active."""
+    res = batched_solve(config, P, *batch(problems))
+    rows = []
+    for i, (x0, d, o) in enumerate(problems):
+        ours = np.asarray(res.U[i]).ravel()
+        polish = best_slsqp(config, x0, d, o, [ours])
+        best = best_slsqp(config, x0, d, o, [*STARTS, ours])
+        qd = np.abs(np.asarray(_predict(config, P, res.U[i], x0, d, o).states[:, 4:]))
+        rows.append(dict(gap=float(res.cost[i]) / best.fun - 1,
+                         local_gain=float(res.cost[i]) / polish.fun - 1,
+                         violation=float(res.violation[i]), fallback=bool(res.fallback[i]),
+                         active=bool(np.any(qd >= 0.999 * np.asarray(config.qd_max)[None, :]))))
+    return rows
+
+
+def test_cold_start_against_slsqp_paper_settings(batched_solve):
+    """Cold start at the default budget: optimal, or at a local minimum that SLSQP started
+    from our solution cannot improve (docs/nmpc.md has the measured rates)."""
+    config = nmpc.NMPCConfig.soft_only()
+    rows = against_slsqp(batched_solve, config, [instance(seed) for seed in range(N_TEST)])
+    assert all(r["violation"] <= 1e-6 and not r["fallback"] for r in rows), rows
+    gaps = np.array([r["gap"] for r in rows])
+    assert np.mean(gaps <= 1e-3) >= 0.85, rows
+    assert all(r["local_gain"] <= 1e-3 for r in rows), rows
+
+
+def test_tightened_velocity_bound_held_and_optimal(batched_solve):
+    """The velocity bound tightened until it binds: held to 1e-4 rad/s, and optimal."""
+    config = nmpc.NMPCConfig.soft_only(**TIGHT)
+    rows = against_slsqp(batched_solve, config, [instance(seed, True) for seed in range(N_TEST)])
+    assert sum(r["active"] for r in rows) >= N_TEST // 2, rows  # the bound really binds
+    assert all(r["violation"] <= 1e-4 and not r["fallback"] for r in rows), rows
+    assert all(r["gap"] <= 1e-3 or r["local_gain"] <= 1e-3 for r in rows), rows
+    assert np.mean([r["gap"] <= 1e-3 for r in rows]) >= 0.85, rows
+
+
+def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_solve):
+    config = nmpc.NMPCConfig.soft_only()
+    problems = [instance(seed) for seed in range(N_TEST)]
+    single = single_solve
+    res = batched_solve(config, P, *batch(problems))
+    for i, p in enumerate(problems[:3]):
+        np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
+    size = compiled_programs(single)
+    single(nmpc.NMPCConfig.soft_only(Q=2.0, R=0.3), P, *problems[0])
+    assert compiled_programs(single) == size
+
+
+def test_non_finite_input_gives_warm_start_and_flag(single_solve):
+    config = nmpc.NMPCConfig.soft_only()
+    x0, d, o = instance(0)
+    solve = single_solve
+    warm = solve(config, P, x0, d, o)
+    bad = o.replace(spheres=o.spheres.replace(center=o.spheres.center.at[2, 0, 1].set(jnp.nan)))
+    res = solve(config, P, x0, d, bad, warm)
+    assert bool(res.fallback)
+    np.testing.assert_allclose(res.U, jnp.concatenate([warm.U[1:], warm.U[-1:]]))
+    assert bool(jnp.all(jnp.isfinite(res.U))) and bool(jnp.all(jnp.isfinite(res.multipliers)))
+
+
+def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
+    """Joint 3 starts at 1.5x its speed bound: the solve brakes it, it ends the horizon inside
+    the bound, and nothing falls back."""
+    config = nmpc.NMPCConfig.soft_only()
+    x0, d, o = instance(3)
+    bound = float(config.qd_max[2])
+    x0 = x0.at[6].set(1.5 * bound)
+    res = single_solve(config, P, x0, d, o)
+    assert not bool(res.fallback)
+    qd = np.abs(np.asarray(_predict(config, P, res.U, x0, d, o).states[:, 6]))
+    assert qd[0] < 1.5 * bound and qd[-1] <= bound + 1e-3, qd / bound
+
+
+# a converged solve: the finite differences then see the solution, not an iteration budget
+# (with an active bound the Gauss-Newton steps converge linearly: ~100 iterations to 1e-7 V)
+CONVERGED = dict(iterations=200, qp_iterations=20, tol=1e-14)
+# With a bound active the reduced Hessian of these problems can have eigenvalues near 1e-5, so
+# the solution itself is known to ~1e-4 V: a small move weight conditions the reduced problem,
+# so that finite differences can judge the derivative.
+ACTIVE = dict(CONVERGED, move_weight=0.1)
+# finite differences of a solve known to ~1e-6 V with steps small enough to keep the active
+# set: agreement to a few 1e-3 is what they can show (the Q derivatives agree to 2e-4)
+ACTIVE_RTOL, ACTIVE_EPS = 5e-3, 1e-3
+
+
+def test_implicit_gradient_through_solve_matches_finite_differences():
+    gradient_check(nmpc.NMPCConfig.soft_only(**CONVERGED), *instance(1), rtol=1e-4)
+
+
+def test_implicit_gradient_with_active_velocity_bound():
+    config = nmpc.NMPCConfig.soft_only(**ACTIVE, **TIGHT)
+    x0, d, o = instance(5, True)
+    res = _solve(config, P, x0, d, o)
+    assert float(jnp.max(res.multipliers[:, :8])) > 1e-3  # a velocity bound is active
+    gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
+
+
+def test_implicit_gradient_with_active_clearance_bound():
+    """The clearance bound set 1 cm above the unconstrained solution's clearance: it binds."""
+    x0, d, o = instance(2)
+    free = nmpc.NMPCConfig.soft_only(**ACTIVE)
+    do = _predict(free, P, _solve(free, P, x0, d, o).U, x0, d, o).do
+    # built as `free` was, so that its leaves have the same types: the compiled programs serve
+    config = nmpc.NMPCConfig.soft_only(**ACTIVE, clearance_constraint=1.0,
+                                       d_safe=float(jnp.min(do)) + 0.01)
+    res = _solve(config, P, x0, d, o)
+    assert float(jnp.max(res.multipliers[:, 8])) > 1e-3 and float(res.violation) <= 1e-9
+    gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)

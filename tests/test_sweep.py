@@ -1,0 +1,137 @@
+"""Sweeps and Monte-Carlo batches (jaxnmpc/sweep.py) against single runs of the same closed loop,
+on one device and split across four; the grid's validation and its table."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import (
+    CLEAN,
+    LOOP_CONFIG,
+    LOOP_PREDICTOR,
+    P,
+    finite_or_null,
+    line_scene,
+    simulate,
+    strict,
+    synthetic_trace,
+)
+
+from jaxnmpc import nmpc
+from jaxnmpc import sweep as sw
+from jaxnmpc.nmpc import NMPCConfig
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate
+
+
+OFFSETS = (0.15, -0.15, 0.25, 0.3, -0.25)  # five: not a multiple of four devices
+GRID = sw.grid(Q=[0.5, 2.0, 4.0, 6.0, 8.0], R=[0.2])  # the same axes, so the same program
+KEY = jax.random.PRNGKey(1)
+
+
+def five_scenes():
+    """Scenes off the line. (A sphere exactly on it is a bifurcation, pass left or right, where
+    batched and single runs may round differently and then rightly choose different sides.)"""
+    scenes = [line_scene(offset) for offset in OFFSETS]
+    return scenes, jax.tree.map(lambda *x: jnp.stack(x), *scenes)
+
+
+def batched_runs(devices=None):
+    """A Monte-Carlo batch of the five scenes, then a five-point sweep of the first one."""
+    _, batch = five_scenes()
+    weights = {"Q": np.full(5, 1.0), "R": np.full(5, 0.05)}
+    mc = sw.monte_carlo(batch, LOOP_CONFIG, weights, params=P, key=KEY,
+                        predictor_config=LOOP_PREDICTOR, devices=devices)
+    swept = sw.sweep(line_scene(OFFSETS[0]), LOOP_CONFIG, GRID, params=P, key=KEY,
+                     predictor_config=LOOP_PREDICTOR, devices=devices)
+    return mc, swept
+
+
+@pytest.fixture(scope="module")
+def batched():
+    return batched_runs()
+
+
+def test_monte_carlo_batch_equals_single_runs(sim, batched):
+    (traces, timing), _ = batched
+    assert (timing.batch, timing.devices) == (5, 1) and timing.compile_s > 0
+    for i, s in enumerate(five_scenes()[0]):
+        single = sim(s, LOOP_CONFIG, KEY, CLEAN)
+        np.testing.assert_allclose(traces.q[i], single.q, atol=1e-6)
+        np.testing.assert_allclose(traces.clearance[i], single.clearance, atol=1e-6)
+
+
+def test_sweep_points_equal_single_runs_and_reuse_the_executable(sim, batched):
+    _, (traces, timing) = batched
+    assert timing.compile_s == 0.0  # the Monte-Carlo batch compiled the same program
+    for i in (0, 4):
+        config = nmpc.NMPCConfig.paper(R=GRID["R"][i], Q=GRID["Q"][i], clearance_constraint=1.0,
+                                       d_safe=0.02)
+        single = sim(line_scene(OFFSETS[0]), config, KEY, CLEAN)
+        np.testing.assert_allclose(traces.q[i], single.q, atol=1e-6)
+    rows = sw.table(traces, LOOP_CONFIG, "path", GRID)
+    assert [r["Q"] for r in rows] == [0.5, 2.0, 4.0, 6.0, 8.0]
+    assert all(np.isfinite(r["min_clearance_m"]) for r in rows)
+
+
+SHARDED = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import test_sweep as t
+assert len(jax.devices()) == 4, jax.devices()
+(mc, tm), (swept, ts) = t.batched_runs()
+print("RESULT" + json.dumps(dict(mc=np.asarray(mc.q).tolist(), sweep=np.asarray(swept.q).tolist(),
+                                 devices=tm.devices, padded=tm.padded, batch=tm.batch,
+                                 sweep_compile=ts.compile_s)))
+"""
+
+
+def test_sharded_over_four_devices_equals_one_device(batched):
+    """In a subprocess, since the device count is fixed when JAX starts: the batch axis split
+    across 4 forced host devices, 5 instances padded to 8, gives the one-device results."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", SHARDED, os.path.dirname(__file__)], env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+    out = json.loads(line[len("RESULT"):])
+    assert (out["devices"], out["padded"], out["batch"]) == (4, 8, 5)
+    assert out["sweep_compile"] == 0.0
+    (mc, _), (swept, _) = batched
+    # each forced CPU device loops over its rows instead of vmapping (docs/scaling.md): the
+    # same arithmetic up to the rounding of vectorised code, as in the vmap test above
+    np.testing.assert_allclose(np.array(out["mc"]), mc.q, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.array(out["sweep"]), swept.q, rtol=0, atol=1e-6)
+
+
+def test_bad_grid_names_the_axis():
+    with pytest.raises(ValueError, match="unknown axis 'q'"):
+        sw.check_grid({"q": np.ones(2)})
+    with pytest.raises(ValueError, match="grid.mass_scale"):
+        sw.check_grid({"mass_scale": np.array([1.0, -1.0])})
+    with pytest.raises(ValueError, match="lengths"):
+        sw.check_grid({"Q": np.ones(2), "R": np.ones(3)})
+
+
+def test_sweep_table_of_short_traces_is_strict(tmp_path):
+    traces = jax.tree.map(lambda *x: np.stack(x), synthetic_trace(1), synthetic_trace(1))
+    points = {"Q": np.array([1.0, 2.0])}
+    rows = sw.table(traces, NMPCConfig.soft_only(), "path", points, T=0.5)
+    assert [r["Q"] for r in rows] == [1.0, 2.0]
+    assert all(r["rms_tracking_error_m"] is None and r["transient_s"] == 10.0 for r in rows)
+    sw.write_table(rows, tmp_path / "t", {"steps": 1})
+    finite_or_null(strict((tmp_path / "t.json").read_text()))
+    assert sw.pareto_front(np.array([np.nan, 1.0, 2.0]), np.array([5.0, 1.0, 2.0])).tolist() \
+        == [1, 2]  # a point without a tracking error is on no front
