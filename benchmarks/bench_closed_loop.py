@@ -19,8 +19,7 @@ import jax
 import jax.numpy as jnp
 from _timing import machine
 
-from jaxnmpc import cache, scenarios
-from jaxnmpc import closed_loop as cl
+from jaxnmpc import cache, closed_loop, scenarios
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -38,13 +37,13 @@ def main() -> None:
     config, params, key = f32(NMPCConfig.paper()), f32(ArmParams.paper()), jax.random.PRNGKey(0)
     rect, target = f32(scenarios.rectangle()), f32(scenarios.moving_target())
     # the measurement as `jaxnmpc paper` passes it, so that its cached programs serve here
-    meas = {"measurement": cl.Measurement(noise=jnp.float32(0.0))}
+    meas = {"measurement": closed_loop.Measurement(noise=jnp.float32(0.0))}
     length = max(rect.steps, target.steps)
-    runs = {"rectangle, own program": (cl.simulate, rect, rect.steps),
-            "rectangle, shared program": (cl.simulate_padded, cl.pad(rect, length), rect.steps),
-            "moving target, own program": (cl.simulate, target, target.steps),
-            "moving target, shared program": (cl.simulate_padded, cl.pad(target, length),
-                                              target.steps)}
+    own, shared, pad = closed_loop.simulate, closed_loop.simulate_padded, closed_loop.pad
+    runs = {"rectangle, own program": (own, rect, rect.steps),
+            "rectangle, shared program": (shared, pad(rect, length), rect.steps),
+            "moving target, own program": (own, target, target.steps),
+            "moving target, shared program": (shared, pad(target, length), target.steps)}
     compiled = {}
     print(machine())
     for name, (fn, scene, _) in runs.items():

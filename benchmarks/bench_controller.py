@@ -23,8 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import controller, dynamics, metrics, predictor, scenarios, solver
+from jaxnmpc import closed_loop, controller, dynamics, metrics, predictor, scenarios, solver
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -96,7 +95,7 @@ def plants(duration: float):
     scene = f32(scenarios.rectangle(duration=duration))
     key = jax.random.PRNGKey(0)
     t0 = time.perf_counter()
-    sim = jax.jit(cl.simulate).lower(scene, config, params, key).compile()
+    sim = jax.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
     c_builtin = time.perf_counter() - t0
     t0 = time.perf_counter()
     ref = jax.tree.map(np.asarray, jax.block_until_ready(sim(scene, config, params, key)))

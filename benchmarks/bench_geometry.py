@@ -10,15 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import geometry as geo
+from jaxnmpc import geometry
 from jaxnmpc.params import ArmParams
 
 
 def scene(n_boxes: int):
-    spheres = [geo.Sphere(np.array([0.5, 0.1 * i, 0.2]), 0.1) for i in range(4 - n_boxes)]
-    boxes = [geo.Box(np.array([0.4, -0.5 + 0.2 * i, 0.0]), np.full(3, 0.1)) for i in range(n_boxes)]
+    spheres = [geometry.Sphere(np.array([0.5, 0.1 * i, 0.2]), 0.1) for i in range(4 - n_boxes)]
+    boxes = [geometry.Box(np.array([0.4, -0.5 + 0.2 * i, 0.0]), np.full(3, 0.1))
+             for i in range(n_boxes)]
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype != bool else x,
-                        geo.Obstacles.create(spheres, boxes))
+                        geometry.Obstacles.create(spheres, boxes))
 
 
 def main():
@@ -28,8 +29,9 @@ def main():
     qs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (B, 4)), jnp.float32)
     for n_boxes in (0, 1, 4):
         obs = scene(n_boxes)
-        f = jax.jit(jax.vmap(lambda q, obs=obs: geo.clearance(p, q, obs)))
-        g = jax.jit(jax.vmap(jax.grad(lambda q, obs=obs: geo.soft_clearance(p, q, obs, 0.005))))
+        f = jax.jit(jax.vmap(lambda q, obs=obs: geometry.clearance(p, q, obs)))
+        g = jax.jit(jax.vmap(jax.grad(
+            lambda q, obs=obs: geometry.soft_clearance(p, q, obs, 0.005))))
         cf, tf, _ = timed(f, qs, repeats=5, number=10)
         cg, tg, _ = timed(g, qs, repeats=5, number=10)
         print(f"3 capsules x ({4 - n_boxes} spheres + {n_boxes} boxes), B={B}, float32: "

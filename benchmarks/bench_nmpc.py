@@ -12,8 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import geometry as geo
-from jaxnmpc import nmpc, solver
+from jaxnmpc import geometry, nmpc, solver
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -28,8 +27,8 @@ def problems(params, B, seed=0):
     steps = jnp.arange(1, 6, dtype=jnp.float32)[None, :, None]
     desired = (tip[:, None, :] + 0.05 * jnp.asarray(r.normal(size=(B, 1, 3)), jnp.float32)
                + steps * 0.01 * jnp.asarray(r.normal(size=(B, 1, 3)), jnp.float32))
-    base = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
-                                [geo.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
+    base = geometry.Obstacles.create([geometry.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
+                                [geometry.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
     base = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype != bool else x, base)
     centres = jnp.asarray(np.array([0.5, 0.0, -0.1]) + 0.1 * r.normal(size=(B, 1, 1, 3)),
                           jnp.float32)

@@ -26,9 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import metrics, scenarios
-from jaxnmpc import sweep as sw
+from jaxnmpc import closed_loop, metrics, scenarios, sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -43,7 +41,7 @@ def f32(tree):
 
 def closed_loop_row(scene, config, params, key) -> dict:
     t0 = time.perf_counter()
-    run = jax.jit(cl.simulate).lower(scene, config, params, key).compile()
+    run = jax.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(run(scene, config, params, key))
     t0 = time.perf_counter()
@@ -76,8 +74,8 @@ def rti(durations: dict) -> None:
 
 def sweep_tips(duration: float, chunk: int | None = None) -> np.ndarray:
     scene = f32(scenarios.rectangle(duration=duration))
-    grid = sw.grid(Q=list(SWEEP_Q), R=[0.05])
-    trace, _ = sw.sweep(scene, f32(NMPCConfig.paper()), grid, chunk=chunk)
+    grid = sweep.grid(Q=list(SWEEP_Q), R=[0.05])
+    trace, _ = sweep.sweep(scene, f32(NMPCConfig.paper()), grid, chunk=chunk)
     return np.asarray(trace.tip)
 
 

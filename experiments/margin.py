@@ -14,12 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import metrics, plotting, scenarios
-from jaxnmpc import sweep as sw
-from jaxnmpc._io import write_json
+from jaxnmpc import closed_loop, metrics, plotting, scenarios, sweep
 from jaxnmpc.cache import enable_compilation_cache
 from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 from jaxnmpc.predictor import PredictorConfig
 
@@ -56,13 +54,14 @@ def paper_scenes(log):
     params = f32(ArmParams.paper())
     base = f32(NMPCConfig.paper(prediction_margin=0.0))
     key = jax.random.PRNGKey(0)
-    meas = cl.Measurement(noise=jnp.float32(0.0))
+    meas = closed_loop.Measurement(noise=jnp.float32(0.0))
     out, curves = {}, {}
     for name, scene in (("rectangle", scenarios.rectangle(90.0)),
                         ("moving_target", scenarios.moving_target(60.0))):
         scene = f32(scene)
         t0 = time.perf_counter()
-        run = jax.jit(cl.simulate).lower(scene, base, params, key, measurement=meas).compile()
+        run = jax.jit(closed_loop.simulate).lower(scene, base, params, key,
+                                                  measurement=meas).compile()
         log(f"[{name}] compiled in {time.perf_counter() - t0:.0f} s")
         out[name], curves[name] = {}, {}
         for label, on in RUNS.items():
@@ -104,8 +103,8 @@ def monte_carlo(n, duration, log):
     out = {}
     for label, on in RUNS.items():
         cfg = NMPCConfig.paper(prediction_margin=on)
-        traces, timing = sw.monte_carlo(scenes, cfg)
-        rows = sw.table(traces, cfg, "path", transient=TRANSIENT, T=float(scenes.T[0]))
+        traces, timing = sweep.monte_carlo(scenes, cfg)
+        rows = sweep.table(traces, cfg, "path", transient=TRANSIENT, T=float(scenes.T[0]))
         clear = np.asarray(traces.clearance)  # (n, K)
         rms = np.array([np.nan if r["rms_tracking_error_m"] is None else r["rms_tracking_error_m"]
                         for r in rows])

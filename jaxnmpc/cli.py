@@ -246,11 +246,7 @@ class _Parser(argparse.ArgumentParser):
 _NO_CACHE_HELP = "do not use the persistent compilation cache (docs/cache.md)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="jaxnmpc", description=__doc__.splitlines()[0])
-    p.add_argument("--no-cache", action="store_true", help=_NO_CACHE_HELP)
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def _add_paper(sub) -> None:
     paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")
     paper.add_argument("--out", type=_out_dir, default=Path("paper_out"))
     paper.add_argument("--Np", type=_positive(int), default=5)
@@ -262,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--no-animation", action="store_true")
     paper.set_defaults(func=cmd_paper)
 
+
+def _add_simulate(sub) -> None:
     sim = sub.add_parser("simulate", help="run one closed-loop scene")
     sim.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
     sim.add_argument("--Np", type=_positive(int), default=5)
@@ -280,11 +278,15 @@ def build_parser() -> argparse.ArgumentParser:
                           "mujoco extra)")
     sim.set_defaults(func=cmd_simulate)
 
+
+def _add_predictor(sub) -> None:
     prd = sub.add_parser("predictor", help="predictor accuracy and training time (Figs. 8-9)")
     prd.add_argument("--steps", type=_positive(int), default=200)
     prd.add_argument("--out", type=_out_dir, default=Path("out"))
     prd.set_defaults(func=cmd_predictor)
 
+
+def _add_sweep(sub) -> None:
     swp = sub.add_parser("sweep", help="closed-loop sweep over weights (Q x R) or horizons")
     swp.add_argument("kind", choices=("weights", "horizons"))
     swp.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
@@ -297,6 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", type=_out_dir, default=Path("out"))
     swp.set_defaults(func=cmd_sweep)
 
+
+def _add_sensitivity(sub) -> None:
     sen = sub.add_parser("sensitivity", help="closed-loop derivatives and elasticities")
     sen.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
     sen.add_argument("--objective", default="tracking",
@@ -305,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     sen.add_argument("--out", type=_out_dir, default=Path("out"))
     sen.set_defaults(func=cmd_sensitivity)
 
+
+def _add_monte_carlo(sub) -> None:
     mc = sub.add_parser("monte-carlo", help="closed loop on random scenes")
     mc.add_argument("--scenes", type=_positive(int), default=256)
     mc.add_argument("--duration", type=_duration, default=30.0)
@@ -314,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", type=_out_dir, default=Path("out"))
     mc.set_defaults(func=cmd_monte_carlo)
 
+
+def _add_tune(sub) -> None:
     tun = sub.add_parser("tune", help="tune log Q, log R by Adam on random scenes")
     tun.add_argument("--train", type=_positive(int), default=8)
     tun.add_argument("--held-out", type=_positive(int), default=8)
@@ -324,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     tun.add_argument("--out", type=_out_dir, default=Path("out"))
     tun.set_defaults(func=cmd_tune)
 
+
+def _add_bench(sub) -> None:
     ben = sub.add_parser("bench", help="jaxnmpc against CasADi SQP (also compiled to C), "
                                        "IPOPT and SciPy SLSQP")
     ben.add_argument("--quick", action="store_true", help="a few problems, small batches")
@@ -335,6 +345,15 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: all, or the quick set)")
     ben.add_argument("--out", type=_out_dir, default=Path("benchmarks"))
     ben.set_defaults(func=cmd_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jaxnmpc", description=__doc__.splitlines()[0])
+    p.add_argument("--no-cache", action="store_true", help=_NO_CACHE_HELP)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_paper, _add_simulate, _add_predictor, _add_sweep, _add_sensitivity,
+                _add_monte_carlo, _add_tune, _add_bench):  # one subcommand each
+        add(sub)
     for command in sub.choices.values():
         # accepted after the command too; SUPPRESS keeps an absent one from resetting the above
         command.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,

@@ -56,7 +56,7 @@ class Trace(NamedTuple):
     predicted_spheres: jax.Array  # (K, S, Np, 3) predicted centres at t_k+1..t_k+Np
     predicted_target: jax.Array  # (K, Np, 3) predicted target (mode "target"; else the path)
     clearance: jax.Array  # (K,) true D_o at t_k, exact geometry [m]
-    dp: jax.Array  # (K,) |tip - desired| at t_k [m]
+    tracking_error: jax.Array  # (K,) |tip - desired| at t_k [m] (D_p unsmoothed)
     horizon_error: jax.Array  # (K, S + 1) max over the horizon of |prediction - truth| [m]
     one_step_error: jax.Array  # (K, S + 1) |one-step prediction - truth| [m]
     manipulability: jax.Array  # (K,) sqrt(det(J J^T))
@@ -123,11 +123,12 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve
+    t = jnp.asarray(k, jnp.result_type(scenario.T)) * scenario.T
     return Trace(
-        t=jnp.asarray(k, jnp.result_type(scenario.T)) * scenario.T, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
+        t=t, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
         clearance=clearance(plant, q, scenario.obstacles(k)),
-        dp=jnp.linalg.norm(tip - truth_t),
+        tracking_error=jnp.linalg.norm(tip - truth_t),
         horizon_error=jnp.where(live, h_err, 0.0),
         one_step_error=jnp.where(live & (k > 0), jnp.linalg.norm(
             one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),

@@ -84,30 +84,31 @@ class _Terms(NamedTuple):
     G: tuple  # G2, G3, G4 (G1 = 0)
 
 
-def _terms(k: _Model, q2, q3, q4) -> _Terms:
+def _terms(model: _Model, q2, q3, q4) -> _Terms:
     (c3, s3, c4, s4, c34, s34), (ca, cb, cc), (sa, sb, sc) = _trig(q2, q3, q4)
-    l2, l3, l4 = k.l
-    m2, m3, m4 = k.m
+    l2, l3, l4 = model.l
+    m2, m3, m4 = model.m
     r1 = l2 * ca
     r2 = r1 + l3 * cb
     r3 = r2 + l4 * cc
     z1 = l2 * sa
     z2 = z1 + l3 * sb
     z3 = z2 + l4 * sc
-    m11 = k.I1 + (m2 * r1**2 + m3 * (r1**2 + r1 * r2 + r2**2) + m4 * (r2**2 + r2 * r3 + r3**2)) / 3
+    m11 = model.I1 + (m2 * r1**2 + m3 * (r1**2 + r1 * r2 + r2**2)
+                      + m4 * (r2**2 + r2 * r3 + r3**2)) / 3
     # joint k turns every point beyond its pivot: d rho_j / d q_k = -(z_j - z_pivot)
     f1 = (2 * m2 * r1 + m3 * (2 * r1 + r2)) / 3
     f2 = (m3 * (r1 + 2 * r2) + m4 * (2 * r2 + r3)) / 3
     f3 = m4 * (r2 + 2 * r3) / 3
     dm11 = (-(f1 * z1 + f2 * z2 + f3 * z3), -(f2 * (z2 - z1) + f3 * (z3 - z1)), -f3 * (z3 - z2))
-    A, B, C, D, E, F = k.A, k.B, k.C, k.D, k.E, k.F
+    A, B, C, D, E, F = model.A, model.B, model.C, model.D, model.E, model.F
     P = (A + 2 * B * c3 + 2 * C * c34 + 2 * D * c4, E + B * c3 + C * c34 + 2 * D * c4,
          F + C * c34 + D * c4, E + 2 * D * c4, F + D * c4, F)
     dP3 = (-2 * B * s3 - 2 * C * s34, -B * s3 - C * s34, -C * s34, 0.0, 0.0, 0.0)
     dP4 = (-2 * C * s34 - 2 * D * s4, -C * s34 - 2 * D * s4, -C * s34 - D * s4, -2 * D * s4,
            -D * s4, 0.0)
     # d z_j / d q_k = rho_j - rho_pivot
-    w1, w2, w3 = k.wg
+    w1, w2, w3 = model.wg
     G = (w1 * r1 + w2 * r2 + w3 * r3, w2 * (r2 - r1) + w3 * (r3 - r1), w3 * (r3 - r2))
     return _Terms(m11, dm11, P, dP3, dP4, G)
 
@@ -226,10 +227,10 @@ def joint_acceleration(params: ArmParams, q, qd, V) -> jax.Array:
     return _acceleration(params, _model(params), q, qd, V)
 
 
-def _acceleration(params: ArmParams, k: _Model, q, qd, V) -> jax.Array:
+def _acceleration(params: ArmParams, model: _Model, q, qd, V) -> jax.Array:
     r = params.gear
     reflected = params.J_m / r**2
-    t = _terms(k, q[1], q[2], q[3])
+    t = _terms(model, q[1], q[2], q[3])
     h = _bias(t, qd)
     rhs = (params.K_T * V / (params.R_a * r)
            - (params.B_m + params.K_E * params.K_T / params.R_a) * qd / r**2
@@ -247,9 +248,9 @@ def state_derivative(params: ArmParams, x: jax.Array, V: jax.Array) -> jax.Array
     return _derivative(params, _model(params), x, V)
 
 
-def _derivative(params: ArmParams, k: _Model, x, V):
+def _derivative(params: ArmParams, model: _Model, x, V):
     q, qd = x[:4], x[4:]
-    return jnp.concatenate([qd, _acceleration(params, k, q, qd, V)])
+    return jnp.concatenate([qd, _acceleration(params, model, q, qd, V)])
 
 
 Method = Literal["rk4", "euler"]
@@ -273,7 +274,7 @@ def discrete_step(
       (8,) state at t + dt.
     """
     h = dt / substeps
-    k = _model(params)
+    model = _model(params)
 
     # The four stages run as a scan so the model appears once in the program: a quarter of the
     # compile time of the unrolled form once a rollout is differentiated, the same run time.
@@ -284,7 +285,7 @@ def discrete_step(
         def stage(carry, coef):
             slope, total = carry
             offset, weight = coef
-            slope = _derivative(params, k, x + offset * slope, V)
+            slope = _derivative(params, model, x + offset * slope, V)
             return (slope, total + weight * slope), None
 
         (_, total), _ = jax.lax.scan(stage, (jnp.zeros_like(x), x), (offsets, weights))
@@ -292,7 +293,7 @@ def discrete_step(
 
     def euler(x, _):
         q, qd = x[:4], x[4:]
-        qd = qd + h * _acceleration(params, k, q, qd, V)
+        qd = qd + h * _acceleration(params, model, q, qd, V)
         return jnp.concatenate([q + h * qd, qd]), None
 
     body = rk4 if method == "rk4" else euler

@@ -157,7 +157,9 @@ def segment_point_distance(a: jax.Array, b: jax.Array, p: jax.Array) -> jax.Arra
 
 
 def capsule_sphere_distance(a, b, capsule_radius, center, sphere_radius) -> jax.Array:
-    """Surface-to-surface distance, negative when they overlap; scalar [m]."""
+    """Surface-to-surface distance between the capsule of axis a-b (3,), (3,) and radius
+    `capsule_radius` () and the sphere at `center` (3,) of radius `sphere_radius` (); negative
+    when they overlap; () [m]."""
     return segment_point_distance(a, b, center) - capsule_radius - sphere_radius
 
 

@@ -46,7 +46,7 @@ def capture_time(trace: Trace, radius=CAPTURE_RADIUS, hold=CAPTURE_HOLD,
                  T: float | None = None) -> float | None:
     """First t with D_p <= radius after which D_p stays <= radius for `hold` s; None if that
     never happens within the run (a run shorter than `hold` included)."""
-    dp, t = np.asarray(trace.dp), np.asarray(trace.t)
+    dp, t = np.asarray(trace.tracking_error), np.asarray(trace.t)
     n_hold = int(round(hold / _period(t, T)))
     inside = dp <= radius  # False where dp is NaN
     for k in range(len(dp) - n_hold):
@@ -71,7 +71,7 @@ def summary(trace: Trace, config: NMPCConfig, mode: str, transient: float = 10.0
     """
     t = np.asarray(trace.t)
     T = _period(t, T)
-    dp = np.asarray(trace.dp)
+    dp = np.asarray(trace.tracking_error)
     clear = np.asarray(trace.clearance)
     after = t >= transient
     checked = [dp, clear, trace.qd, trace.V, trace.manipulability, trace.horizon_error,

@@ -6,6 +6,7 @@ over the horizon, cost (5) and constraints (7)-(8) over the N_c voltage moves.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -13,22 +14,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnmpc import dynamics
-from jaxnmpc._pytree import pytree_dataclass
+from jaxnmpc._pytree import pytree_dataclass, static_fields
 from jaxnmpc._validate import as_array, check, check_int, concrete
 from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
-_STATIC = ("Np", "Nc", "iterations", "qp_iterations", "substeps")
 DIFFERENTIATION = ("implicit", "unrolled")
-SCALARS = ("T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "clearance_constraint",
-           "move_weight", "terminal_weight", "clearance_temperature", "dp_smoothing",
-           "merit_penalty", "tol", "prediction_margin", "margin_cap")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 
 
-@pytree_dataclass(static=_STATIC + ("differentiation",))
+@pytree_dataclass
 class NMPCConfig:
     """Controller settings. Shapes and iteration counts are static (a change recompiles); every
     number a user may sweep or differentiate is a traced leaf (a change does not).
@@ -95,14 +92,15 @@ class NMPCConfig:
     margin_cap: jax.Array = 0.05
 
     def __post_init__(self):
-        for name in _STATIC:
-            check_int(f"NMPCConfig.{name}", getattr(self, name), 1)
+        for name in STATIC:
+            if name != "differentiation":
+                check_int(f"NMPCConfig.{name}", getattr(self, name), 1)
         if self.differentiation not in DIFFERENTIATION:
             raise ValueError(f"NMPCConfig.differentiation: expected one of {DIFFERENTIATION}, "
                              f"got {self.differentiation!r}")
         if self.Nc > self.Np:
             raise ValueError(f"NMPCConfig.Nc: must be <= Np = {self.Np}, got {self.Nc}")
-        for name in SCALARS + ("v_min", "v_max", "qd_min", "qd_max"):
+        for name in SCALARS + JOINT_VECTORS:
             object.__setattr__(self, name, as_array(getattr(self, name)))
         for name in SCALARS:
             check(f"NMPCConfig.{name}", getattr(self, name), shape=(),
@@ -110,7 +108,7 @@ class NMPCConfig:
                   nonnegative=name in ("Q", "R", "move_weight", "terminal_weight", "dp_smoothing",
                                        "dp_min", "do_min", "clearance_constraint", "tol",
                                        "prediction_margin", "margin_cap"))
-        for name in ("v_min", "v_max", "qd_min", "qd_max"):
+        for name in JOINT_VECTORS:
             check(f"NMPCConfig.{name}", getattr(self, name), shape=(4,))
         for lo, hi in (("v_min", "v_max"), ("qd_min", "qd_max"), ("dp_min", "dp_max"),
                        ("do_min", "do_max")):
@@ -136,6 +134,16 @@ class NMPCConfig:
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
 
 
+# The kinds of field, read off the class: static (int or str annotations: a change recompiles),
+# traced (4,) per-joint bounds (tuple defaults), and traced scalars (every other field), the
+# numbers that sweeps, sensitivities and tuning may change without recompiling.
+STATIC = static_fields(NMPCConfig)
+JOINT_VECTORS = tuple(f.name for f in dataclasses.fields(NMPCConfig)
+                      if f.name not in STATIC and isinstance(f.default, tuple))
+SCALARS = tuple(f.name for f in dataclasses.fields(NMPCConfig)
+                if f.name not in STATIC + JOINT_VECTORS)
+
+
 class Prediction(NamedTuple):
     states: jax.Array  # (Np, 8) predicted (q, qd)
     tip: jax.Array  # (Np, 3) predicted end-effector
@@ -158,7 +166,14 @@ def obstacles_at(obstacles: Obstacles, j) -> Obstacles:
 
 
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:
-    """Roll the model over the horizon and evaluate the distances of eq. (5)."""
+    """Roll the model over the horizon and evaluate the distances of eq. (5).
+
+    Args: as for `cost` (U (Nc, 4) [V], x0 (8,), desired (Np, 3) [m], obstacles over the horizon).
+
+    Returns:
+      Prediction: states (Np, 8) at k+1..k+Np, tip (Np, 3) [m], D_p (Np,) smoothed [m] and the
+      soft-min clearance D_o (Np,) [m].
+    """
     states = dynamics.rollout(params, x0, moves(config, U), config.T, config.substeps)
     tip = jax.vmap(forward_kinematics, (None, 0))(params, states[:, :4])
     e = tip - desired

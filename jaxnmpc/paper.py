@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnmpc import cache, closed_loop, metrics, plotting, predictor, scenarios
-from jaxnmpc._io import write_json
 from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.output import write_json
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
 SETTINGS = ("Np", "Nc", "T", "Q", "R", "clearance_constraint", "d_safe")

@@ -31,8 +31,7 @@ Kind = Literal["mlp", "cv", "ca"]
 Scaling = Literal["increment", "plain"]
 
 
-@pytree_dataclass(static=("kind", "window", "hidden", "iterations", "scaling", "error_horizon",
-                          "error_window"))
+@pytree_dataclass
 class PredictorConfig:
     """Predictor settings. Shapes and loop counts are static; the numbers are traced leaves.
 

@@ -59,7 +59,7 @@ def paper_target(t):
                       0.5 + 0.2 * jnp.cos(0.01 * jnp.pi * t)])
 
 
-@pytree_dataclass(static=("mode", "steps"))
+@pytree_dataclass
 class Scenario:
     """One closed-loop scene. Arrays have a leading time axis of length steps + 1 + LOOKAHEAD.
 

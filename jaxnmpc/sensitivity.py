@@ -21,8 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import nmpc
+from jaxnmpc import closed_loop, nmpc
 from jaxnmpc.batching import map_batched
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
@@ -32,35 +31,36 @@ GROUPS = ("Q", "R", "plant", "model", "q0", "obstacle")
 
 # --- differentiable figures of merit of a Trace ----------------------------------------------
 
-def tracking(trace: cl.Trace) -> jax.Array:
+def tracking(trace: closed_loop.Trace) -> jax.Array:
     """RMS distance of the end-effector to the desired point over the run [m]."""
-    return jnp.sqrt(jnp.mean(trace.dp**2))
+    return jnp.sqrt(jnp.mean(trace.tracking_error**2))
 
 
-def soft_min_clearance(trace: cl.Trace, temperature: float = 0.01) -> jax.Array:
+def soft_min_clearance(trace: closed_loop.Trace, temperature: float = 0.01) -> jax.Array:
     """A smooth lower bound of the run's minimum true clearance [m]:
     -tau log sum_k exp(-D_k / tau), within tau log K of the minimum."""
     return -temperature * jax.nn.logsumexp(-trace.clearance / temperature)
 
 
-def effort(trace: cl.Trace) -> jax.Array:
+def effort(trace: closed_loop.Trace) -> jax.Array:
     """Mean squared voltage relative to the paper's 24 V bound (nmpc.VOLTAGE_BOUND)."""
     return jnp.mean((trace.V / nmpc.VOLTAGE_BOUND) ** 2)
 
 
-def safe_tracking(trace: cl.Trace, d_min: float = 0.02, weight: float = 10.0) -> jax.Array:
+def safe_tracking(trace: closed_loop.Trace, d_min: float = 0.02, weight: float = 10.0) -> jax.Array:
     """Tracking plus a price on coming closer than d_min: the tuning objective [m]."""
     return tracking(trace) + weight * jax.nn.relu(d_min - soft_min_clearance(trace))
 
 
-OBJECTIVES: dict[str, Callable[[cl.Trace], jax.Array]] = {
+OBJECTIVES: dict[str, Callable[[closed_loop.Trace], jax.Array]] = {
     "tracking": tracking, "soft_min_clearance": soft_min_clearance, "effort": effort,
     "safe_tracking": safe_tracking}
 LOCAL = ("q0", "obstacle")  # one value per scene; the other groups are shared by a batch
 
 
 def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig,
-                          params: ArmParams, key, objective: Callable[[cl.Trace], jax.Array],
+                          params: ArmParams, key,
+                          objective: Callable[[closed_loop.Trace], jax.Array],
                           obstacle_phase=0.0, **simulate_kwargs) -> jax.Array:
     """The objective of one closed-loop run with the parameters in `theta` (keys in GROUPS)."""
     _check_wrt(theta)
@@ -73,8 +73,8 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
         t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
         path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
-    trace = cl.simulate(scenario, config, model, key, plant_params=plant, remat=True,
-                        **simulate_kwargs)
+    trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=True,
+                                 **simulate_kwargs)
     return objective(trace)
 
 

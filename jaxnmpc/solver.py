@@ -40,6 +40,8 @@ STEP_LENGTHS = (1.0, 0.25)  # trial step lengths of the line search, one forward
 ARMIJO = 1e-4  # fraction of the model's predicted merit decrease that a step must achieve
 DAMPING_GROWTH = 4.0  # Levenberg damping factor after a poor model (divided after a good one)
 DAMPING_MIN = 1e-3  # the damping set by the first poor model, relative to the QP's diagonal
+GOOD_MODEL, POOR_MODEL = 0.75, 0.25  # actual / predicted merit decrease that lowers, raises it
+RIDGE = 1e-9  # added to the QP's diagonal, relative to its largest entry: a positive definite H
 PENALTY_GROWTH = 10.0  # the l1 price's growth after a QP that kept a violation
 PENALTY_MAX = 1e4  # its cap, relative to the first price (an infeasible QP keeps raising it)
 SNAP = 1e-5  # voltages this close to a bound (in half voltage ranges) are put on it
@@ -132,7 +134,7 @@ def _qp_step(config: NMPCConfig, U, lin: _Linearisation, damping, penalty):
     vs = jnp.tile(nmpc.voltage_scale(config), config.Nc)
     u = U.reshape(-1)
     diag = jnp.diag(lin.hess)
-    H = lin.hess + jnp.diag(damping * diag + 1e-9 * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
+    H = lin.hess + jnp.diag(damping * diag + RIDGE * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
     scale = jnp.tile(nmpc.constraint_scale(config), config.Np)
     sol = qp.solve(H, lin.grad, lin.jac_c, -lin.c.reshape(-1),
                    (jnp.tile(config.v_min, config.Nc) - u) / vs,
@@ -166,9 +168,9 @@ def _sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem,
     # Levenberg-Marquardt control of the model's trust: the full step's actual against predicted
     # merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U)
     ratio = (lin.merit - merits[0]) / jnp.maximum(decrease, jnp.finfo(decrease.dtype).tiny)
-    damping = jnp.where(ratio > 0.75, state.damping / DAMPING_GROWTH,
-                        jnp.where(ratio < 0.25, jnp.maximum(state.damping * DAMPING_GROWTH,
-                                                            DAMPING_MIN), state.damping))
+    damping = jnp.where(ratio > GOOD_MODEL, state.damping / DAMPING_GROWTH,
+                        jnp.where(ratio < POOR_MODEL, jnp.maximum(state.damping * DAMPING_GROWTH,
+                                                                  DAMPING_MIN), state.damping))
     violation = jnp.max(jnp.maximum(lin.c / nmpc.constraint_scale(config)[None, :], 0.0))
     # the QP kept a violation it could have removed only at a higher price: raise the price
     elastic = jnp.max(sol.t / jnp.tile(nmpc.constraint_scale(config), config.Np)) > config.tol
@@ -254,8 +256,13 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     start is the real-time iteration).
 
     Args:
-      config, params, x0, desired, obstacles: as for `cost`.
-      warm: the previous sample's result; its U and multipliers are shifted by one move.
+      config: controller settings. params: the model's arm parameters.
+      x0: (8,) current state (q [rad], qd [rad/s]).
+      desired: (Np, 3) desired tip positions at k+1..k+Np [m].
+      obstacles: Obstacles whose sphere centres are (Np, S, 3) over the horizon, radii (S,) or
+        (Np, S); boxes (B, ...) static.
+      warm: the previous sample's result; its U (Nc, 4) and multipliers (Np, 9) are shifted by
+        one move.
 
     Returns:
       SolveResult. Non-finite inputs or results return the (shifted) warm start with `fallback`

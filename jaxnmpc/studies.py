@@ -15,11 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, plotting, scenarios
-from jaxnmpc import sensitivity as se
-from jaxnmpc import sweep as sw
-from jaxnmpc._io import write_json
+import jaxnmpc.sensitivity  # qualified: `sensitivity` here is the study of that name
+from jaxnmpc import cache, plotting, scenarios, sweep
 from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
 
@@ -58,16 +57,16 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
     Q = np.geomspace(0.25, 8.0, 8) if Q is None else np.asarray(Q, float)
     R = np.geomspace(0.01, 0.32, 8) if R is None else np.asarray(R, float)
     s = scene(scenario, duration)
-    points = sw.grid(Q=Q, R=R)
+    points = sweep.grid(Q=Q, R=R)
     log(f"[sweep] {len(Q)} x {len(R)} = {len(Q) * len(R)} points of '{scenario}' "
         f"({s.steps} steps each) ...")
     with cache.watch() as w:
-        traces, timing = sw.sweep(s, NMPCConfig.paper(), points, chunk=chunk)
-    rows = sw.table(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
+        traces, timing = sweep.sweep(s, NMPCConfig.paper(), points, chunk=chunk)
+    rows = sweep.table(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
     meta = _meta(timing, scenario=scenario, steps=s.steps,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
     if _writes(log, "sweep"):
-        sw.write_table(rows, out / "sweep_weights", meta)
+        sweep.write_table(rows, out / "sweep_weights", meta)
         plotting.heatmap(out / "sweep_weights_tracking.png", rows, "Q", "R", "rms_tracking_error_m",
                          f"{scenario}: RMS tracking error after 10 s", 1e3, "[mm]")
         plotting.heatmap(out / "sweep_weights_clearance.png", rows, "Q", "R", "min_clearance_m",
@@ -76,7 +75,7 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
                       for r in rows])
         c = np.array([np.nan if r["min_clearance_m"] is None else r["min_clearance_m"]
                       for r in rows])
-        plotting.pareto(out / "sweep_weights_pareto.png", rows, sw.pareto_front(e, c),
+        plotting.pareto(out / "sweep_weights_pareto.png", rows, sweep.pareto_front(e, c),
                         f"{scenario}: tracking against clearance over Q x R")
     log(f"[sweep] {w.describe(timing.compile_s)}, run {timing.run_s:.1f} s "
         f"({meta['scenario_steps_per_s']:.0f} scenario-steps/s on {timing.devices} device(s))")
@@ -90,11 +89,11 @@ def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
     length = max(scene(name, duration).steps for name in ("rectangle", "moving_target"))
-    rows = sw.horizons(s, NMPCConfig.paper(), pairs, progress=log, length=length)
+    rows = sweep.horizons(s, NMPCConfig.paper(), pairs, progress=log, length=length)
     for r in rows:
         r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
     if _writes(log, "sweep"):
-        sw.write_table(rows, out / "sweep_horizons", {
+        sweep.write_table(rows, out / "sweep_horizons", {
             "scenario": scenario, "steps": s.steps, "backend": jax.default_backend(),
             "processes": jax.process_count(), "written_by_process": jax.process_index()})
         plotting.horizons(out / "sweep_horizons.png", rows, f"{scenario}: horizons")
@@ -107,27 +106,27 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     forward time; the XLA memory estimate and this process's peak RSS."""
     s = scene(scenario, duration)
     config, params, key = NMPCConfig.paper(), ArmParams.paper(), jax.random.PRNGKey(0)
-    wrt = se.GROUPS
+    wrt = jaxnmpc.sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
-        J, rows = se.sensitivity(s, config, params, key, objective, wrt,
-                                 obstacle_params=scenarios.EQ9)
+        J, rows = jaxnmpc.sensitivity.sensitivity(s, config, params, key, objective, wrt,
+                                                  obstacle_params=scenarios.EQ9)
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
-    se.value_and_grad(one, config, params, key, objective, wrt, **kw)
+    jaxnmpc.sensitivity.value_and_grad(one, config, params, key, objective, wrt, **kw)
     grad_s = time.perf_counter() - t0
-    se.evaluate(one, config, params, key, objective, **kw)  # compile
+    jaxnmpc.sensitivity.evaluate(one, config, params, key, objective, **kw)  # compile
     t0 = time.perf_counter()
-    se.evaluate(one, config, params, key, objective, **kw)
+    jaxnmpc.sensitivity.evaluate(one, config, params, key, objective, **kw)
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
             "gradient_s": grad_s, "forward_s": forward_s, "gradient_over_forward": grad_s /
             forward_s, "first_call_s": first, "peak_rss_GB": _peak_rss_gb(),
             "backend": jax.default_backend()}
-    sw.write_table(rows, out / "sensitivity", meta)
+    sweep.write_table(rows, out / "sensitivity", meta)
     plotting.elasticities(out / "sensitivity.png", rows,
                           f"{scenario}: elasticities of {objective}")
     log(f"[sensitivity] J = {J:.4g}; gradient {grad_s:.2f} s = {meta['gradient_over_forward']:.1f}"
@@ -160,9 +159,9 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
     with cache.watch() as w:
-        traces, timing = sw.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk)
-    rows = sw.table(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
-                    T=float(scenes.T[0]))
+        traces, timing = sweep.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk)
+    rows = sweep.table(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
+                       T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
@@ -174,7 +173,7 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
                 f"{1e3 * spread['p95']:.1f} mm" if spread["scenes"] else
                 f"RMS tracking n/a (no sample at t >= {MC_TRANSIENT:g} s)")
     if _writes(log, "monte-carlo"):
-        sw.write_table(rows, out / "monte_carlo", meta)
+        sweep.write_table(rows, out / "monte_carlo", meta)
         plotting.distribution(out / "monte_carlo_tracking.png", [_mm(v) for v in rms],
                               f"RMS tracking error after {MC_TRANSIENT:g} s [mm]",
                               f"{n} random scenes")

@@ -21,10 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, metrics, nmpc
-from jaxnmpc import closed_loop as cl
-from jaxnmpc._io import write_csv, write_json
+from jaxnmpc import cache, closed_loop, metrics, nmpc
 from jaxnmpc.batching import Timing, map_batched
+from jaxnmpc.output import write_csv, write_json
 from jaxnmpc.params import ArmParams
 from jaxnmpc.predictor import PredictorConfig
 from jaxnmpc.scenarios import Scenario, time_scaled_spheres
@@ -61,8 +60,16 @@ def check_grid(points: Mapping[str, np.ndarray]) -> int:
 
 
 def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
-                measurement: cl.Measurement, point: Mapping[str, jax.Array]):
-    """Set one grid point's values: (scenario, config, plant_params, measurement)."""
+                measurement: closed_loop.Measurement, point: Mapping[str, jax.Array]):
+    """Set one grid point's values.
+
+    Args:
+      point: axis name -> () value of this point: an `nmpc.SCALARS` weight or bound, a
+        `MEASUREMENT_AXES` fault rate, or a `SCENE_AXES` change (`obstacle_speed`, `mass_scale`).
+
+    Returns:
+      (scenario, config, plant_params, measurement) with the point's values set.
+    """
     cfg = config.replace(**{k: jnp.asarray(v, config.Q.dtype) for k, v in point.items()
                             if k in nmpc.SCALARS})
     meas = measurement._replace(**{k: v for k, v in point.items() if k in MEASUREMENT_AXES})
@@ -74,21 +81,22 @@ def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
     return scenario, cfg, plant, meas
 
 
-def _run(shared, item) -> cl.Trace:
+def _run(shared, item) -> closed_loop.Trace:
     config, params, key, pcfg, measurement = shared
     point = {k: v for k, v in item.items() if k != "scene"}
     scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
-    return cl.simulate(scenario, cfg, params, key, plant_params=plant, predictor_config=pcfg,
-                       measurement=meas)
+    return closed_loop.simulate(scenario, cfg, params, key, plant_params=plant,
+                                predictor_config=pcfg, measurement=meas)
 
 
-def _run_padded(shared, item) -> cl.Trace:
+def _run_padded(shared, item) -> closed_loop.Trace:
     *rest, tracked, steps = shared  # the mode and step count shared: real branches under vmap
     config, params, key, pcfg, measurement = rest
     point = {k: v for k, v in item.items() if k != "scene"}
     scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
-    return cl.simulate_padded(cl.Padded(scenario, tracked, steps), cfg, params, key,
-                              plant_params=plant, predictor_config=pcfg, measurement=meas)
+    padded = closed_loop.Padded(scenario, tracked, steps)
+    return closed_loop.simulate_padded(padded, cfg, params, key, plant_params=plant,
+                                       predictor_config=pcfg, measurement=meas)
 
 
 def _shared(config, params, key, predictor_config, measurement, dtype):
@@ -96,13 +104,13 @@ def _shared(config, params, key, predictor_config, measurement, dtype):
     return (config.astype(dtype), params.astype(dtype),
             jax.random.PRNGKey(0) if key is None else key,
             PredictorConfig() if predictor_config is None else predictor_config,
-            cl.Measurement() if measurement is None else measurement)
+            closed_loop.Measurement() if measurement is None else measurement)
 
 
 def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray], *,
           params: ArmParams | None = None, key=None, predictor_config=None, measurement=None,
           chunk: int | None = None, devices=None,
-          length: int | None = None) -> tuple[cl.Trace, Timing]:
+          length: int | None = None) -> tuple[closed_loop.Trace, Timing]:
     """Simulate the scenario at every grid point, vmapped (and sharded) in compiled chunks.
 
     length: run the scene padded to this many steps (`closed_loop.pad`), in the program that
@@ -117,7 +125,7 @@ def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.n
         return monte_carlo(scenes, config, points, params=params, key=key,
                            predictor_config=predictor_config, measurement=measurement,
                            chunk=chunk, devices=devices)
-    padded = cl.pad(scenario, length)
+    padded = closed_loop.pad(scenario, length)
     dtype = jnp.result_type(scenario.desired)
     batch = {"scene": jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)),
                                    padded.scenario),
@@ -131,7 +139,7 @@ def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.n
 def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
                 points: Mapping[str, np.ndarray] | None = None, *, params=None, key=None,
                 predictor_config=None, measurement=None, chunk=None,
-                devices=None) -> tuple[cl.Trace, Timing]:
+                devices=None) -> tuple[closed_loop.Trace, Timing]:
     """Simulate a batch of scenarios (a Scenario whose leaves have a leading axis B), each at
     its own grid point when `points` (B values per axis) is given.
 
@@ -176,7 +184,7 @@ SCALAR_METRICS = ("transient_s", "rms_tracking_error_m", "max_tracking_error_m",
                   "rms_distance_after_capture_m")
 
 
-def table(traces: cl.Trace, config: nmpc.NMPCConfig, mode: str,
+def table(traces: closed_loop.Trace, config: nmpc.NMPCConfig, mode: str,
           points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0,
           T: float | None = None) -> list[dict]:
     """One tidy row per batch element: the grid values and the closed-loop metrics

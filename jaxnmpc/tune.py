@@ -1,6 +1,6 @@
 """Gradient-based tuning of the cost weights, beyond the paper: minimise a closed-loop objective
 over log Q and log R with optax Adam on a training batch of random scenes, judged on a held-out
-batch against the paper-preset weights and the best point of a grid sweep (docs/tuning.md).
+batch against the paper-preset weights and the best point of a grid sweep (docs/sensitivity.md).
 """
 
 from __future__ import annotations
@@ -12,8 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxnmpc import nmpc
-from jaxnmpc import sensitivity as se
+from jaxnmpc import nmpc, sensitivity
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
@@ -21,8 +20,8 @@ from jaxnmpc.scenarios import Scenario
 def _mean(batch, config, params, key, objective, Q, R, **kw) -> float:
     """The mean objective over (scenes, eq9 parameters, phases) at weights Q, R."""
     cfg = config.replace(Q=jnp.asarray(Q, config.Q.dtype), R=jnp.asarray(R, config.R.dtype))
-    return float(np.mean(se.evaluate(batch[0], cfg, params, key, objective,
-                                     obstacle=batch[1], phase=batch[2], **kw)))
+    return float(np.mean(sensitivity.evaluate(batch[0], cfg, params, key, objective,
+                                              obstacle=batch[1], phase=batch[2], **kw)))
 
 
 def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
@@ -56,8 +55,8 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     for step in range(steps + 1):
         Q, R = np.exp(np.asarray(log_w))
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
-        J, g = se.value_and_grad(train[0], cfg, params, key, objective, ("Q", "R"),
-                                 obstacle=train[1], phase=train[2], **kw)
+        J, g = sensitivity.value_and_grad(train[0], cfg, params, key, objective, ("Q", "R"),
+                                          obstacle=train[1], phase=train[2], **kw)
         history.append({"step": step, "Q": float(Q), "R": float(R), "train": float(np.mean(J))})
         if progress:
             progress(f"step {step}: Q={Q:.3g} R={R:.3g} train objective {np.mean(J):.4g}")
@@ -65,8 +64,11 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
             break
         # chain rule to log space: dJ/dlog w = w dJ/dw
         grad = jnp.asarray([Q * np.mean(g["Q"]), R * np.mean(g["R"])], dtype)
-        updates, state = opt.update(grad, state)
-        log_w = optax.apply_updates(log_w, updates)
+        # optax raises its int step counter to float powers: standard promotion, whatever the
+        # caller's setting (the tests run JAX's strict promotion)
+        with jax.numpy_dtype_promotion("standard"):
+            updates, state = opt.update(grad, state)
+            log_w = optax.apply_updates(log_w, updates)
     best = min(history, key=lambda h: h["train"])
     out = {"history": history, "objective": objective}
     out["tuned"] = {**best, "held_out": _mean(held_out, config, params, key, objective,

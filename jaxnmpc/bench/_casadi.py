@@ -8,31 +8,33 @@ from jaxnmpc.bench.problems import casadi_problem
 
 
 def _model(config, problems, sym):
-    from jaxnmpc import casadi_reference as cr
+    from jaxnmpc import casadi_reference
     from jaxnmpc.params import ArmParams
 
     first = casadi_problem(problems, 0)
-    return cr.model(config, ArmParams.paper(), first.radius.shape[0], first.box_center.shape[0],
-                    sym=sym)
+    return casadi_reference.model(config, ArmParams.paper(), first.radius.shape[0],
+                                  first.box_center.shape[0], sym=sym)
 
 
 def compiled_path(key, config, plugin, options, problems, cache_dir):
     import casadi as ca
 
-    from jaxnmpc import casadi_reference as cr
+    from jaxnmpc import casadi_reference
 
-    return cr.compiled_path(_model(config, problems, ca.MX), plugin, options, key, cache_dir)
+    return casadi_reference.compiled_path(_model(config, problems, ca.MX), plugin, options, key,
+                                          cache_dir)
 
 
 def peer(key: str, label: str, config, plugin: str, options: dict, problems,
          compiled: bool = False, cache_dir=None, notes: str = "") -> Peer:
     import casadi as ca
 
-    from jaxnmpc import casadi_reference as cr
+    from jaxnmpc import casadi_reference
 
     # generated C is made from the per-step MX graph: 5x less code than the expanded one
     m = _model(config, problems, ca.MX if compiled else ca.SX)
-    solver = cr.Solver(m, plugin, options, compiled=compiled, cache_dir=cache_dir, name=key)
+    solver = casadi_reference.Solver(m, plugin, options, compiled=compiled, cache_dir=cache_dir,
+                                     name=key)
 
     def solve(problems, i, state):
         sol, stats = solver.solve(casadi_problem(problems, i), state)

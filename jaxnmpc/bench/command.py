@@ -6,11 +6,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from jaxnmpc._io import write_json
 from jaxnmpc.bench import casadi_sqp, compare, ipopt, loop, own, report, scaling, slsqp
 from jaxnmpc.bench.machine import load, machine
 from jaxnmpc.bench.problems import f32, random_problems
 from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.output import write_json
 
 SECTIONS = ("compare", "loop", "throughput", "predictor", "growth", "scaleout")
 PEERS = ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases", "sqp_qrqp", "sqp_c")

@@ -10,8 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import controller, dynamics, scenarios
+from jaxnmpc import closed_loop, controller, dynamics, scenarios
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import Problems, f32
 from jaxnmpc.geometry import clearance
@@ -28,9 +27,9 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
     @jax.jit
     def pose(ctl: controller.ControllerState, x, key, k):
         key, k_meas = jax.random.split(key)
-        z = cl.measure(k_meas, scene, k, cl.Measurement())
+        z = closed_loop.measure(k_meas, scene, k, closed_loop.Measurement())
         ctl = controller.perceive(ctl, z, tracked=False)
-        desired = cl.desired_horizon(scene, k, ctl.config.Np)
+        desired = closed_loop.desired_horizon(scene, k, ctl.config.Np)
         _, path, obstacles = controller.horizon_obstacles(ctl, x, world, desired)
         q = x[:4]
         dp = jnp.linalg.norm(forward_kinematics(params, q) - scene.desired[k])
@@ -38,7 +37,7 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
 
     @jax.jit
     def move(x, V):
-        return dynamics.discrete_step(params, x, V, scene.T, cl.PLANT_SUBSTEPS)
+        return dynamics.discrete_step(params, x, V, scene.T, closed_loop.PLANT_SUBSTEPS)
 
     return pose, move
 
@@ -54,7 +53,7 @@ def run(peer: Peer, config, duration: float = 60.0, log=print,
     scene = f32(scenarios.rectangle(duration=duration))
     params = f32(ArmParams.paper())
     pose, move = _stages(scene, params)
-    init = cl.initial_state(scene, config, params, jax.random.PRNGKey(0))
+    init = closed_loop.initial_state(scene, config, params, jax.random.PRNGKey(0))
     x, ctl, key = init.x, init.controller, init.key
     jax.block_until_ready((pose(ctl, x, key, 0), move(x, jnp.zeros(4, x.dtype))))  # compile
     state, dp, clear, walls, fails, posed = None, [], [], [], 0, []

@@ -14,16 +14,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import geometry as geo
-from jaxnmpc import nmpc, scenarios
+from jaxnmpc import closed_loop, geometry, nmpc, scenarios
 from jaxnmpc.bench.timing import timed
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
 FEASIBLE = 1e-3  # [rad/s or m] largest violation that counts as feasible
-RANDOM_OBSTACLES = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
-                                        [geo.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
+RANDOM_OBSTACLES = geometry.Obstacles.create(
+    [geometry.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
+    [geometry.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
 
 
 class Problems(NamedTuple):
@@ -31,7 +30,7 @@ class Problems(NamedTuple):
 
     x0: jax.Array  # (n, 8) states
     desired: jax.Array  # (n, Np, 3) the path ahead [m]
-    obstacles: geo.Obstacles  # sphere centres (n, Np, S, 3), every other leaf with a leading n
+    obstacles: geometry.Obstacles  # sphere centres (n, Np, S, 3), every other leaf with a leading n
 
     def __len__(self) -> int:
         return self.x0.shape[0]
@@ -72,9 +71,9 @@ def random_problem(seed: int, tight: bool = False, params: ArmParams | None = No
                + jnp.arange(1.0, 6.0)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
     centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
     base = RANDOM_OBSTACLES
-    obstacles = geo.Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
-                                           base.spheres.radius, base.sphere_mask, base.boxes,
-                                           base.box_mask)
+    obstacles = geometry.Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
+                                                base.spheres.radius, base.sphere_mask, base.boxes,
+                                                base.box_mask)
     return x0, desired, obstacles
 
 
@@ -84,13 +83,13 @@ def random_problems(n: int, seed0: int = 10_000) -> Problems:
     return f32(Problems(*jax.tree.map(lambda *x: jnp.stack(x), *items)))
 
 
-def from_trace(scene: scenarios.Scenario, trace: cl.Trace, Np: int) -> Problems:
+def from_trace(scene: scenarios.Scenario, trace: closed_loop.Trace, Np: int) -> Problems:
     """The problems a closed-loop run posed: its states, the path ahead and the predicted
     spheres, one per sampling instant."""
     n = trace.q.shape[0]
     idx = np.arange(n)[:, None] + 1 + np.arange(Np)[None, :]
     centres = jnp.swapaxes(trace.predicted_spheres, 1, 2)  # (n, Np, S, 3)
-    obstacles = jax.vmap(lambda c: geo.Obstacles.over_horizon(
+    obstacles = jax.vmap(lambda c: geometry.Obstacles.over_horizon(
         c, scene.sphere_radius, scene.sphere_mask, scene.boxes, scene.box_mask))(centres)
     return Problems(jnp.concatenate([trace.q, trace.qd], axis=1),
                     jnp.asarray(np.asarray(scene.desired)[idx]), obstacles)
@@ -101,7 +100,7 @@ def harvest(n: int, config: nmpc.NMPCConfig, log=print) -> tuple[Problems, dict]
     and that run's timing {"compile_s", "step_s"}, float32."""
     scene = f32(scenarios.rectangle(duration=n * float(config.T)))
     params = f32(ArmParams.paper())
-    compile_s, run_s, trace = timed(jax.jit(cl.simulate), scene, config, params,
+    compile_s, run_s, trace = timed(jax.jit(closed_loop.simulate), scene, config, params,
                                     jax.random.PRNGKey(0))
     log(f"[bench] closed-loop run for the problems: compiled in {compile_s:.1f} s, "
         f"{1e3 * run_s / n:.1f} ms per step")

@@ -101,7 +101,7 @@ def tracking(path, trace, title):
         axes[0].plot(t, _np(trace.tip)[:, i], "-", color=f"C{i}", label=f"{name} actual")
     axes[0].set_ylabel("position [m]")
     axes[0].legend(ncol=3, fontsize=8)
-    axes[1].semilogy(t, np.maximum(_np(trace.dp), 1e-6))
+    axes[1].semilogy(t, np.maximum(_np(trace.tracking_error), 1e-6))
     axes[1].set_ylabel("tracking error D_p [m]")
     axes[1].set_xlabel("t [s]")
     for ax in axes:
