@@ -15,18 +15,15 @@ def paper_params():
     return ArmParams.paper()
 
 
-# The files that compile longest go first (pyproject's addopts keep this order across the two
-# test workers), so that the workers end together instead of one waiting on a long file drawn
-# last. A file that reuses another's programs from the cache below comes after it.
-LONGEST_FIRST = ("test_sensitivity.py", "test_distributed.py", "test_benchmark.py",
-                 "test_solver.py", "test_closed_loop.py", "test_mujoco_plant.py",
-                 "test_solver_unrolled.py", "test_casadi_reference.py", "test_cli.py",
-                 "test_sweep.py", "test_tune.py", "test_cli_short_runs.py")
+# Each file runs in one test worker (pyproject's `--dist loadgroup`, a group per file), and a file
+# that reuses another's compiled programs runs in that file's worker, where they are in memory.
+SHARES_WITH = {"test_tune.py": "test_sensitivity.py", "test_sweep.py": "test_closed_loop.py"}
 
 
 def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(SHARES_WITH.get(name, name)))
 
 
 @pytest.fixture(scope="session", autouse=True)

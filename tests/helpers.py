@@ -135,9 +135,16 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
         t=t, q=r.normal(size=(K, 4)), qd=r.normal(size=(K, 4)) * 0.1,
         V=r.uniform(-20, 20, (K, 4)), tip=r.normal(size=(K, 3)), desired=r.normal(size=(K, 3)),
         spheres=r.normal(size=(K, S, 3)), predicted_spheres=r.normal(size=(K, S, Np, 3)),
-        predicted_target=r.normal(size=(K, Np, 3)), clearance=r.uniform(0.01, 0.2, K), dp=dp,
+        predicted_target=r.normal(size=(K, Np, 3)), clearance=r.uniform(0.01, 0.2, K),
+        tracking_error=dp,
         horizon_error=h, one_step_error=h, manipulability=r.uniform(0.01, 0.1, K),
         cost=r.uniform(size=K), violation=r.uniform(0, 1e-4, K),
         iterations=np.full(K, 3), converged=np.ones(K, bool), fallback=np.zeros(K, bool),
         skipped=np.zeros((K, S + 1), int), rejected=np.zeros((K, S + 1), int))
     return closed_loop.Trace(**fields)
+
+
+# --- the closed-loop derivatives' settings: test_sensitivity and test_tune share their programs
+# a converged solve: finite differences see the solution, not an iteration budget's rounding
+DERIVATIVE_CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14)
+DERIVATIVE_PREDICTOR = predictor.PredictorConfig(window=10)

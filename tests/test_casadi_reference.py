@@ -6,9 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import casadi_reference as cr
-from jaxnmpc import dynamics, nmpc
-from jaxnmpc import geometry as geo
+from jaxnmpc import casadi_reference, dynamics, geometry, nmpc
 from jaxnmpc.bench.problems import random_problem
 from jaxnmpc.params import ArmParams
 
@@ -17,7 +15,7 @@ P = ArmParams.paper()
 
 def test_lagrangian_dynamics_match_the_closed_form():
     """CasADi derives M, C and G from the rods' kinetic energy by AD: a second derivation."""
-    f = cr.state_derivative(P)
+    f = casadi_reference.state_derivative(P)
     r = np.random.default_rng(0)
     for _ in range(5):
         x, V = r.normal(size=8) * np.r_[np.ones(4), 0.5 * np.ones(4)], r.normal(size=4) * 10
@@ -55,33 +53,35 @@ def _segments(r, n):
 def test_segment_box_distance_equals_geometry():
     a, b, c, h = (ca.SX.sym(n, 3) for n in "abch")
     R = ca.SX.sym("R", 3, 3)
-    symbolic = ca.Function("d", [a, b, c, h, R], [cr.segment_box_distance(a, b, c, h, R)])
-    reference = jax.jit(geo.segment_box_distance)
+    symbolic = ca.Function("d", [a, b, c, h, R],
+                           [casadi_reference.segment_box_distance(a, b, c, h, R)])
+    reference = jax.jit(geometry.segment_box_distance)
     r = np.random.default_rng(0)
     for i, (A, B) in enumerate(_segments(r, 400)):
         rot = np.eye(3) if i % 3 == 0 else _rotation(r)
         C, H = r.normal(size=3) * 0.2 * (i % 5 != 4), r.uniform(0.02, 0.3, 3)
         if i % 5 == 4:
             H = np.array([0.1, 0.2, 0.2])  # the segment touches the face x = 0.1
-        want = float(reference(jnp.asarray(A), jnp.asarray(B), geo.Box(C, H, rot)))
+        want = float(reference(jnp.asarray(A), jnp.asarray(B), geometry.Box(C, H, rot)))
         got = float(symbolic(A, B, C, H, rot))
         assert abs(got - want) <= 1e-9, (i, got, want)
 
 
 def test_segment_point_distance_equals_geometry():
     a, b, p = (ca.SX.sym(n, 3) for n in "abp")
-    symbolic = ca.Function("d", [a, b, p], [cr.segment_point_distance(a, b, p)])
+    symbolic = ca.Function("d", [a, b, p], [casadi_reference.segment_point_distance(a, b, p)])
     r = np.random.default_rng(1)
     for A, B in _segments(r, 100):
         p0 = r.normal(size=3) * 0.4
-        want = float(geo.segment_point_distance(jnp.asarray(A), jnp.asarray(B), jnp.asarray(p0)))
+        want = float(geometry.segment_point_distance(jnp.asarray(A), jnp.asarray(B),
+                                                     jnp.asarray(p0)))
         assert abs(float(symbolic(A, B, p0)) - want) <= 1e-9
 
 
 def problem(seed):
     x0, d, o = random_problem(seed)
     radius = o.spheres.radius[0]  # (Np, S), the same at every step: CasADi's model takes (S,)
-    return cr.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, radius,
+    return casadi_reference.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, radius,
                                                  o.boxes.center, o.boxes.half_extents,
                                                  o.boxes.rotation))), (x0, d, o)
 
@@ -98,14 +98,14 @@ def test_casadi_cost_and_constraints_equal_nmpc(name, sym):
     """The whole problem: cost = nmpc.prediction_cost and constraints = nmpc.constraints, on
     random voltages, to 1e-9."""
     config = CONFIGS[name]
-    m = cr.model(config, P, 1, 1, sym=sym)
+    m = casadi_reference.model(config, P, 1, 1, sym=sym)
     f = ca.Function("f", [m.U, m.p], [m.cost, m.constraints])
     r = np.random.default_rng(2)
     lo, hi = np.asarray(config.v_min), np.asarray(config.v_max)
     for seed in range(4):
         pr, (x0, d, o) = problem(seed)
         U = r.uniform(lo, hi, (config.Nc, 4))
-        J, c = f(U.ravel(), cr.parameters(pr))
+        J, c = f(U.ravel(), casadi_reference.parameters(pr))
         pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
         assert abs(float(J) - float(nmpc.prediction_cost(config, pred, jnp.asarray(U)))) <= 1e-9
         np.testing.assert_allclose(np.asarray(c).ravel(),
@@ -117,7 +117,8 @@ def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start():
     from jaxnmpc.bench import ipopt
 
     config = nmpc.NMPCConfig.paper()
-    solver = cr.Solver(cr.model(config, P, 1, 1), "ipopt", ipopt.OPTIONS)
+    solver = casadi_reference.Solver(casadi_reference.model(config, P, 1, 1), "ipopt",
+                                     ipopt.OPTIONS)
     pr, (x0, d, o) = problem(2)
     sol, stats = solver.solve(pr)
     assert stats["success"], stats

@@ -22,8 +22,7 @@ from helpers import (
     simulate,
 )
 
-from jaxnmpc import closed_loop as cl
-from jaxnmpc import nmpc, scenarios
+from jaxnmpc import closed_loop, nmpc, scenarios
 from jaxnmpc.scenarios import Scenario
 
 KEY = jax.random.PRNGKey(1)
@@ -44,13 +43,13 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
         assert float(jnp.max(jnp.abs(tr.V))) <= 24.0 + 1e-9
         assert not bool(jnp.any(tr.fallback))
     # without the sphere the tip follows the line, straight through where the sphere would be
-    assert float(jnp.max(b.dp[2:])) < 0.01
+    assert float(jnp.max(b.tracking_error[2:])) < 0.01
     through = jnp.min(jnp.linalg.norm(b.tip - jnp.asarray(with_sphere.sphere_centers[0, :]),
                                       axis=1))
     assert float(through) < 0.05
     # with it the arm keeps clear, leaving the line by more than the sphere's radius
     assert float(jnp.min(a.clearance)) > 0.0
-    assert float(jnp.max(a.dp)) > 0.05
+    assert float(jnp.max(a.tracking_error)) > 0.05
 
 
 def zigzag_scene():
@@ -89,18 +88,18 @@ def test_faulty_measurements(sim, name):
     2x of the clean run, the faults counted; and the same key gives bitwise the same trace."""
     s = scenarios.rectangle(duration=LINE_DURATION) if name == "rectangle" else line_scene()
     key = jax.random.PRNGKey(3)
-    faulty = cl.Measurement(noise=0.002, dropout=0.1, outlier=0.01)
+    faulty = closed_loop.Measurement(noise=0.002, dropout=0.1, outlier=0.01)
     clean, bad = sim(s, LOOP_CONFIG, key, CLEAN), sim(s, LOOP_CONFIG, key, faulty)
     assert finite(bad) and not bool(jnp.any(bad.fallback))
     assert float(jnp.min(bad.clearance)) > 0.0
-    rms = [float(jnp.sqrt(jnp.mean(tr.dp[2:] ** 2))) for tr in (clean, bad)]
+    rms = [float(jnp.sqrt(jnp.mean(tr.tracking_error[2:] ** 2))) for tr in (clean, bad)]
     assert rms[1] <= 2 * rms[0], rms
     assert int(bad.skipped[-1, 0]) > 0
     # 1 % outliers in 20 samples may draw none: a run with many checks that they are gated
-    many = sim(s, LOOP_CONFIG, key, cl.Measurement(noise=0.002, dropout=0.1, outlier=0.2))
+    many = sim(s, LOOP_CONFIG, key, closed_loop.Measurement(noise=0.002, dropout=0.1, outlier=0.2))
     assert int(many.rejected[-1, 0]) > 0 and finite(many)
     assert float(jnp.min(many.clearance)) > 0.0
-    assert float(jnp.sqrt(jnp.mean(many.dp[2:] ** 2))) <= 2 * rms[0]
+    assert float(jnp.sqrt(jnp.mean(many.tracking_error[2:] ** 2))) <= 2 * rms[0]
     again = sim(s, LOOP_CONFIG, key, faulty)
     for x, y in zip(jax.tree.leaves(bad), jax.tree.leaves(again), strict=True):
         assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
@@ -110,7 +109,7 @@ def test_other_weights_and_scenes_of_the_same_shapes_do_not_recompile(sim):
     key = jax.random.PRNGKey(0)
     size = compiled_programs(sim)
     sim(scenarios.rectangle(duration=LINE_DURATION), nmpc.NMPCConfig.soft_only(Q=3.0, R=0.2), key,
-        cl.Measurement(noise=0.01))
+        closed_loop.Measurement(noise=0.01))
     sim(line_scene(0.2), nmpc.NMPCConfig.soft_only(d_safe=0.05, clearance_constraint=1.0), key,
         CLEAN)
     assert compiled_programs(sim) == size
@@ -118,27 +117,26 @@ def test_other_weights_and_scenes_of_the_same_shapes_do_not_recompile(sim):
 
 def test_the_controller_must_sample_at_the_scenes_period():
     with pytest.raises(ValueError, match=r"NMPCConfig\.T: .* T = 0\.5 s, got 0\.25"):
-        cl.simulate(line_scene(), nmpc.NMPCConfig.paper(T=0.25), P, KEY)
+        closed_loop.simulate(line_scene(), nmpc.NMPCConfig.paper(T=0.25), P, KEY)
 
 
 def test_padded_runs_of_both_modes_equal_their_own_runs(sim):
     """A path scene and a shorter target scene, padded to one length, run in one compiled
     program (as `jaxnmpc paper` runs its two scenes) and give `simulate`'s trace of each."""
-    shared = jax.jit(lambda padded, key: cl.simulate_padded(padded, LOOP_CONFIG, P, key,
-                                                            predictor_config=LOOP_PREDICTOR,
-                                                            measurement=CLEAN))
+    shared = jax.jit(lambda padded, key: closed_loop.simulate_padded(
+        padded, LOOP_CONFIG, P, key, predictor_config=LOOP_PREDICTOR, measurement=CLEAN))
     path = scenarios.rectangle(duration=LINE_DURATION)  # the shapes of this module's `sim`
     target = scenarios.moving_target(duration=LINE_DURATION - 2.0)
     for s in (path, target):
-        padded = cl.pad(s, path.steps)
+        padded = closed_loop.pad(s, path.steps)
         assert padded.scenario.desired.shape == path.desired.shape
         trace, alone = shared(padded, KEY), sim(s, LOOP_CONFIG, KEY, CLEAN)
         n = s.steps
-        for name, a, b in zip(cl.Trace._fields, trace, alone, strict=True):
+        for name, a, b in zip(closed_loop.Trace._fields, trace, alone, strict=True):
             # float64: the two programs differ only in how XLA orders the same arithmetic
             np.testing.assert_allclose(np.asarray(a)[:n], b, rtol=1e-9, atol=1e-12,
                                        err_msg=f"{s.mode}: {name}")
             assert not np.any(np.asarray(a)[n:]), name  # the skipped tail
     assert compiled_programs(shared) == 1
     with pytest.raises(ValueError, match="pad: steps"):
-        cl.pad(path, path.steps - 1)
+        closed_loop.pad(path, path.steps - 1)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxnmpc import distributed as dist
+from jaxnmpc import distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "jaxnmpc.cli"]
@@ -233,10 +233,10 @@ def test_settings_take_flags_then_the_environment(monkeypatch):
     monkeypatch.setenv("JAX_NUM_PROCESSES", "4")
     monkeypatch.setenv("JAX_PROCESS_ID", "3")
     monkeypatch.setenv("JAXNMPC_HEARTBEAT_TIMEOUT", "7")
-    s = dist.settings(process_id=2, init_timeout=11)
+    s = distributed.settings(process_id=2, init_timeout=11)
     assert (s.coordinator, s.num_processes, s.process_id) == ("10.0.0.1:1234", 4, 2)
     assert (s.init_timeout, s.heartbeat_timeout, s.shutdown_timeout) == (
-        11, 7, dist.Settings.shutdown_timeout)
+        11, 7, distributed.Settings.shutdown_timeout)
     assert s.describe() == "process 2 of 4"
 
 
@@ -248,12 +248,12 @@ def test_settings_take_flags_then_the_environment(monkeypatch):
     ({}, {"JAXNMPC_INIT_TIMEOUT": "-5"}, "JAXNMPC_INIT_TIMEOUT"),
 ])
 def test_bad_settings_name_the_field(monkeypatch, kwargs, env, field):
-    for k in dist.ENV.values():
+    for k in distributed.ENV.values():
         monkeypatch.delenv(k, raising=False)
     for k, v in env.items():
         monkeypatch.setenv(k, v)
-    with pytest.raises(dist.DistributedError, match=f"^{field}:"):
-        dist.settings(**kwargs)
+    with pytest.raises(distributed.DistributedError, match=f"^{field}:"):
+        distributed.settings(**kwargs)
 
 
 def test_bad_flag_is_one_line_and_status_2():
@@ -276,13 +276,13 @@ def test_nothing_to_join_is_one_line_and_status_1():
 
 
 def test_supervise_passes_success_and_names_a_python_failure(capfd):
-    s = dist.settings("127.0.0.1:1", 2, 1)
+    s = distributed.settings("127.0.0.1:1", 2, 1)
     ok = [sys.executable, "-c", "print('fine')"]
-    assert dist.supervise([], s, command=ok) == 0
+    assert distributed.supervise([], s, command=ok) == 0
     bad = [sys.executable, "-c", "raise KeyError('scene')"]
-    assert dist.supervise([], s, command=bad) == 1
+    assert distributed.supervise([], s, command=bad) == 1
     err = capfd.readouterr().err
     assert _last_line(err) == "jaxnmpc: error: process 1 of 2: KeyError: 'scene'"
     killed = [sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGABRT)"]
-    assert dist.supervise([], s, command=killed) == 1
+    assert distributed.supervise([], s, command=killed) == 1
     assert _last_line(capfd.readouterr().err).endswith("stopped by SIGABRT; its log is above")

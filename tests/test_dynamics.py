@@ -5,22 +5,22 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxnmpc import dynamics as dyn
+from jaxnmpc import dynamics
 from jaxnmpc.params import ArmParams
 
 RNG = np.random.default_rng(42)
-step = jax.jit(dyn.discrete_step, static_argnames=("substeps", "method"))
+step = jax.jit(dynamics.discrete_step, static_argnames=("substeps", "method"))
 QS = RNG.uniform(-np.pi, np.pi, (8, 4))
 QDS = RNG.normal(size=(8, 4))
 # jitted once: eagerly each derivative below would dispatch (and compile) op by op, per point
 mass_hessian = jax.jit(jax.hessian(
-    lambda params, q, v: dyn.kinetic_energy(params, q, v, rotors=False), argnums=2))
-mass_matrix = jax.jit(dyn.mass_matrix)
-mass_rate = jax.jit(lambda params, q, qd: jax.jvp(lambda x: dyn.mass_matrix(params, x), (q,),
-                                                  (qd,))[1])
-coriolis_matrix = jax.jit(dyn.coriolis_matrix)
-bias_forces = jax.jit(dyn.bias_forces)
-gravity = jax.jit(dyn.gravity)
+    lambda params, q, v: dynamics.kinetic_energy(params, q, v, rotors=False), argnums=2))
+mass_matrix = jax.jit(dynamics.mass_matrix)
+mass_rate = jax.jit(lambda params, q, qd: jax.jvp(
+    lambda x: dynamics.mass_matrix(params, x), (q,), (qd,))[1])
+coriolis_matrix = jax.jit(dynamics.coriolis_matrix)
+bias_forces = jax.jit(dynamics.bias_forces)
+gravity = jax.jit(dynamics.gravity)
 
 
 def _np(params):
@@ -29,7 +29,7 @@ def _np(params):
 
 def test_mass_matrix_spd_and_symmetric(paper_params):
     for q in QS:
-        M = np.asarray(dyn.mass_matrix(paper_params, jnp.asarray(q)))
+        M = np.asarray(dynamics.mass_matrix(paper_params, jnp.asarray(q)))
         np.testing.assert_allclose(M, M.T, atol=1e-14)
         assert np.linalg.eigvalsh(M).min() > 0
         np.testing.assert_allclose(M[0, 1:], 0.0, atol=1e-14)
@@ -38,7 +38,7 @@ def test_mass_matrix_spd_and_symmetric(paper_params):
 def test_mass_matrix_matches_hand_derivation(paper_params):
     m, l, _ = _np(paper_params)
     for q in QS:
-        np.testing.assert_allclose(dyn.mass_matrix(paper_params, jnp.asarray(q)),
+        np.testing.assert_allclose(dynamics.mass_matrix(paper_params, jnp.asarray(q)),
                                    appendix.derived_mass_matrix(m, l, q), atol=1e-12)
 
 
@@ -53,12 +53,13 @@ def test_gravity_is_gradient_of_potential_and_matches_appendix(paper_params):
     for q in QS[:4]:
         q = jnp.asarray(q)
         eps = 1e-6
-        fd = [(dyn.potential_energy(paper_params, q + eps * e)
-               - dyn.potential_energy(paper_params, q - eps * e)) / (2 * eps) for e in np.eye(4)]
-        np.testing.assert_allclose(dyn.gravity(paper_params, q), fd, atol=1e-7)
+        fd = [(dynamics.potential_energy(paper_params, q + eps * e)
+               - dynamics.potential_energy(paper_params,
+                                           q - eps * e)) / (2 * eps) for e in np.eye(4)]
+        np.testing.assert_allclose(dynamics.gravity(paper_params, q), fd, atol=1e-7)
         # (A.1) has no typographical error: the independent printed formula agrees.
-        np.testing.assert_allclose(dyn.gravity(paper_params, q), appendix.gravity(m, l, g, q),
-                                   atol=1e-12)
+        np.testing.assert_allclose(dynamics.gravity(paper_params, q),
+                                   appendix.gravity(m, l, g, q), atol=1e-12)
 
 
 def test_mdot_minus_2c_is_skew(paper_params):
@@ -85,7 +86,7 @@ def test_appendix_differs_from_derivation_where_documented(paper_params):
     m, l, _ = _np(paper_params)
     q = QS[0]
     M_paper = appendix.mass_matrix(m, l, q)
-    M = np.asarray(dyn.mass_matrix(paper_params, jnp.asarray(q)))
+    M = np.asarray(dynamics.mass_matrix(paper_params, jnp.asarray(q)))
     wrong_m = {(i, j) for i in range(4) for j in range(i, 4)
                if abs(M_paper[i, j] - M[i, j]) > 1e-6}
     assert wrong_m == {(1, 1), (1, 2), (1, 3)}
@@ -97,7 +98,7 @@ def test_appendix_differs_from_derivation_where_documented(paper_params):
     np.testing.assert_allclose(M[1, 3] - M_paper[1, 3], m4 * l2 * l4 * (c34 - 1) / 2, atol=1e-12)
 
     qj = jnp.asarray(q)
-    derived = _monomials(jax.jit(lambda v: dyn.bias_forces(paper_params, qj, v)))
+    derived = _monomials(jax.jit(lambda v: dynamics.bias_forces(paper_params, qj, v)))
     printed = _printed_monomials(m, l, q)
     names = [f"qd{i + 1}qd{j + 1}" for i, j in zip(*np.triu_indices(4), strict=True)]
     wrong_c = {(k + 1, names[n]) for k in range(4) for n in range(10)
@@ -132,7 +133,7 @@ def test_actuator_steady_state_speed(paper_params):
     p = paper_params.replace(viscous=jnp.zeros(4), g=0.0)
     V = jnp.full(4, 24.0)
     x = jnp.zeros(8).at[:4].set(jnp.array([0.0, 0.0, 0.0, 0.0]))
-    x = jax.jit(lambda x: dyn.rollout(p, x, jnp.tile(V, (120, 1)), 0.5, 4)[-1])(x)
+    x = jax.jit(lambda x: dynamics.rollout(p, x, jnp.tile(V, (120, 1)), 0.5, 4)[-1])(x)
     k_eff = p.B_m + p.K_E * p.K_T / p.R_a
     expected = p.gear * p.K_T * V / (p.R_a * k_eff)
     # joints 3-4 spin fast enough for Coriolis coupling to shift them by under 1%
@@ -144,9 +145,9 @@ def test_energy_conserved_unactuated_undamped():
     x0 = jnp.array([0.2, 0.5, -0.3, 0.4, 0.05, -0.1, 1.0, -2.0])
 
     def energy(x):
-        return dyn.kinetic_energy(p, x[:4], x[4:]) + dyn.potential_energy(p, x[:4])
+        return dynamics.kinetic_energy(p, x[:4], x[4:]) + dynamics.potential_energy(p, x[:4])
 
-    xs = jax.jit(lambda x: dyn.rollout(p, x, jnp.zeros((200, 4)), 0.5, 4))(x0)  # 100 s
+    xs = jax.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((200, 4)), 0.5, 4))(x0)  # 100 s
     e = jax.vmap(energy)(xs)
     drift = float(jnp.max(jnp.abs(e - energy(x0))) / energy(x0))
     assert drift < 1e-6, drift
@@ -158,11 +159,11 @@ def test_rigid_arm_energy_conserved_fine_steps():
     x0 = jnp.array([0.2, 0.5, -0.3, 0.4, 0.0, 0.0, 0.0, 0.0])
 
     def energy(x):
-        return dyn.kinetic_energy(p, x[:4], x[4:]) + dyn.potential_energy(p, x[:4])
+        return dynamics.kinetic_energy(p, x[:4], x[4:]) + dynamics.potential_energy(p, x[:4])
 
-    xs = jax.jit(lambda x: dyn.rollout(p, x, jnp.zeros((20, 4)), 0.5, 250))(x0)
+    xs = jax.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((20, 4)), 0.5, 250))(x0)
     e = jax.vmap(energy)(xs)
-    scale = float(dyn.potential_energy(p, x0[:4]) - dyn.potential_energy(p, jnp.array(
+    scale = float(dynamics.potential_energy(p, x0[:4]) - dynamics.potential_energy(p, jnp.array(
         [0.0, -np.pi / 2, 0.0, 0.0])))
     assert float(jnp.max(jnp.abs(e - energy(x0)))) / scale < 1e-5
 
@@ -189,7 +190,7 @@ def test_euler_variant_is_first_order(paper_params):
 def test_check_grads_discrete_step(paper_params):
     x0 = jnp.array([0.1, 0.4, -0.5, 0.6, 0.1, -0.2, 1.5, -1.0])
     V = jnp.array([10.0, -5.0, 20.0, -24.0])
-    f = jax.jit(lambda p, x, v: dyn.discrete_step(p, x, v, 0.5))
+    f = jax.jit(lambda p, x, v: dynamics.discrete_step(p, x, v, 0.5))
     check_grads(lambda x, v: f(paper_params, x, v), (x0, V), order=1, modes=["fwd", "rev"])
     check_grads(lambda p: f(p, x0, V), (paper_params,), order=1, modes=["rev"])
 
@@ -197,7 +198,8 @@ def test_check_grads_discrete_step(paper_params):
 def test_vmap_discrete_step_equals_loop(paper_params):
     xs = jnp.asarray(RNG.normal(size=(4, 8)))
     Vs = jnp.asarray(RNG.uniform(-24, 24, (4, 4)))
-    batched = jax.jit(jax.vmap(dyn.discrete_step, (None, 0, 0, None)))(paper_params, xs, Vs, 0.5)
+    batched_step = jax.jit(jax.vmap(dynamics.discrete_step, (None, 0, 0, None)))
+    batched = batched_step(paper_params, xs, Vs, 0.5)
     for x, v, b in zip(xs, Vs, batched, strict=True):
         np.testing.assert_allclose(step(paper_params, x, v, 0.5), b, atol=1e-12)
 
@@ -223,15 +225,15 @@ def test_bias_forces_match_lagrangian_by_autodiff(paper_params):
 
     def lagrangian_bias(q, qd):
         def dT_dqd(x):
-            return jax.grad(lambda v: dyn.kinetic_energy(paper_params, x, v, rotors=False))(qd)
+            return jax.grad(lambda v: dynamics.kinetic_energy(paper_params, x, v, rotors=False))(qd)
 
         ddt = jax.jvp(dT_dqd, (q,), (qd,))[1]
-        dT_dq = jax.grad(lambda x: dyn.kinetic_energy(paper_params, x, qd, rotors=False))(q)
-        dV_dq = jax.grad(lambda x: dyn.potential_energy(paper_params, x))(q)
+        dT_dq = jax.grad(lambda x: dynamics.kinetic_energy(paper_params, x, qd, rotors=False))(q)
+        dV_dq = jax.grad(lambda x: dynamics.potential_energy(paper_params, x))(q)
         return ddt - dT_dq + dV_dq
 
     ref = jax.jit(lagrangian_bias)
-    fast = jax.jit(lambda q, qd: dyn.bias_forces(paper_params, q, qd))
+    fast = jax.jit(lambda q, qd: dynamics.bias_forces(paper_params, q, qd))
     for q, qd in zip(QS, QDS, strict=True):
         np.testing.assert_allclose(fast(jnp.asarray(q), jnp.asarray(qd)),
                                    ref(jnp.asarray(q), jnp.asarray(qd)), atol=1e-12)

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-from jaxnmpc import geometry as geo
+from jaxnmpc import geometry
 from jaxnmpc.kinematics import joint_positions
 
 SETTINGS = settings(max_examples=40, deadline=None)
@@ -14,13 +14,13 @@ coord = st.floats(-1.0, 1.0, allow_nan=False)
 vec3 = st.tuples(coord, coord, coord).map(np.array)
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
 
-seg_point = jax.jit(geo.segment_point_distance)
-seg_box = jax.jit(geo.segment_box_distance)
-box_sdf = jax.jit(geo.box_signed_distance)
+seg_point = jax.jit(geometry.segment_point_distance)
+seg_box = jax.jit(geometry.segment_box_distance)
+box_sdf = jax.jit(geometry.box_signed_distance)
 # jitted: eagerly, every call of the loop-free box distance dispatches its ~50 candidates op by op
-link_distances = jax.jit(geo.link_distances)
-clearance = jax.jit(geo.clearance)
-soft_clearance = jax.jit(geo.soft_clearance)
+link_distances = jax.jit(geometry.link_distances)
+clearance = jax.jit(geometry.clearance)
+soft_clearance = jax.jit(geometry.soft_clearance)
 
 
 def rotation(ax, ay, az):
@@ -31,8 +31,9 @@ def rotation(ax, ay, az):
     return rz @ ry @ rx
 
 
-boxes = st.builds(lambda c, h, ax, ay, az: geo.Box(c, 0.05 + np.abs(h) * 0.3, rotation(ax, ay, az)),
-                  vec3, vec3, angle, angle, angle)
+boxes = st.builds(
+    lambda c, h, ax, ay, az: geometry.Box(c, 0.05 + np.abs(h) * 0.3, rotation(ax, ay, az)),
+    vec3, vec3, angle, angle, angle)
 
 S = np.linspace(0.0, 1.0, 200_001)[:, None]
 
@@ -68,7 +69,7 @@ def golden_section_box_distance(a, b, box, iterations=60):
     segment (a bracket of 0.618^60 of its length), plus both ends."""
 
     def f(s):
-        return geo.box_signed_distance(box, a + s * (b - a))
+        return geometry.box_signed_distance(box, a + s * (b - a))
 
     def step(_, state):
         lo, hi, x1, x2, f1, f2 = state
@@ -96,9 +97,9 @@ def test_loop_free_box_distance_equals_golden_section():
     b[500:1000, 1:] = a[500:1000, 1:]  # parallel to the x axis
     rot = np.stack([rotation(*r.uniform(-np.pi, np.pi, 3)) for _ in range(B)])
     rot[:1000] = np.eye(3)
-    box = geo.Box.stacked(jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
-                          jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), jnp.asarray(rot))
-    ours = jax.jit(jax.vmap(geo.segment_box_distance))(a, b, box)
+    box = geometry.Box.stacked(jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
+                               jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), jnp.asarray(rot))
+    ours = jax.jit(jax.vmap(geometry.segment_box_distance))(a, b, box)
     ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
     assert float(jnp.mean(ours < 0)) > 0.03  # penetrating pairs are covered
     np.testing.assert_allclose(ours, ref, atol=1e-9)
@@ -133,8 +134,8 @@ def test_box_distance_against_sampled_surface(p, box):
 @given(vec3, vec3, boxes, angle, angle, angle, vec3)
 def test_rigid_motion_invariance(a, b, box, ax, ay, az, shift):
     R = rotation(ax, ay, az)
-    moved = geo.Box(R @ np.asarray(box.center) + shift, box.half_extents,
-                    R @ np.asarray(box.rotation))
+    moved = geometry.Box(R @ np.asarray(box.center) + shift, box.half_extents,
+                         R @ np.asarray(box.rotation))
     d0 = float(seg_box(a, b, box))
     d1 = float(seg_box(R @ a + shift, R @ b + shift, moved))
     assert abs(d0 - d1) < 1e-9
@@ -145,12 +146,12 @@ def test_rigid_motion_invariance(a, b, box, ax, ay, az, shift):
 
 def test_masked_slots_ignored(paper_params):
     q = jnp.array([0.0, 0.3, 0.4, -0.2])
-    near = geo.Sphere(jnp.array([0.5, 0.0, 0.3]), 0.05)
-    one = geo.Obstacles.create([near], [], max_spheres=3, max_boxes=2)
+    near = geometry.Sphere(jnp.array([0.5, 0.0, 0.3]), 0.05)
+    one = geometry.Obstacles.create([near], [], max_spheres=3, max_boxes=2)
     d = link_distances(paper_params, q, one)
     assert d.shape == (3, 5)
-    np.testing.assert_allclose(d[:, 1:], geo.FAR)
-    alone = geo.Obstacles.create([near], [])
+    np.testing.assert_allclose(d[:, 1:], geometry.FAR)
+    alone = geometry.Obstacles.create([near], [])
     np.testing.assert_allclose(clearance(paper_params, q, one),
                                clearance(paper_params, q, alone))
 
@@ -158,9 +159,9 @@ def test_masked_slots_ignored(paper_params):
 def test_clearance_hand_computed(paper_params):
     # Arm straight out along +x: links 2-4 cover x in [0, 1.2] on the x axis.
     q = jnp.zeros(4)
-    sph = geo.Sphere(jnp.array([0.7, 0.0, 0.5]), 0.1)  # above link 3 (radius 0.03)
-    cube = geo.Box(jnp.array([1.8, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))  # beyond the tip
-    obs = geo.Obstacles.create([sph], [cube])
+    sph = geometry.Sphere(jnp.array([0.7, 0.0, 0.5]), 0.1)  # above link 3 (radius 0.03)
+    cube = geometry.Box(jnp.array([1.8, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))  # beyond the tip
+    obs = geometry.Obstacles.create([sph], [cube])
     d = link_distances(paper_params, q, obs)
     np.testing.assert_allclose(d[:, 0], [np.hypot(0.2, 0.5) - 0.04 - 0.1, 0.5 - 0.03 - 0.1,
                                          np.hypot(0.2, 0.5) - 0.025 - 0.1], atol=1e-9)
@@ -175,9 +176,9 @@ def test_clearance_hand_computed(paper_params):
 
 def test_soft_clearance_bounds(paper_params):
     q = jnp.array([0.2, 0.3, 0.4, -0.2])
-    obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.5, 0.2, 0.3]), 0.05)],
-                               [geo.Box(jnp.array([0.3, -0.4, 0.0]), jnp.array([0.1, 0.1, 0.1]))],
-                               max_spheres=2)
+    obs = geometry.Obstacles.create(
+        [geometry.Sphere(jnp.array([0.5, 0.2, 0.3]), 0.05)],
+        [geometry.Box(jnp.array([0.3, -0.4, 0.0]), jnp.array([0.1, 0.1, 0.1]))], max_spheres=2)
     hard = float(clearance(paper_params, q, obs))
     for tau in (0.001, 0.01, 0.05):
         soft = float(soft_clearance(paper_params, q, obs, tau))
@@ -188,10 +189,10 @@ def test_soft_clearance_bounds(paper_params):
 def test_check_grads_nondegenerate():
     a, b = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.6, 0.4, -0.1])
     p = jnp.array([0.5, 0.5, 0.5])
-    box = geo.Box(jnp.array([0.4, 0.6, 0.2]), jnp.array([0.1, 0.2, 0.15]),
-                  jnp.asarray(rotation(0.3, -0.2, 0.5)))
+    box = geometry.Box(jnp.array([0.4, 0.6, 0.2]), jnp.array([0.1, 0.2, 0.15]),
+                       jnp.asarray(rotation(0.3, -0.2, 0.5)))
     check_grads(seg_point, (a, b, p), order=1, modes=["rev", "fwd"])
-    check_grads(lambda a, b, c: seg_box(a, b, geo.Box(c, box.half_extents, box.rotation)),
+    check_grads(lambda a, b, c: seg_box(a, b, geometry.Box(c, box.half_extents, box.rotation)),
                 (a, b, box.center), order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
 
 
@@ -207,14 +208,14 @@ DEGENERATE = {
 @pytest.mark.parametrize("case", sorted(DEGENERATE))
 def test_gradients_finite_at_degenerate_point_cases(case):
     a, b, p = DEGENERATE[case]
-    grads = jax.grad(lambda a, b, p: geo.capsule_sphere_distance(a, b, 0.03, p, 0.1),
+    grads = jax.grad(lambda a, b, p: geometry.capsule_sphere_distance(a, b, 0.03, p, 0.1),
                      argnums=(0, 1, 2))(a, b, p)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
 
 
 def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
-    box = geo.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
-    inside = jax.jit(jax.grad(lambda a, b: geo.capsule_box_distance(a, b, 0.03, box),
+    box = geometry.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
+    inside = jax.jit(jax.grad(lambda a, b: geometry.capsule_box_distance(a, b, 0.03, box),
                               argnums=(0, 1)))(
         jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]))
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in inside)
@@ -222,19 +223,20 @@ def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
     assert float(inner) == pytest.approx(-0.5)
     # sphere centre on a link axis, and a whole clearance gradient through the arm
     q = jnp.zeros(4)
-    obs = geo.Obstacles.create([geo.Sphere(jnp.array([0.3, 0.0, 0.0]), 0.1)],
-                               [geo.Box(jnp.array([0.6, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))])
-    for f in (geo.clearance, lambda p, q, o: soft_clearance(p, q, o, 0.01)):
+    obs = geometry.Obstacles.create(
+        [geometry.Sphere(jnp.array([0.3, 0.0, 0.0]), 0.1)],
+        [geometry.Box(jnp.array([0.6, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))])
+    for f in (geometry.clearance, lambda p, q, o: soft_clearance(p, q, o, 0.01)):
         g = jax.jit(jax.grad(f, argnums=(0, 1)))(paper_params, q, obs)
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
 
 
 def test_bad_obstacles_name_the_field():
     with pytest.raises(ValueError, match="Sphere.radius"):
-        geo.Sphere(jnp.zeros(3), -0.1)
+        geometry.Sphere(jnp.zeros(3), -0.1)
     with pytest.raises(ValueError, match="Box.half_extents"):
-        geo.Box(jnp.zeros(3), jnp.array([0.1, 0.0, 0.1]))
+        geometry.Box(jnp.zeros(3), jnp.array([0.1, 0.0, 0.1]))
     with pytest.raises(ValueError, match="Box.rotation"):
-        geo.Box(jnp.zeros(3), jnp.ones(3), 2 * jnp.eye(3))
+        geometry.Box(jnp.zeros(3), jnp.ones(3), 2 * jnp.eye(3))
     with pytest.raises(ValueError, match="Sphere.center"):
-        geo.Sphere(jnp.array([0.0, float("nan"), 0.0]), 0.1)
+        geometry.Sphere(jnp.array([0.0, float("nan"), 0.0]), 0.1)

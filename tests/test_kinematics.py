@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import kinematics as kin
+from jaxnmpc import kinematics
 
 
 def eq1(l, q):
@@ -16,18 +16,18 @@ def eq1(l, q):
 def test_tip_is_eq1(paper_params):
     rng = np.random.default_rng(0)
     for q in rng.uniform(-np.pi, np.pi, (20, 4)):
-        np.testing.assert_allclose(kin.forward_kinematics(paper_params, jnp.asarray(q)),
+        np.testing.assert_allclose(kinematics.forward_kinematics(paper_params, jnp.asarray(q)),
                                    eq1(np.asarray(paper_params.lengths), q), atol=1e-12)
 
 
 def test_joint_positions_shape_and_link_lengths(paper_params):
     q = jnp.array([0.3, -0.2, 0.5, 1.1])
-    p = kin.joint_positions(paper_params, q)
+    p = kinematics.joint_positions(paper_params, q)
     assert p.shape == (4, 3)
     np.testing.assert_allclose(p[0], 0.0)
     np.testing.assert_allclose(jnp.linalg.norm(jnp.diff(p, axis=0), axis=1),
                                paper_params.lengths[1:], atol=1e-12)
-    a, b = kin.link_segments(paper_params, q)
+    a, b = kinematics.link_segments(paper_params, q)
     np.testing.assert_allclose(a[0], [0, 0, -1.0])
     np.testing.assert_allclose(b[0], 0.0)
 
@@ -35,20 +35,20 @@ def test_joint_positions_shape_and_link_lengths(paper_params):
 def test_jacobian_against_finite_differences(paper_params):
     q = jnp.array([0.4, 0.3, -0.7, 0.2])
     eps = 1e-6
-    fd = np.stack([(kin.forward_kinematics(paper_params, q + eps * e)
-                     - kin.forward_kinematics(paper_params, q - eps * e)) / (2 * eps)
+    fd = np.stack([(kinematics.forward_kinematics(paper_params, q + eps * e)
+                     - kinematics.forward_kinematics(paper_params, q - eps * e)) / (2 * eps)
                    for e in np.eye(4)], axis=1)
-    np.testing.assert_allclose(kin.jacobian(paper_params, q), fd, atol=1e-8)
+    np.testing.assert_allclose(kinematics.jacobian(paper_params, q), fd, atol=1e-8)
 
 
 def test_manipulability_vanishes_when_stretched(paper_params):
     # Arm straight out: joints 2-4 all move the tip perpendicular to the arm, rank drops.
-    assert float(kin.manipulability(paper_params, jnp.array([0.0, 0.0, 0.0, 0.0]))) < 1e-8
-    assert float(kin.manipulability(paper_params, jnp.array([0.0, 0.3, 0.8, 0.6]))) > 1e-3
+    assert float(kinematics.manipulability(paper_params, jnp.array([0.0, 0.0, 0.0, 0.0]))) < 1e-8
+    assert float(kinematics.manipulability(paper_params, jnp.array([0.0, 0.3, 0.8, 0.6]))) > 1e-3
 
 
 def test_vmap_matches_loop(paper_params):
     qs = jnp.asarray(np.random.default_rng(1).normal(size=(5, 4)))
-    batched = jax.vmap(kin.joint_positions, (None, 0))(paper_params, qs)
+    batched = jax.vmap(kinematics.joint_positions, (None, 0))(paper_params, qs)
     for q, p in zip(qs, batched, strict=True):
-        np.testing.assert_allclose(kin.joint_positions(paper_params, q), p)
+        np.testing.assert_allclose(kinematics.joint_positions(paper_params, q), p)

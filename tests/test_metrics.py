@@ -37,7 +37,7 @@ def test_windows_that_exist_match_a_direct_computation():
     K, T = 50, 0.5  # 25 s: the transient (t >= 10 s) and k >= 41 are reached
     tr = synthetic(K, T)
     m = metrics.summary(tr, CONFIG, "path")
-    after = np.asarray(tr.dp)[20:]  # t = 10.0, 10.5, ...
+    after = np.asarray(tr.tracking_error)[20:]  # t = 10.0, 10.5, ...
     assert m["rms_tracking_error_m"] == pytest.approx(np.sqrt(np.sum(after**2) / after.size))
     assert m["max_tracking_error_m"] == pytest.approx(after.max())
     # path mode: the spheres' column only, from k = 41

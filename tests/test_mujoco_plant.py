@@ -9,15 +9,15 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
-from jaxnmpc import closed_loop as cl  # noqa: E402
 from jaxnmpc import (  # noqa: E402
+    closed_loop,  # noqa: E402
     dynamics,
     kinematics,
+    mujoco_plant,  # noqa: E402
     nmpc,
     predictor,  # noqa: E402
     scenarios,
 )
-from jaxnmpc import mujoco_plant as mp  # noqa: E402
 from jaxnmpc.params import ArmParams  # noqa: E402
 
 P = ArmParams.paper()
@@ -37,13 +37,13 @@ def random_states(n, seed=0):
 def test_mass_matrix_bias_and_acceleration_equal_dynamics(params):
     """MuJoCo's M (mj_fullM) includes the armature J_m / r^2 on its diagonal: M - armature is
     `mass_matrix`, M itself `effective_inertia`. qfrc_bias is C qd + G; qacc is eq. (2)."""
-    model, data = mp.load(params)
+    model, data = mujoco_plant.load(params)
     np.testing.assert_allclose(model.dof_armature, params.J_m / params.gear**2, rtol=1e-15)
     for q, qd, V in zip(*random_states(8), strict=True):
-        mp.set_state(data, np.concatenate([q, qd]))
+        mujoco_plant.set_state(data, np.concatenate([q, qd]))
         data.ctrl[:] = V
         mujoco.mj_forward(model, data)
-        M = mp.full_mass_matrix(model, data)
+        M = mujoco_plant.full_mass_matrix(model, data)
         qj, qdj = jnp.asarray(q), jnp.asarray(qd)
         np.testing.assert_allclose(M - np.diag(model.dof_armature),
                                    dynamics.mass_matrix(params, qj), rtol=0, atol=1e-8)
@@ -58,16 +58,16 @@ def test_mass_matrix_bias_and_acceleration_equal_dynamics(params):
 
 
 def test_one_period_under_constant_voltage_equals_discrete_step():
-    model, data = mp.load(P)
+    model, data = mujoco_plant.load(P)
     step = jax.jit(lambda x, V: dynamics.discrete_step(P, x, V, 0.5, substeps=64))
-    n = int(round(0.5 / mp.TIMESTEP))
+    n = int(round(0.5 / mujoco_plant.TIMESTEP))
     for q, qd, V in zip(*random_states(4, seed=1), strict=True):
         x = np.concatenate([q, 0.1 * qd])
-        mp.set_state(data, x)
+        mujoco_plant.set_state(data, x)
         data.ctrl[:] = V
         mujoco.mj_step(model, data, nstep=n)
-        np.testing.assert_allclose(mp.get_state(data), step(jnp.asarray(x), jnp.asarray(V)),
-                                   rtol=0, atol=1e-5)
+        np.testing.assert_allclose(mujoco_plant.get_state(data),
+                                   step(jnp.asarray(x), jnp.asarray(V)), rtol=0, atol=1e-5)
         assert abs(data.time - 0.5) < 1e-12
         data.time = 0.0
 
@@ -75,8 +75,8 @@ def test_one_period_under_constant_voltage_equals_discrete_step():
 def test_shipped_asset_is_the_generated_paper_arm():
     """assets/arm.xml is `mjcf(ArmParams.paper())`; regenerate it with
     `mujoco_plant.write_arm_asset()` after changing the generator."""
-    assert mp.ARM_ASSET.read_text() == mp.mjcf(P)
-    model = mujoco.MjModel.from_xml_path(str(mp.ARM_ASSET))
+    assert mujoco_plant.ARM_ASSET.read_text() == mujoco_plant.mjcf(P)
+    model = mujoco.MjModel.from_xml_path(str(mujoco_plant.ARM_ASSET))
     assert (model.nq, model.nv, model.nu, model.nmocap) == (4, 4, 4, 0)
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert model.opt.timestep == 0.002
@@ -85,17 +85,17 @@ def test_shipped_asset_is_the_generated_paper_arm():
 
 def test_scene_obstacles_are_mocap_bodies():
     scene = scenarios.rectangle(duration=2.0)
-    model, data = mp.load(P, scene)
+    model, data = mujoco_plant.load(P, scene)
     assert model.nmocap == 2  # one sphere, one box
-    mp.move_obstacles(data, scene, 3)
+    mujoco_plant.move_obstacles(data, scene, 3)
     np.testing.assert_allclose(data.mocap_pos[0], scene.sphere_centers[3, 0], rtol=0, atol=0)
     np.testing.assert_allclose(data.mocap_pos[1], scene.boxes.center[0], rtol=0, atol=1e-15)
 
 
 def test_timestep_must_divide_the_period():
     with pytest.raises(ValueError, match="timestep"):
-        mp.simulate(scenarios.rectangle(duration=1.0), nmpc.NMPCConfig.soft_only(), P,
-                    jax.random.PRNGKey(0), timestep=0.003)
+        mujoco_plant.simulate(scenarios.rectangle(duration=1.0), nmpc.NMPCConfig.soft_only(), P,
+                              jax.random.PRNGKey(0), timestep=0.003)
 
 
 DURATION = 20.0
@@ -109,11 +109,11 @@ def rectangle_runs():
     the same method (RK4 at MuJoCo's 2 ms step, `plant_substeps` = 250)."""
     scene = scenarios.rectangle(duration=DURATION)
     key = jax.random.PRNGKey(0)
-    n = int(round(float(scene.T) / mp.TIMESTEP))
-    ref = jax.jit(lambda s: cl.simulate(s, CONFIG, P, key, predictor_config=PCFG,
-                                        plant_substeps=n))(scene)
-    return scene, jax.tree.map(np.asarray, ref), mp.simulate(scene, CONFIG, P, key,
-                                                             predictor_config=PCFG)
+    n = int(round(float(scene.T) / mujoco_plant.TIMESTEP))
+    ref = jax.jit(lambda s: closed_loop.simulate(s, CONFIG, P, key, predictor_config=PCFG,
+                                                 plant_substeps=n))(scene)
+    run = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)
+    return scene, jax.tree.map(np.asarray, ref), run
 
 
 def test_rectangle_with_the_mujoco_plant_tracks_the_builtin_plant(rectangle_runs):
@@ -139,11 +139,11 @@ def test_replaying_the_builtin_voltages_in_mujoco_gives_its_path(rectangle_runs)
     """Open loop, the plants alone: the built-in run's voltages, held over each period in
     MuJoCo, reproduce its states over all 40 periods."""
     _, ref, _ = rectangle_runs
-    model, data = mp.load(P)
-    mp.set_state(data, np.concatenate([ref.q[0], ref.qd[0]]))
-    n = int(round(0.5 / mp.TIMESTEP))
+    model, data = mujoco_plant.load(P)
+    mujoco_plant.set_state(data, np.concatenate([ref.q[0], ref.qd[0]]))
+    n = int(round(0.5 / mujoco_plant.TIMESTEP))
     for k in range(len(ref.t)):
-        np.testing.assert_allclose(mp.get_state(data), np.concatenate([ref.q[k], ref.qd[k]]),
-                                   rtol=0, atol=1e-9)
+        np.testing.assert_allclose(mujoco_plant.get_state(data),
+                                   np.concatenate([ref.q[k], ref.qd[k]]), rtol=0, atol=1e-9)
         data.ctrl[:] = ref.V[k]
         mujoco.mj_step(model, data, nstep=n)

@@ -1,23 +1,19 @@
-"""Closed-loop sensitivities against central finite differences, and weight tuning.
+"""Closed-loop sensitivities (jaxnmpc/sensitivity.py) against central finite differences.
 
-Both share two compiled executables (the batched objective and its gradient over a batch of
-one 2-s scene): tuning and the finite differences reuse what the sensitivity compiled.
+Two compiled executables (the batched objective and its gradient over a batch of one 2-s scene)
+serve every test here and tests/test_tune.py, which runs in this file's test worker.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import DERIVATIVE_CONFIG as CONFIG
+from helpers import DERIVATIVE_PREDICTOR as PCFG
+from helpers import P
 
-from jaxnmpc import nmpc, predictor, scenarios
-from jaxnmpc import sensitivity as se
-from jaxnmpc.params import ArmParams
-from jaxnmpc.tune import tune
+from jaxnmpc import scenarios, sensitivity
 
-P = ArmParams.paper()
-# a converged solve: finite differences see the solution, not an iteration budget's rounding
-CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14)
-PCFG = predictor.PredictorConfig(window=10)
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)
 EQ9 = jnp.asarray(scenarios.EQ9)
@@ -25,17 +21,17 @@ EQ9 = jnp.asarray(scenarios.EQ9)
 
 @pytest.fixture(scope="module")
 def gradient():
-    return se.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=se.GROUPS,
-                          obstacle_params=EQ9, predictor_config=PCFG)
+    return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=sensitivity.GROUPS,
+                                   obstacle_params=EQ9, predictor_config=PCFG)
 
 
 def objective(theta=None, q0=None, obstacle=None):
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], SCENE)
     if q0 is not None:
         one = one.replace(q0=q0[None])
-    return float(se.evaluate(one, CONFIG, P, KEY, "safe_tracking", theta=theta,
-                             obstacle=(EQ9 if obstacle is None else obstacle)[None],
-                             phase=jnp.zeros(1), predictor_config=PCFG)[0])
+    return float(sensitivity.evaluate(one, CONFIG, P, KEY, "safe_tracking", theta=theta,
+                                      obstacle=(EQ9 if obstacle is None else obstacle)[None],
+                                      phase=jnp.zeros(1), predictor_config=PCFG)[0])
 
 
 def directional_fd(move, h=1e-4):
@@ -65,7 +61,7 @@ def test_gradient_matches_central_differences(gradient, group):
     sum_i dJ/dp_i p_i s_i against the central difference, to 1e-3 relative."""
     J, rows = gradient
     rng = np.random.default_rng(len(group))
-    base = se.shared_theta(CONFIG, P)
+    base = sensitivity.shared_theta(CONFIG, P)
     if group in ("plant", "model"):
         cases = {f"{group}.{k}": fields for k, fields in PARAM_GROUPS.items()}
     elif group == "obstacle":
@@ -103,23 +99,10 @@ def test_gradient_matches_central_differences(gradient, group):
         assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10, (label, analytic, fd)
 
 
-def test_tune_takes_a_descent_step_and_reports_baselines():
-    train = scenarios.random_scenes(0, 1, duration=2.0)
-    held_out = scenarios.random_scenes(1, 1, duration=2.0)
-    out = tune(train, held_out, CONFIG, P, KEY, steps=1, learning_rate=0.05,
-               grid=(np.array([0.5, 2.0]), np.array([0.05])), predictor_config=PCFG)
-    h = out["history"]
-    assert h[1]["train"] < h[0]["train"]
-    assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
-    for k in ("tuned", "preset", "grid_best"):
-        assert np.isfinite(out[k]["held_out"])
-    assert out["grid_best"]["Q"] in (0.5, 2.0)
-
-
 def test_bad_names_are_reported():
     with pytest.raises(ValueError, match="wrt"):
-        se.sensitivity(SCENE, CONFIG, P, KEY, wrt=("mass",))
+        sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("mass",))
     with pytest.raises(ValueError, match="objective"):
-        se.sensitivity(SCENE, CONFIG, P, KEY, objective="speed")
+        sensitivity.sensitivity(SCENE, CONFIG, P, KEY, objective="speed")
     with pytest.raises(ValueError, match="obstacle_params"):
-        se.sensitivity(SCENE, CONFIG, P, KEY, wrt=("obstacle",))
+        sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("obstacle",))

@@ -6,8 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from helpers import gradient_check
 
-from jaxnmpc import geometry as geo
-from jaxnmpc import nmpc
+from jaxnmpc import geometry, nmpc
 from jaxnmpc.bench.problems import random_problem as instance
 
 
@@ -15,7 +14,7 @@ def test_unrolled_gradient_matches_finite_differences():
     config = nmpc.NMPCConfig.soft_only(iterations=3, qp_iterations=8,
                                        differentiation="unrolled")
     x0, d, _ = instance(4)
-    sphere = geo.Obstacles.create([geo.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)], [])
+    sphere = geometry.Obstacles.create([geometry.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)], [])
     o = sphere.replace(spheres=sphere.spheres.replace(
         center=jnp.broadcast_to(jnp.array([0.5, 0.0, -0.1]), (5, 1, 3))))
     gradient_check(config, x0, d, o, rtol=1e-4)

@@ -22,8 +22,7 @@ from helpers import (
     synthetic_trace,
 )
 
-from jaxnmpc import nmpc
-from jaxnmpc import sweep as sw
+from jaxnmpc import nmpc, sweep
 from jaxnmpc.nmpc import NMPCConfig
 
 
@@ -33,7 +32,7 @@ def sim():
 
 
 OFFSETS = (0.15, -0.15, 0.25, 0.3, -0.25)  # five: not a multiple of four devices
-GRID = sw.grid(Q=[0.5, 2.0, 4.0, 6.0, 8.0], R=[0.2])  # the same axes, so the same program
+GRID = sweep.grid(Q=[0.5, 2.0, 4.0, 6.0, 8.0], R=[0.2])  # the same axes, so the same program
 KEY = jax.random.PRNGKey(1)
 
 
@@ -48,10 +47,10 @@ def batched_runs(devices=None):
     """A Monte-Carlo batch of the five scenes, then a five-point sweep of the first one."""
     _, batch = five_scenes()
     weights = {"Q": np.full(5, 1.0), "R": np.full(5, 0.05)}
-    mc = sw.monte_carlo(batch, LOOP_CONFIG, weights, params=P, key=KEY,
+    mc = sweep.monte_carlo(batch, LOOP_CONFIG, weights, params=P, key=KEY,
+                           predictor_config=LOOP_PREDICTOR, devices=devices)
+    swept = sweep.sweep(line_scene(OFFSETS[0]), LOOP_CONFIG, GRID, params=P, key=KEY,
                         predictor_config=LOOP_PREDICTOR, devices=devices)
-    swept = sw.sweep(line_scene(OFFSETS[0]), LOOP_CONFIG, GRID, params=P, key=KEY,
-                     predictor_config=LOOP_PREDICTOR, devices=devices)
     return mc, swept
 
 
@@ -77,7 +76,7 @@ def test_sweep_points_equal_single_runs_and_reuse_the_executable(sim, batched):
                                        d_safe=0.02)
         single = sim(line_scene(OFFSETS[0]), config, KEY, CLEAN)
         np.testing.assert_allclose(traces.q[i], single.q, atol=1e-6)
-    rows = sw.table(traces, LOOP_CONFIG, "path", GRID)
+    rows = sweep.table(traces, LOOP_CONFIG, "path", GRID)
     assert [r["Q"] for r in rows] == [0.5, 2.0, 4.0, 6.0, 8.0]
     assert all(np.isfinite(r["min_clearance_m"]) for r in rows)
 
@@ -118,20 +117,20 @@ def test_sharded_over_four_devices_equals_one_device(batched):
 
 def test_bad_grid_names_the_axis():
     with pytest.raises(ValueError, match="unknown axis 'q'"):
-        sw.check_grid({"q": np.ones(2)})
+        sweep.check_grid({"q": np.ones(2)})
     with pytest.raises(ValueError, match="grid.mass_scale"):
-        sw.check_grid({"mass_scale": np.array([1.0, -1.0])})
+        sweep.check_grid({"mass_scale": np.array([1.0, -1.0])})
     with pytest.raises(ValueError, match="lengths"):
-        sw.check_grid({"Q": np.ones(2), "R": np.ones(3)})
+        sweep.check_grid({"Q": np.ones(2), "R": np.ones(3)})
 
 
 def test_sweep_table_of_short_traces_is_strict(tmp_path):
     traces = jax.tree.map(lambda *x: np.stack(x), synthetic_trace(1), synthetic_trace(1))
     points = {"Q": np.array([1.0, 2.0])}
-    rows = sw.table(traces, NMPCConfig.soft_only(), "path", points, T=0.5)
+    rows = sweep.table(traces, NMPCConfig.soft_only(), "path", points, T=0.5)
     assert [r["Q"] for r in rows] == [1.0, 2.0]
     assert all(r["rms_tracking_error_m"] is None and r["transient_s"] == 10.0 for r in rows)
-    sw.write_table(rows, tmp_path / "t", {"steps": 1})
+    sweep.write_table(rows, tmp_path / "t", {"steps": 1})
     finite_or_null(strict((tmp_path / "t.json").read_text()))
-    assert sw.pareto_front(np.array([np.nan, 1.0, 2.0]), np.array([5.0, 1.0, 2.0])).tolist() \
+    assert sweep.pareto_front(np.array([np.nan, 1.0, 2.0]), np.array([5.0, 1.0, 2.0])).tolist() \
         == [1, 2]  # a point without a tracking error is on no front

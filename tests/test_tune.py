@@ -1,0 +1,29 @@
+"""Weight tuning (jaxnmpc/tune.py): one Adam step lowers the training objective, and the tuned,
+preset and grid-best weights are all judged on held-out scenes. The settings are
+tests/test_sensitivity.py's (tests/helpers.py), and this file runs in that file's test worker
+(conftest.py), so that its compiled objective and gradient serve here too.
+"""
+
+import jax
+import numpy as np
+from helpers import DERIVATIVE_CONFIG as CONFIG
+from helpers import DERIVATIVE_PREDICTOR as PCFG
+from helpers import P
+
+from jaxnmpc import scenarios
+from jaxnmpc.tune import tune
+
+KEY = jax.random.PRNGKey(0)
+
+
+def test_tune_takes_a_descent_step_and_reports_baselines():
+    train = scenarios.random_scenes(0, 1, duration=2.0)
+    held_out = scenarios.random_scenes(1, 1, duration=2.0)
+    out = tune(train, held_out, CONFIG, P, KEY, steps=1, learning_rate=0.05,
+               grid=(np.array([0.5, 2.0]), np.array([0.05])), predictor_config=PCFG)
+    h = out["history"]
+    assert h[1]["train"] < h[0]["train"]
+    assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
+    for k in ("tuned", "preset", "grid_best"):
+        assert np.isfinite(out[k]["held_out"])
+    assert out["grid_best"]["Q"] in (0.5, 2.0)
