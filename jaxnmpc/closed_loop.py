@@ -153,13 +153,9 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
     key, k_meas = jax.random.split(key)
     z = measure(k_meas, scenario, k, meas)
     one_step = controller.one_step_predictions(ctl)
-    world = controller.World.from_scenario(scenario)
-    if tracked is None:
-        ctl, V, info = controller.step(ctl, x, z, world,
-                                       desired_horizon(scenario, k, ctl.config.Np))
-    else:
-        ctl, V, info = controller.step(ctl, x, z, world,
-                                       _horizon(scenario.desired, k, ctl.config.Np), tracked)
+    # a padded scene's static mode is "path", so it always passes its path: `tracked` picks
+    ctl, V, info = controller.step(ctl, x, z, controller.World.from_scenario(scenario),
+                                   desired_horizon(scenario, k, ctl.config.Np), tracked)
     return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info, tracked)
 
 

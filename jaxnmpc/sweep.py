@@ -81,10 +81,15 @@ def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
     return scenario, cfg, plant, meas
 
 
+def _item_point(config, params, measurement, item):
+    """apply_point for one batch item: its scene and every other key as the point."""
+    point = {k: v for k, v in item.items() if k != "scene"}
+    return apply_point(item["scene"], config, params, measurement, point)
+
+
 def _run(shared, item) -> closed_loop.Trace:
     config, params, key, pcfg, measurement = shared
-    point = {k: v for k, v in item.items() if k != "scene"}
-    scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
+    scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
     return closed_loop.simulate(scenario, cfg, params, key, plant_params=plant,
                                 predictor_config=pcfg, measurement=meas)
 
@@ -92,8 +97,7 @@ def _run(shared, item) -> closed_loop.Trace:
 def _run_padded(shared, item) -> closed_loop.Trace:
     *rest, tracked, steps = shared  # the mode and step count shared: real branches under vmap
     config, params, key, pcfg, measurement = rest
-    point = {k: v for k, v in item.items() if k != "scene"}
-    scenario, cfg, plant, meas = apply_point(item["scene"], config, params, measurement, point)
+    scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
     padded = closed_loop.Padded(scenario, tracked, steps)
     return closed_loop.simulate_padded(padded, cfg, params, key, plant_params=plant,
                                        predictor_config=pcfg, measurement=meas)
