@@ -207,9 +207,18 @@ def cmd_sweep(args):
         studies.horizons(args.out, args.scenario, args.pairs, args.duration, log=_log)
 
 
+def _precision(args) -> None:
+    """The commands that differentiate run in float64 unless asked otherwise: the float32 loop
+    is piecewise at the scale of a finite-difference step (docs/sensitivity.md)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", args.precision == "float64")
+
+
 def cmd_sensitivity(args):
     from jaxnmpc import studies
 
+    _precision(args)
     studies.sensitivity(args.out, args.scenario, args.duration, args.objective, log=_log)
 
 
@@ -224,6 +233,7 @@ def cmd_tune(args):
     from jaxnmpc import studies
 
     _distributed(args)
+    _precision(args)
     studies.tune(args.out, args.train, args.held_out, args.duration, args.steps,
                  args.learning_rate, log=_log)
 
@@ -300,12 +310,18 @@ def _add_sweep(sub) -> None:
     swp.set_defaults(func=cmd_sweep)
 
 
+def _precision_flag(parser) -> None:
+    parser.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                        help="floating point of the differentiated loop (default float64)")
+
+
 def _add_sensitivity(sub) -> None:
     sen = sub.add_parser("sensitivity", help="closed-loop derivatives and elasticities")
     sen.add_argument("--scenario", choices=("rectangle", "moving_target"), default="rectangle")
     sen.add_argument("--objective", default="tracking",
                      choices=("tracking", "soft_min_clearance", "effort", "safe_tracking"))
     sen.add_argument("--duration", type=_duration, default=20.0)
+    _precision_flag(sen)
     sen.add_argument("--out", type=_out_dir, default=Path("out"))
     sen.set_defaults(func=cmd_sensitivity)
 
@@ -328,6 +344,7 @@ def _add_tune(sub) -> None:
     tun.add_argument("--duration", type=_duration, default=20.0)
     tun.add_argument("--steps", type=_positive(int), default=10)
     tun.add_argument("--learning-rate", type=_positive(float), default=0.15)
+    _precision_flag(tun)
     _distributed_flags(tun)
     tun.add_argument("--out", type=_out_dir, default=Path("out"))
     tun.set_defaults(func=cmd_tune)

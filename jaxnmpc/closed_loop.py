@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import controller, dynamics, nmpc, predictor
+from jaxnmpc import controller, dynamics, nmpc, predictor, solver
 from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics, manipulability
@@ -63,10 +63,20 @@ class Trace(NamedTuple):
     cost: jax.Array  # (K,) NMPC cost at the solution
     violation: jax.Array  # (K,) max predicted constraint violation
     iterations: jax.Array  # (K,) inner iterations used
-    converged: jax.Array  # (K,) bool
-    fallback: jax.Array  # (K,) bool
+    status: jax.Array  # (K,) int32 the solve's status (`solver.STATUS`)
     skipped: jax.Array  # (K, S + 1) cumulative missing measurements per object
     rejected: jax.Array  # (K, S + 1) cumulative outliers rejected per object
+
+
+    @property
+    def converged(self) -> jax.Array:
+        """(K,) bool: the solve ended at a recognised stationary point."""
+        return self.status == solver.CONVERGED
+
+    @property
+    def fallback(self) -> jax.Array:
+        """(K,) bool: the solve fell back on the shifted previous plan."""
+        return self.status == solver.FALLBACK
 
 
 class LoopState(NamedTuple):
@@ -134,7 +144,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
             one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),
         manipulability=manipulability(params, q), cost=result.cost,
         violation=result.violation, iterations=result.iterations,
-        converged=result.converged, fallback=result.fallback,
+        status=result.status,
         skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
         rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
 

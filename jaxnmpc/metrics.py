@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxnmpc import solver
 from jaxnmpc.closed_loop import Trace
 from jaxnmpc.nmpc import NMPCConfig
 
@@ -94,6 +95,9 @@ def summary(trace: Trace, config: NMPCConfig, mode: str, transient: float = 10.0
         "min_manipulability": finite_or_none(np.min(trace.manipulability)),
         "fallback_steps": int(np.sum(trace.fallback)),
         "converged_fraction": float(np.mean(trace.converged)),
+        "unconverged_steps": int(np.sum(np.asarray(trace.status) == solver.RUNNING)),
+        "infeasible_steps": int(np.sum(np.asarray(trace.status) == solver.INFEASIBLE)),
+        "mean_iterations": float(np.mean(trace.iterations)),
         "max_predicted_violation": finite_or_none(np.max(trace.violation)),
         "nonfinite_steps": int(np.sum(~finite)),
     }

@@ -23,6 +23,7 @@ from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 DIFFERENTIATION = ("implicit", "unrolled")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
+CONSTRAINTS = 9  # per horizon step: 8 velocity bounds (8) and the clearance bound
 
 
 @pytree_dataclass
@@ -32,8 +33,9 @@ class NMPCConfig:
 
     Attributes:
       Np, Nc: prediction and control horizons (N_c <= N_p); moves beyond N_c repeat the last.
-      iterations: SQP iterations (linearisations of the model) at most; 1 with a warm start is
-        the real-time iteration (RTI). A converged solve skips the rest (no-ops under vmap).
+      iterations: SQP steps at most (each one linearisation and one QP, after the first pair
+        at the warm start); 1 with a warm start is the real-time iteration (RTI). A solve stops
+        at the first recognised stationary point (under vmap, at the batch's slowest).
       qp_iterations: interior-point iterations of each QP subproblem (jaxnmpc/qp.py).
       substeps: RK4 substeps of the prediction model per sampling period.
       differentiation: how derivatives pass through `solve`: "implicit" (the implicit-function
@@ -54,8 +56,9 @@ class NMPCConfig:
       merit_penalty: price of the scaled constraint violation in the l1 merit function and the
         elastic QP, relative to Q + R + terminal_weight + move_weight (it must exceed every
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
-      tol: convergence tolerance: on the merit decrease the QP predicts, relative to the merit,
-        and on the scaled constraint violation (`constraint_scale`).
+      tol: convergence tolerance: a solve has converged when its next SQP step moves no
+        voltage by more than tol half voltage ranges (or would decrease the merit by less than
+        one ulp) and the scaled constraint violation (`constraint_scale`) is below tol.
       prediction_margin: 1.0 grows each predicted sphere at step j by its predictor's measured
         error e_j (so the bound reads D_o >= d_safe + e_j for that sphere), 0.0 does not;
         traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
@@ -87,7 +90,7 @@ class NMPCConfig:
     clearance_temperature: jax.Array = 0.005
     dp_smoothing: jax.Array = 1e-3
     merit_penalty: jax.Array = 10.0
-    tol: jax.Array = 1e-6
+    tol: jax.Array = 1e-4
     prediction_margin: jax.Array = 0.0
     margin_cap: jax.Array = 0.05
 
@@ -185,13 +188,13 @@ def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) ->
     return Prediction(states, tip, dp, do)
 
 
-def _track(config: NMPCConfig, dp):
+def track_term(config: NMPCConfig, dp):
     """The normalised tracking term of eq. (5), elementwise."""
     return (jnp.exp(dp) - jnp.exp(config.dp_min)) / (
         jnp.exp(config.dp_max) - jnp.exp(config.dp_min))
 
 
-def _avoid(config: NMPCConfig, do):
+def avoid_term(config: NMPCConfig, do):
     """The normalised obstacle term of eq. (5), elementwise."""
     return (jnp.exp(-do) - jnp.exp(-config.do_max)) / (
         jnp.exp(-config.do_min) - jnp.exp(-config.do_max))
@@ -217,7 +220,7 @@ def prediction_cost(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     """Eq. (5) (plus the optional move-suppression and terminal terms) of a prediction made with
     the moves U (Nc, 4); scalar."""
     weights = step_weights(config, pred.dp.dtype)
-    return (jnp.sum(weights * _track(config, pred.dp) + config.R * _avoid(config, pred.do))
+    return (jnp.sum(weights * track_term(config, pred.dp) + config.R * avoid_term(config, pred.do))
             + move_cost(config, U))
 
 

@@ -1,28 +1,37 @@
 """The solver of the NMPC problem (`jaxnmpc.nmpc`): SQP with generalised Gauss-Newton steps on
-forward sensitivities, an interior-point QP (`jaxnmpc.qp`) and an l1-merit line search.
+forward sensitivities, an interior-point QP (`jaxnmpc.qp`) and Levenberg-Marquardt control of
+the step.
 
-`solve` is one pure function of arrays: it jits, vmaps across scenarios and differentiates (by
-the implicit-function theorem at the KKT point, or through the unrolled iterations). Design and
+`solve` is `_init`, one loop of `_iterate`, `_finish` (the shape of MuJoCo MJX's solver): one
+pure function of arrays that jits, vmaps across scenarios and differentiates (by the
+implicit-function theorem at the KKT point, or through the unrolled iterations). Design and
 measured choices: docs/nmpc.md.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxnmpc import nmpc, qp
-from jaxnmpc.geometry import Obstacles
+from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.nmpc import NMPCConfig, Prediction
 from jaxnmpc.params import ArmParams
 
-# Each iteration linearises the model once with forward sensitivities (8 tangents, one per
-# voltage), builds the generalised Gauss-Newton QP (exact curvature of the outer functions of
-# eq. (5), in tip and D_o space, which is positive semidefinite, chained through the Jacobians)
-# with the constraints linearised, solves it by interior point and takes a step by an l1-merit
-# line search over two trial lengths.
+# Each iteration tries the last QP's step: one forward pass with forward sensitivities in the 8
+# voltages at the trial point gives both its merit (accept or reject) and, if accepted, the next
+# linearisation; then the QP is solved at the (new or kept) point, and its step decides whether
+# the solve is done. One linearisation and one QP per iteration, no separate line-search passes.
+
+# SolveResult.status
+RUNNING = 0  # the iteration budget ran out before the step fell below tol
+CONVERGED = 1  # a stationary point: the next SQP step is below tol, the violation below tol
+INFEASIBLE = 2  # a stationary point of the elastic problem at the largest penalty, violated
+FALLBACK = 3  # non-finite input or result: U is the shifted warm start
+STATUS = ("running", "converged", "infeasible", "fallback")
 
 
 class SolveResult(NamedTuple):
@@ -30,21 +39,38 @@ class SolveResult(NamedTuple):
     cost: jax.Array  # () cost (5) (plus the optional terms) at U
     violation: jax.Array  # () max constraint violation at U (rad/s or m)
     multipliers: jax.Array  # (Np, 9) velocity (8) and clearance (1) multipliers of c <= 0
-    step_norm: jax.Array  # () max |QP step| of the last iteration, in half voltage ranges
-    iterations: jax.Array  # () int32 SQP iterations (linearisations) made
-    converged: jax.Array  # () bool: predicted relative decrease and scaled violation <= tol
-    fallback: jax.Array  # () bool: non-finite input or result, U is the shifted warm start
+    step_norm: jax.Array  # () max |SQP step| at U, in half voltage ranges
+    iterations: jax.Array  # () int32 SQP steps tried (each one linearisation and one QP)
+    status: jax.Array  # () int32, one of RUNNING, CONVERGED, INFEASIBLE, FALLBACK
+
+    @property
+    def converged(self) -> jax.Array:
+        """() bool: ended at a recognised stationary point of the constrained problem."""
+        return self.status == CONVERGED
+
+    @property
+    def fallback(self) -> jax.Array:
+        """() bool: non-finite input or result; U is the shifted warm start."""
+        return self.status == FALLBACK
 
 
-STEP_LENGTHS = (1.0, 0.25)  # trial step lengths of the line search, one forward pass each
 ARMIJO = 1e-4  # fraction of the model's predicted merit decrease that a step must achieve
-DAMPING_GROWTH = 4.0  # Levenberg damping factor after a poor model (divided after a good one)
-DAMPING_MIN = 1e-3  # the damping set by the first poor model, relative to the QP's diagonal
+# a step is also accepted when the merit rises by at most this many ulps of the merit: in
+# float32 the merit cannot see a step along the cost's flat directions (condition ~1e6 here),
+# but the gradient that chose the step can
+MERIT_ULPS = 8.0
+DAMPING_GROWTH = 4.0  # Levenberg damping factor after a poor model or a rejected step
+DAMPING_SHRINK = 16.0  # its divisor after a good model
+# the QP's predicted decrease below this many ulps of the merit: nothing measurable is left
+DECREASE_ULPS = 16.0
+DAMPING_MIN = 0.25  # the damping set by the first poor model, relative to the QP's diagonal
+DAMPING_TRUSTED = 1.0  # a step below tol certifies stationarity only under at most this damping
 GOOD_MODEL, POOR_MODEL = 0.75, 0.25  # actual / predicted merit decrease that lowers, raises it
 RIDGE = 1e-9  # added to the QP's diagonal, relative to its largest entry: a positive definite H
 PENALTY_GROWTH = 10.0  # the l1 price's growth after a QP that kept a violation
 PENALTY_MAX = 1e4  # its cap, relative to the first price (an infeasible QP keeps raising it)
 SNAP = 1e-5  # voltages this close to a bound (in half voltage ranges) are put on it
+SINGULAR_KKT = 1e-6  # Levenberg term of a singular implicit-derivative system, relative
 ACTIVE_MULTIPLIER = 1e-6  # a constraint counts as active for the derivative above this [scaled]
 
 
@@ -56,146 +82,243 @@ class Problem(NamedTuple):
     obstacles: Obstacles  # sphere centres (Np, S, 3), radii (S,) or (Np, S)
 
 
+class _Scales(NamedTuple):
+    """Loop-invariant units and bounds, tiled to the flat decision vector once per solve."""
+
+    voltage: jax.Array  # (n,) half the voltage range [V]: u = U / voltage
+    constraint: jax.Array  # (m,) the natural unit of each constraint (rad/s, m)
+    lo: jax.Array  # (Nc, 4) voltage bounds [V]
+    hi: jax.Array  # (Nc, 4)
+    penalty: jax.Array  # () the first l1 price of one unit of scaled violation
+
+
 class _Linearisation(NamedTuple):
-    c: jax.Array  # (Np, 9) constraints at U
-    merit: jax.Array  # () l1 merit at U
+    cost: jax.Array  # () cost at U
+    c: jax.Array  # (m,) constraints at U, m = Np * nmpc.CONSTRAINTS
     grad: jax.Array  # (n,) gradient of the cost, n = Nc * 4, in scaled voltages
     hess: jax.Array  # (n, n) Gauss-Newton Hessian of the cost, in scaled voltages
-    jac_c: jax.Array  # (Np * 9, n) constraint Jacobian, in scaled voltages
+    jac_c: jax.Array  # (m, n) constraint Jacobian, in scaled voltages
 
 
-class _SQPState(NamedTuple):
+class _Step(NamedTuple):
+    """The QP's answer at the current iterate."""
+
+    x: jax.Array  # (n,) step in scaled voltages
+    z: jax.Array  # (m,) multipliers of c <= 0
+    decrease: jax.Array  # () the merit decrease the QP's model predicts, >= 0
+    elastic: jax.Array  # () bool: the QP kept a violation it could remove at a higher price
+
+
+class _Context(NamedTuple):
     U: jax.Array  # (Nc, 4) iterate [V]
-    multipliers: jax.Array  # (Np, 9) of the last QP, for c <= 0 [cost per unit of c]
+    lin: _Linearisation  # the model at U
+    step: _Step  # the QP at U under `damping` and `penalty`
     damping: jax.Array  # () Levenberg damping of the QP, relative to its diagonal
     penalty: jax.Array  # () l1 price of one unit of scaled violation (merit and elastic QP)
-    step_norm: jax.Array  # () max |step| of the last QP, in half voltage ranges
-    iterations: jax.Array  # () int32 linearisations made
-    done: jax.Array  # () bool: converged, the remaining iterations are no-ops
+    iterations: jax.Array  # () int32 steps tried
+    status: jax.Array  # () int32: RUNNING until a stationary point is recognised
 
 
-def _penalty(config: NMPCConfig) -> jax.Array:
-    """() the first price of one unit of scaled violation: `merit_penalty` times the sum of the
-    cost's weights, so that it scales with the multipliers when the weights are swept."""
-    return config.merit_penalty * (config.Q + config.R + config.terminal_weight
-                                   + config.move_weight)
+def _scales(config: NMPCConfig, dtype) -> _Scales:
+    return _Scales(
+        voltage=jnp.tile(nmpc.voltage_scale(config), config.Nc).astype(dtype),
+        constraint=jnp.tile(nmpc.constraint_scale(config), config.Np).astype(dtype),
+        lo=jnp.broadcast_to(config.v_min, (config.Nc, 4)).astype(dtype),
+        hi=jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype),
+        # merit_penalty times the sum of the cost's weights: the price then follows the
+        # multipliers when the weights are swept
+        penalty=(config.merit_penalty * (config.Q + config.R + config.terminal_weight
+                                         + config.move_weight)).astype(dtype))
 
 
-def _merit(config: NMPCConfig, pred: Prediction, U, penalty) -> jax.Array:
+def _predict(config: NMPCConfig, params: ArmParams, U, problem: Problem) -> Prediction:
+    return nmpc.predict(config, params, U, x0=problem.x0, desired=problem.desired,
+                        obstacles=problem.obstacles)
+
+
+def _violation(lin: _Linearisation, scales: _Scales) -> jax.Array:
+    """(m,) the scaled violation of each constraint, >= 0."""
+    return jnp.maximum(lin.c / scales.constraint, 0.0)
+
+
+def _merit(lin: _Linearisation, scales: _Scales, penalty) -> jax.Array:
     """The exact l1 merit: cost plus the penalty times the scaled constraint violation."""
-    c = nmpc.constraints(config, pred) / nmpc.constraint_scale(config)[None, :]
-    return nmpc.prediction_cost(config, pred, U) + penalty * jnp.sum(jnp.maximum(c, 0.0))
+    return lin.cost + penalty * jnp.sum(_violation(lin, scales))
+
+
+def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
+    """Gradient and GGN curvature of the cost in the tip (Np, 3) and D_o (Np,) spaces, from the
+    derivatives of eq. (5)'s elementwise terms (`nmpc.track_term`, `nmpc.avoid_term`).
+
+    The tracking term tau(D_p) of each step is a cone in the tip error e: its exact curvature
+    along e is tiny, so a Newton step overshoots by ~1 m. Its model instead majorises
+    S = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least squares
+    does), curvature tau'/S on every axis plus tau'' along e: a step then lands on the target.
+    The obstacle term is convex in D_o: its curvature is exact.
+    """
+    weights = nmpc.step_weights(config, pred.dp.dtype)
+    track = lambda dp: nmpc.track_term(config, dp)  # noqa: E731
+    avoid = lambda do: nmpc.avoid_term(config, do)  # noqa: E731
+    d1 = jax.vmap(jax.grad(track))(pred.dp) * weights
+    d2 = jax.vmap(jax.grad(jax.grad(track)))(pred.dp) * weights
+    e = pred.tip - desired
+    S = jnp.sqrt(jnp.sum(e * e, axis=1) + config.dp_smoothing**2)  # (Np,)
+    g_tip = (d1 / S)[:, None] * e
+    eye = jnp.eye(3, dtype=e.dtype)[None]
+    h_tip = (d1 / S)[:, None, None] * eye + (d2 / S**2)[:, None, None] * (
+        e[:, :, None] * e[:, None, :])  # (Np, 3, 3), positive definite
+    g_do = config.R * jax.vmap(jax.grad(avoid))(pred.do)
+    h_do = config.R * jax.vmap(jax.grad(jax.grad(avoid)))(pred.do)
+    return g_tip, h_tip, g_do, h_do
+
+
+def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction, d_q,
+                         problem: Problem, lam) -> jax.Array:
+    """(n, n) the curvature of D_o in the joints that the GGN model omits, weighted by its
+    coefficient in the Lagrangian: R avoid'(D_o) from the cost and -lam from the bound."""
+    hq = jax.vmap(lambda q, j: jax.jacfwd(jax.jacfwd(lambda q: soft_clearance(
+        params, q, nmpc.obstacles_at(problem.obstacles, j), config.clearance_temperature)))(q))(
+        pred.states[:, :4], jnp.arange(config.Np))  # (Np, 4, 4)
+    w = (config.R * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do)
+         - jnp.where(config.clearance_constraint > 0, lam.reshape(config.Np, -1)[:, -1], 0.0))
+    return jnp.einsum("kja,j,jab,ljb->kl", d_q, w, hq, d_q)
 
 
 def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
-               penalty) -> _Linearisation:
-    """One forward pass with forward sensitivities in all n voltages, and the GGN model."""
+               scales: _Scales, lam) -> _Linearisation:
+    """One forward pass with forward sensitivities in all n voltages, and the model: the GGN
+    Hessian of the cost plus the curvature of D_o in the joints, weighted by its coefficient in
+    the Lagrangian with the multipliers lam (m,) of the last QP.
+
+    Without that curvature the model misses what bends the arm round an obstacle: along an
+    active clearance bound the GGN steps converged linearly (docs/nmpc.md)."""
     n = U.size
-    vs = jnp.tile(nmpc.voltage_scale(config), config.Nc)
 
     def outputs(U):
-        pred = nmpc.predict(config, params, U, *problem)
+        pred = _predict(config, params, U, problem)
         c = nmpc.constraints(config, pred)
-        return (pred.tip, pred.do, c), (pred, c)
+        return (pred.tip, pred.do, c, pred.states[:, :4]), (pred, c)
 
     # jacfwd, not a hand-written vmap of jvp: measured 2x faster here at B = 1
-    (d_tip, d_do, d_c), (pred, c) = jax.jacfwd(outputs, has_aux=True)(U)
-    # (n, ...) sensitivities to the scaled voltages u = U / vs
+    (d_tip, d_do, d_c, d_q), (pred, c) = jax.jacfwd(outputs, has_aux=True)(U)
+    # (n, ...) sensitivities to the scaled voltages u = U / voltage
     to_scaled = lambda d: jnp.moveaxis(  # noqa: E731
-        d.reshape(*d.shape[:-2], n) * vs.reshape((1,) * (d.ndim - 2) + (n,)), -1, 0)
-    d_tip, d_do, dc = to_scaled(d_tip), to_scaled(d_do), to_scaled(d_c)
-    # The tracking term tau(D_p) of each step is a cone in the tip error e: its exact curvature
-    # along e is tiny, so a Newton step overshoots by ~1 m. Its model instead majorises
-    # S = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least squares
-    # does), curvature tau'/S on every axis plus tau'' along e: a step then lands on the target.
-    weights = nmpc.step_weights(config, U.dtype)
-    e = pred.tip - problem.desired
-    S = jnp.sqrt(jnp.sum(e * e, axis=1) + config.dp_smoothing**2)  # (Np,)
-    slope = weights * jnp.exp(pred.dp) / (jnp.exp(config.dp_max) - jnp.exp(config.dp_min))
-    g_tip = (slope / S)[:, None] * e  # (Np, 3)
-    eye = jnp.eye(3, dtype=U.dtype)[None]
-    h_tip = (slope / S)[:, None, None] * eye + (slope / S**2)[:, None, None] * (
-        e[:, :, None] * e[:, None, :])  # (Np, 3, 3), positive definite
-    g_do = -config.R * jnp.exp(-pred.do) / (jnp.exp(-config.do_min) - jnp.exp(-config.do_max))
-    h_do = -g_do  # the obstacle term is convex in D_o
-    move = lambda u: nmpc.move_cost(config, (u * vs).reshape(U.shape))  # noqa: E731
-    u0 = U.reshape(-1) / vs
-    grad = (jnp.einsum("kjd,jd->k", d_tip, g_tip) + d_do @ g_do
-            + jax.grad(move)(u0))
+        d.reshape(*d.shape[:-2], n) * scales.voltage.reshape((1,) * (d.ndim - 2) + (n,)), -1, 0)
+    d_tip, d_do, d_c, d_q = to_scaled(d_tip), to_scaled(d_do), to_scaled(d_c), to_scaled(d_q)
+    g_tip, h_tip, g_do, h_do = _outer_curvature(config, pred, problem.desired)
+    move = lambda u: nmpc.move_cost(config, (u * scales.voltage).reshape(U.shape))  # noqa: E731
+    u0 = U.reshape(-1) / scales.voltage
+    grad = (jnp.einsum("kjd,jd->k", d_tip, g_tip) + d_do @ g_do + jax.grad(move)(u0))
     hess = (jnp.einsum("kjd,jde,lje->kl", d_tip, h_tip, d_tip)
             + jnp.einsum("kj,j,lj->kl", d_do, h_do, d_do) + jax.hessian(move)(u0))
-    return _Linearisation(c=c, merit=_merit(config, pred, U, penalty), grad=grad,
-                          hess=0.5 * (hess + hess.T), jac_c=dc.reshape(n, -1).T)
+    # with the clearance's own curvature where that keeps the model positive definite
+    full = hess + _clearance_curvature(config, params, pred, d_q, problem, lam)
+    full = 0.5 * (full + full.T)
+    ridge = RIDGE * jnp.max(jnp.diag(hess)) * jnp.eye(n, dtype=hess.dtype)
+    hess = jnp.where(_all_finite(jnp.linalg.cholesky(full + ridge)), full, hess)
+    return _Linearisation(cost=nmpc.prediction_cost(config, pred, U), c=c.reshape(-1),
+                          grad=grad, hess=0.5 * (hess + hess.T), jac_c=d_c.reshape(n, -1).T)
 
 
-def _qp_step(config: NMPCConfig, U, lin: _Linearisation, damping, penalty):
+def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, damping,
+              penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
-    constraints with the merit's penalty. Returns (step (Nc, 4) [V], QP solution)."""
-    vs = jnp.tile(nmpc.voltage_scale(config), config.Nc)
+    constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
     u = U.reshape(-1)
     diag = jnp.diag(lin.hess)
     H = lin.hess + jnp.diag(damping * diag + RIDGE * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
-    scale = jnp.tile(nmpc.constraint_scale(config), config.Np)
-    sol = qp.solve(H, lin.grad, lin.jac_c, -lin.c.reshape(-1),
-                   (jnp.tile(config.v_min, config.Nc) - u) / vs,
-                   (jnp.tile(config.v_max, config.Nc) - u) / vs,
-                   penalty / scale, config.qp_iterations)
-    return (sol.x * vs).reshape(U.shape), sol
-
-
-def _predicted_decrease(config: NMPCConfig, lin: _Linearisation, sol: qp.QPSolution, penalty):
-    """m(0) - m(x) >= 0 of the QP's l1 model of the merit (the step minimises it)."""
-    scale = jnp.tile(nmpc.constraint_scale(config), config.Np)
-    c = lin.c.reshape(-1)
-    model_violation = jnp.sum(jnp.maximum(c + lin.jac_c @ sol.x, 0.0) / scale)
+    sol = qp.solve(H, lin.grad, lin.jac_c, -lin.c, (scales.lo.reshape(-1) - u) / scales.voltage,
+                   (scales.hi.reshape(-1) - u) / scales.voltage, penalty / scales.constraint,
+                   config.qp_iterations)
+    model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
-    return (penalty * (jnp.sum(jnp.maximum(c, 0.0) / scale) - model_violation)
-            - quad)
+    decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad
+    return _Step(x=sol.x, z=sol.z, decrease=jnp.maximum(decrease, 0.0),
+                 elastic=jnp.max(sol.t / scales.constraint) > config.tol)
 
 
-def _sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem,
-                   state: _SQPState) -> _SQPState:
-    """Linearise at U, solve the QP, take the longest trial step that decreases the merit."""
-    lo, hi = _box(config, state.U.dtype)
-    lin = _linearise(config, params, state.U, problem, state.penalty)
-    step, sol = _qp_step(config, state.U, lin, state.damping, state.penalty)
-    decrease = jnp.maximum(_predicted_decrease(config, lin, sol, state.penalty), 0.0)
-    lengths = jnp.asarray(STEP_LENGTHS, state.U.dtype)
-    trials = jnp.clip(state.U[None] + lengths[:, None, None] * step[None], lo[None], hi[None])
-    merits = jax.vmap(lambda U: _merit(config, nmpc.predict(config, params, U, *problem), U,
-                                       state.penalty))(trials)
-    ok = jnp.isfinite(merits) & (merits <= lin.merit - ARMIJO * lengths * decrease)
-    # Levenberg-Marquardt control of the model's trust: the full step's actual against predicted
-    # merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U)
-    ratio = (lin.merit - merits[0]) / jnp.maximum(decrease, jnp.finfo(decrease.dtype).tiny)
-    damping = jnp.where(ratio > GOOD_MODEL, state.damping / DAMPING_GROWTH,
-                        jnp.where(ratio < POOR_MODEL, jnp.maximum(state.damping * DAMPING_GROWTH,
-                                                                  DAMPING_MIN), state.damping))
-    violation = jnp.max(jnp.maximum(lin.c / nmpc.constraint_scale(config)[None, :], 0.0))
-    # the QP kept a violation it could have removed only at a higher price: raise the price
-    elastic = jnp.max(sol.t / jnp.tile(nmpc.constraint_scale(config), config.Np)) > config.tol
-    penalty = jnp.where(elastic, jnp.minimum(PENALTY_GROWTH * state.penalty,
-                                             PENALTY_MAX * _penalty(config)), state.penalty)
-    return _SQPState(
-        U=jnp.where(jnp.any(ok), trials[jnp.argmax(ok)], state.U),
-        multipliers=sol.z.reshape(config.Np, 9), damping=damping, penalty=penalty,
-        step_norm=jnp.max(jnp.abs(sol.x)), iterations=state.iterations + 1,
-        done=(decrease <= config.tol * jnp.abs(lin.merit)) & (violation <= config.tol))
+def _status(config: NMPCConfig, lin: _Linearisation, step: _Step, scales: _Scales, damping,
+            penalty) -> jax.Array:
+    """CONVERGED when the QP's step is below tol (under a trusted damping) or its predicted
+    decrease below DECREASE_ULPS ulps of the merit, with the violation below tol; INFEASIBLE
+    when so but violated at the largest penalty; else RUNNING."""
+    merit = _merit(lin, scales, penalty)
+    small = (jnp.max(jnp.abs(step.x)) <= config.tol) & (damping <= DAMPING_TRUSTED)
+    resolution = DECREASE_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
+    stationary = small | (step.decrease <= resolution)
+    feasible = jnp.max(_violation(lin, scales)) <= config.tol
+    priced_out = penalty >= PENALTY_MAX * scales.penalty
+    return jnp.where(stationary & feasible, CONVERGED,
+                     jnp.where(stationary & priced_out, INFEASIBLE, RUNNING)).astype(jnp.int32)
 
 
-def _box(config: NMPCConfig, dtype):
-    lo = jnp.broadcast_to(config.v_min, (config.Nc, 4)).astype(dtype)
-    hi = jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype)
-    return lo, hi
+def _damped(ctx: _Context, ratio) -> jax.Array:
+    """Levenberg-Marquardt control of the model's trust by the step's actual over predicted
+    merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U)."""
+    return jnp.where(ratio > GOOD_MODEL, ctx.damping / DAMPING_SHRINK,
+                     jnp.where(ratio < POOR_MODEL,
+                               jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN),
+                               ctx.damping))
+
+
+def _priced(ctx: _Context, scales: _Scales) -> jax.Array:
+    """The l1 price, raised when the QP kept a violation it could have removed at a higher
+    one (capped: an infeasible problem would raise it for ever)."""
+    return jnp.where(ctx.step.elastic, jnp.minimum(PENALTY_GROWTH * ctx.penalty,
+                                                   PENALTY_MAX * scales.penalty), ctx.penalty)
+
+
+def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
+             ctx: _Context) -> _Context:
+    """Try the QP's step (one linearisation at the trial point), accept or reject it on the l1
+    merit, then solve the QP at the resulting iterate."""
+    merit = _merit(ctx.lin, scales, ctx.penalty)
+    trial = jnp.clip(ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape),
+                     scales.lo, scales.hi)
+    lin = _linearise(config, params, trial, problem, scales, ctx.step.z)
+    actual = merit - _merit(lin, scales, ctx.penalty)
+    noise = MERIT_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
+    accept = jnp.isfinite(actual) & (actual >= ARMIJO * ctx.step.decrease - noise)
+    # a decrease below the merit's resolution says nothing of the model: trust it
+    ratio = jnp.where(ctx.step.decrease > noise,
+                      actual / jnp.maximum(ctx.step.decrease, jnp.finfo(merit.dtype).tiny), 1.0)
+    damping = jnp.where(accept, _damped(ctx, ratio),
+                        jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN))
+    penalty = _priced(ctx, scales)
+    U = jnp.where(accept, trial, ctx.U)
+    lin = jax.tree.map(lambda new, old: jnp.where(accept, new, old), lin, ctx.lin)
+    step = _solve_qp(config, U, lin, scales, damping, penalty)
+    return _Context(U=U, lin=lin, step=step, damping=damping, penalty=penalty,
+                    iterations=ctx.iterations + 1,
+                    status=_status(config, lin, step, scales, damping, penalty))
+
+
+def _init(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
+          U0, lam0) -> _Context:
+    """The model and the QP at the warm start (moves U0 (Nc, 4), multipliers lam0 (Np, 9))."""
+    damping = jnp.zeros((), U0.dtype)
+    lin = _linearise(config, params, U0, problem, scales, lam0.reshape(-1))
+    step = _solve_qp(config, U0, lin, scales, damping, scales.penalty)
+    return _Context(U=U0, lin=lin, step=step, damping=damping, penalty=scales.penalty,
+                    iterations=jnp.zeros((), jnp.int32),
+                    status=_status(config, lin, step, scales, damping, scales.penalty))
 
 
 def _lagrangian(config: NMPCConfig, params: ArmParams, U, problem: Problem, lam) -> jax.Array:
-    pred = nmpc.predict(config, params, U, *problem)
+    pred = _predict(config, params, U, problem)
     return nmpc.prediction_cost(config, pred, U) + jnp.sum(lam * nmpc.constraints(config, pred))
 
 
+class _Data(NamedTuple):
+    """What the solution depends on, besides U and the multipliers."""
+
+    config: NMPCConfig
+    params: ArmParams
+    problem: Problem
+
+
 @jax.custom_jvp
-def _at_solution(U, lam, data):
+def _at_solution(U, lam, data: _Data):
     """The identity on a KKT point U; its derivative is the implicit-function theorem's.
 
     At the returned U the gradient of the Lagrangian L = cost + lam . c vanishes on the voltages
@@ -211,37 +334,59 @@ def _at_solution(U, lam, data):
 def _at_solution_jvp(primals, tangents):
     U, lam, data = primals
     _, _, ddata = tangents
-    config, params, problem = data
     n, m = U.size, lam.size
 
-    def c_of(data, U):
-        config, params, problem = data
-        return nmpc.constraints(config, nmpc.predict(config, params, U, *problem)).reshape(-1)
+    def c_of(data: _Data, U):
+        return nmpc.constraints(data.config, _predict(data.config, data.params, U,
+                                                      data.problem)).reshape(-1)
 
-    def grad_and_c(data):
-        config, params, problem = data
-        g = jax.grad(_lagrangian, argnums=2)(config, params, U, problem, lam)
+    def grad_and_c(data: _Data):
+        g = jax.grad(_lagrangian, argnums=2)(data.config, data.params, U, data.problem, lam)
         return g.reshape(-1), c_of(data, U)
 
     _, (dg, dc) = jax.jvp(grad_and_c, (data,), (ddata,))
-    H = jax.hessian(_lagrangian, argnums=2)(config, params, U, problem, lam).reshape(n, n)
+    H = jax.hessian(_lagrangian, argnums=2)(data.config, data.params, U, data.problem,
+                                            lam).reshape(n, n)
     J = jax.jacfwd(lambda U: c_of(data, U))(U).reshape(m, n)
-    lo, hi = _box(config, U.dtype)
+    scales = _scales(data.config, U.dtype)
     u = U.reshape(-1)
-    free = (u > lo.reshape(-1)) & (u < hi.reshape(-1))
-    scale = jnp.tile(nmpc.constraint_scale(config), config.Np)
-    active = lam.reshape(-1) * scale > ACTIVE_MULTIPLIER
-    tiny = jnp.finfo(U.dtype).eps * (1.0 + jnp.max(jnp.abs(H)))
-    K = jnp.block([
-        [jnp.where(free[:, None] & free[None, :], 0.5 * (H + H.T), 0.0)
-         + jnp.diag(jnp.where(free, 0.0, 1.0)),
-         jnp.where(active[None, :] & free[:, None], J.T, 0.0)],
-        [jnp.where(active[:, None] & free[None, :], J, 0.0),
-         jnp.diag(jnp.where(active, -tiny, 1.0))],
-    ])
+    free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
+    active = lam.reshape(-1) * scales.constraint > ACTIVE_MULTIPLIER
+    K = kkt_matrix(H, J, free, active)
     rhs = -jnp.concatenate([jnp.where(free, dg, 0.0), jnp.where(active, dc, 0.0)])
     dU = jnp.linalg.solve(K, rhs)[:n]
     return U, dU.reshape(U.shape)
+
+
+def kkt_matrix(H, J, free, active) -> jax.Array:
+    """(n + m, n + m) the implicit derivative's KKT matrix on the free voltages and the active
+    constraints (identity rows elsewhere), regularised where it is singular.
+
+    At a strict local minimum with independent active constraints the matrix is nonsingular;
+    at a degenerate point (dependent active rows, an indefinite reduced Hessian, a solve the
+    budget stopped short) it may not be, and its solve would be NaN, in reverse mode too (the
+    transposed solve runs on a zero cotangent). So it is tested in the primal, and a singular
+    one gets a Levenberg term, SINGULAR_KKT relative to its largest entry: a finite derivative
+    of a nearby well-posed problem.
+    """
+    H = jnp.where(jnp.isfinite(H), 0.5 * (H + H.T), 0.0)
+    J = jnp.where(jnp.isfinite(J), J, 0.0)
+    big = 1.0 + jnp.max(jnp.abs(H))
+    tiny = jnp.finfo(H.dtype).eps * big
+
+    def assemble(mu):
+        return jnp.block([
+            [jnp.where(free[:, None] & free[None, :], H, 0.0)
+             + jnp.diag(jnp.where(free, mu, 1.0)),
+             jnp.where(active[None, :] & free[:, None], J.T, 0.0)],
+            [jnp.where(active[:, None] & free[None, :], J, 0.0),
+             jnp.diag(jnp.where(active, -jnp.maximum(tiny, mu), 1.0))],
+        ])
+
+    K = assemble(0.0)
+    probe = jnp.linalg.solve(K, jnp.ones(K.shape[0], K.dtype))
+    well_posed = _all_finite(probe) & (jnp.max(jnp.abs(probe)) * tiny < 1.0)
+    return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big))
 
 
 def _shift(x):
@@ -249,14 +394,31 @@ def _shift(x):
     return jnp.concatenate([x[1:], x[-1:]], axis=0)
 
 
+def _all_finite(*trees) -> jax.Array:
+    """() bool: every leaf of every tree finite."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trees)]))
+
+
+def _loop(config: NMPCConfig, body, ctx: _Context) -> _Context:
+    """Iterate until a stationary point is recognised or `config.iterations` steps are tried.
+    A `while_loop` when nothing differentiates through it (it stops at the batch's slowest
+    instance under vmap); a fixed-length loop of skipped no-ops for reverse mode."""
+    if config.differentiation == "implicit":
+        return jax.lax.while_loop(
+            lambda c: (c.status == RUNNING) & (c.iterations < config.iterations), body, ctx)
+    return jax.lax.fori_loop(0, config.iterations, lambda _, c: jax.lax.cond(
+        c.status == RUNNING, body, lambda c: c, c), ctx)
+
+
 def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
           warm: SolveResult | None = None) -> SolveResult:
     """Minimise the cost over U subject to the box (7), the velocity bounds (8) and the optional
-    clearance bound, by `config.iterations` SQP iterations (`config.iterations = 1` with a warm
-    start is the real-time iteration).
+    clearance bound, by at most `config.iterations` SQP steps (`config.iterations = 1` with a
+    warm start is the real-time iteration).
 
     Args:
-      config: controller settings. params: the model's arm parameters.
+      config: controller settings.
+      params: the model's arm parameters.
       x0: (8,) current state (q [rad], qd [rad/s]).
       desired: (Np, 3) desired tip positions at k+1..k+Np [m].
       obstacles: Obstacles whose sphere centres are (Np, S, 3) over the horizon, radii (S,) or
@@ -265,54 +427,56 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
         one move.
 
     Returns:
-      SolveResult. Non-finite inputs or results return the (shifted) warm start with `fallback`
-      set, never NaN. With `config.differentiation == "implicit"` derivatives reach U and cost by
-      the implicit-function theorem at the KKT point, not the multipliers or the counters.
+      SolveResult. Non-finite inputs or results return the (shifted) warm start with status
+      FALLBACK, never NaN. With `config.differentiation == "implicit"` derivatives reach U and
+      cost by the implicit-function theorem at the KKT point, not the multipliers or counters.
     """
     dtype = jnp.result_type(x0)
     warm = initial_guess(config, dtype) if warm is None else warm
-    lo, hi = _box(config, dtype)
-    U0 = jnp.clip(_shift(warm.U), lo, hi)
+    scales = _scales(config, dtype)
+    U0 = jnp.clip(_shift(warm.U), scales.lo, scales.hi)
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)), _shift(warm.multipliers), 0.0)
     problem = Problem(x0, desired, obstacles)
-    inputs_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (
-        x0, desired, obstacles.spheres.center)]))
+    inputs_ok = _all_finite(x0, desired, obstacles.spheres.center)
     # iterate on safe stand-ins so that no NaN is ever produced, then fall back
     safe = jax.tree.map(lambda x: jnp.where(inputs_ok, x, jnp.zeros_like(x)), problem)
+    data = _Data(config, params, safe)
     implicit = config.differentiation == "implicit"
     # implicit: the iterations see constants, so autodiff traces nothing through them
-    it_config, it_params, it_problem = (jax.lax.stop_gradient((config, params, safe))
-                                        if implicit else (config, params, safe))
-    init = _SQPState(
-        U=U0, multipliers=lam0,
-        damping=jnp.zeros((), dtype), penalty=_penalty(it_config).astype(dtype),
-        step_norm=jnp.asarray(jnp.inf, dtype),
-        iterations=jnp.zeros((), jnp.int32), done=jnp.zeros((), bool))
-    state = jax.lax.fori_loop(0, config.iterations, lambda _, s: jax.lax.cond(
-        s.done, lambda s: s, lambda s: _sqp_iteration(it_config, it_params, it_problem, s), s),
-        init)
-    U = _snap_to_box(config, state.U)
-    if implicit:
-        U = _at_solution(U, state.multipliers, (config, params, safe))
-    pred = nmpc.predict(config, params, U, *safe)
+    it = jax.lax.stop_gradient(data) if implicit else data
+    it_scales = _scales(it.config, dtype)
+    body = functools.partial(_iterate, it.config, it.params, it.problem, it_scales)
+    ctx = _loop(config, body, _init(it.config, it.params, it.problem, it_scales, U0, lam0))
+    return _finish(data, ctx, U0, lam0, inputs_ok)
+
+
+def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
+    """The result at the last iterate: snapped onto the box, implicitly differentiable, and the
+    shifted warm start where anything is not finite."""
+    config = data.config
+    U = _snap_to_box(config, ctx.U)
+    lam = ctx.step.z.reshape(config.Np, nmpc.CONSTRAINTS)
+    if config.differentiation == "implicit":
+        U = _at_solution(U, lam, data)
+    pred = _predict(config, data.params, U, data.problem)
     J = nmpc.prediction_cost(config, pred, U)
     violation = jnp.max(jnp.maximum(nmpc.constraints(config, pred), 0.0))
-    ok = inputs_ok & jnp.isfinite(J) & jnp.all(jnp.isfinite(U)) & jnp.all(
-        jnp.isfinite(state.multipliers))
+    ok = inputs_ok & _all_finite(J, U, lam)
     return SolveResult(
         U=jnp.where(ok, U, U0), cost=jnp.where(ok, J, jnp.inf),
         violation=jnp.where(ok, violation, jnp.inf),
-        multipliers=jnp.where(ok, state.multipliers, lam0), step_norm=state.step_norm,
-        iterations=state.iterations, converged=ok & state.done, fallback=~ok)
+        multipliers=jnp.where(ok, lam, lam0), step_norm=jnp.max(jnp.abs(ctx.step.x)),
+        iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK))
 
 
 def _snap_to_box(config: NMPCConfig, U):
     """Voltages within SNAP of a bound put on it: the interior-point QP approaches a bound but
     never reaches it, and the derivative holds voltages at a bound fixed."""
-    lo, hi = _box(config, U.dtype)
+    scales = _scales(config, U.dtype)
     tol = SNAP * nmpc.voltage_scale(config)[None, :]
-    return jnp.where(U <= lo + tol, lo, jnp.where(U >= hi - tol, hi, U))
+    return jnp.where(U <= scales.lo + tol, scales.lo,
+                     jnp.where(U >= scales.hi - tol, scales.hi, U))
 
 
 def initial_guess(config: NMPCConfig, dtype=None) -> SolveResult:
@@ -321,6 +485,5 @@ def initial_guess(config: NMPCConfig, dtype=None) -> SolveResult:
     z = jnp.zeros((), dtype)
     return SolveResult(
         U=jnp.zeros((config.Nc, 4), dtype), cost=z, violation=z,
-        multipliers=jnp.zeros((config.Np, 9), dtype), step_norm=z,
-        iterations=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
-        fallback=jnp.zeros((), bool))
+        multipliers=jnp.zeros((config.Np, nmpc.CONSTRAINTS), dtype), step_norm=z,
+        iterations=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32))

@@ -6,6 +6,7 @@ batch against the paper-preset weights and the best point of a grid sweep (docs/
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,12 +17,48 @@ from jaxnmpc import nmpc, sensitivity
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
+REJECT_SHRINK = 0.5  # the next step's length after a rejected one
+
+
+class _Point(NamedTuple):
+    """The best accepted weights so far."""
+
+    log_w: jax.Array  # (2,) log Q, log R
+    train: float  # mean training objective there
+    grad: jax.Array | None  # (2,) its gradient in log space over the finite scenes
+    opt_state: optax.OptState  # Adam's moments after the step that reached it
+
+
+def _finite_mean(J, g):
+    """(mean objective, mean gradient in log Q, log R, scenes dropped) over the scenes whose
+    objective and gradient are finite; None and None when none is."""
+    J = np.asarray(J, np.float64)
+    grads = np.stack([np.asarray(g["Q"], np.float64), np.asarray(g["R"], np.float64)], axis=1)
+    ok = np.isfinite(J) & np.all(np.isfinite(grads), axis=1)
+    if not np.any(ok):
+        return None, None, int(J.size)
+    return float(np.mean(J[ok])), grads[ok].mean(axis=0), int(np.sum(~ok))
+
+
+def _entry(step, Q, R, J, dropped, accepted) -> dict:
+    return {"step": step, "Q": float(Q), "R": float(R), "train": J, "dropped_scenes": dropped,
+            "accepted": accepted}
+
+
+def _describe(h: dict) -> str:
+    train = "non-finite" if h["train"] is None else f"{h['train']:.4g}"
+    return (f"step {h['step']}: Q={h['Q']:.3g} R={h['R']:.3g} train objective {train}"
+            f"{'' if h['accepted'] else ' (rejected)'}"
+            + (f", {h['dropped_scenes']} scene(s) dropped" if h["dropped_scenes"] else ""))
+
 
 def _mean(batch, config, params, key, objective, Q, R, **kw) -> float:
-    """The mean objective over (scenes, eq9 parameters, phases) at weights Q, R."""
+    """The mean objective over (scenes, eq9 parameters, phases) at weights Q, R, over the
+    scenes where it is finite (None if none is)."""
     cfg = config.replace(Q=jnp.asarray(Q, config.Q.dtype), R=jnp.asarray(R, config.R.dtype))
-    return float(np.mean(sensitivity.evaluate(batch[0], cfg, params, key, objective,
-                                              obstacle=batch[1], phase=batch[2], **kw)))
+    J = np.asarray(sensitivity.evaluate(batch[0], cfg, params, key, objective,
+                                        obstacle=batch[1], phase=batch[2], **kw), np.float64)
+    return float(np.mean(J[np.isfinite(J)])) if np.any(np.isfinite(J)) else None
 
 
 def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
@@ -40,36 +77,58 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:
-      {"history": [{step, Q, R, train}], "tuned": {Q, R, train, held_out},
-       "preset": {...}, "grid_best": {...}}.
+      {"history": [{step, Q, R, train, dropped_scenes, accepted}],
+       "tuned": {Q, R, train, held_out}, "preset": {...}, "grid_best": {...}}. Scenes whose
+      objective or gradient is not finite are left out of the means and counted
+      (`dropped_scenes`); a step that does not lower the training objective is rejected
+      (`accepted` False) and the next one, from the best point, is half as long. Every number
+      is finite or None.
     """
     if steps < 0:
         raise ValueError(f"steps: must be >= 0, got {steps}")
     params = ArmParams.paper() if params is None else params
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = config.Q.dtype
-    log_w = jnp.log(jnp.array([config.Q, config.R], dtype))
     opt = optax.adam(learning_rate)
-    state = opt.init(log_w)
-    history = []
-    for step in range(steps + 1):
-        Q, R = np.exp(np.asarray(log_w))
+
+    def evaluate(log_w):
+        Q, R = np.exp(np.asarray(log_w, np.float64))
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
         J, g = sensitivity.value_and_grad(train[0], cfg, params, key, objective, ("Q", "R"),
                                           obstacle=train[1], phase=train[2], **kw)
-        history.append({"step": step, "Q": float(Q), "R": float(R), "train": float(np.mean(J))})
-        if progress:
-            progress(f"step {step}: Q={Q:.3g} R={R:.3g} train objective {np.mean(J):.4g}")
-        if step == steps:
-            break
         # chain rule to log space: dJ/dlog w = w dJ/dw
-        grad = jnp.asarray([Q * np.mean(g["Q"]), R * np.mean(g["R"])], dtype)
+        J, grad, dropped = _finite_mean(J, {"Q": Q * np.asarray(g["Q"]),
+                                            "R": R * np.asarray(g["R"])})
+        return (Q, R), J, None if grad is None else jnp.asarray(grad, dtype), dropped
+
+    log_w = jnp.log(jnp.array([config.Q, config.R], dtype))
+    (Q, R), J, grad, dropped = evaluate(log_w)
+    best = _Point(log_w, J, grad, opt.init(log_w))
+    history = [_entry(0, Q, R, J, dropped, J is not None)]
+    shrink = 1.0
+    for step in range(1, steps + 1):
+        if progress:
+            progress(_describe(history[-1]))
+        if best.grad is None:  # no scene gave a finite gradient: nothing to step on
+            break
         # optax raises its int step counter to float powers: standard promotion, whatever the
         # caller's setting (the tests run JAX's strict promotion)
         with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(grad, state)
-            log_w = optax.apply_updates(log_w, updates)
-    best = min(history, key=lambda h: h["train"])
+            updates, opt_state = opt.update(best.grad, best.opt_state)
+            candidate = best.log_w + shrink * updates
+        (Q, R), J, grad, dropped = evaluate(candidate)
+        # a step that does not lower the training objective is rejected and the next one from
+        # the best point is half as long: the landscape is piecewise (docs/sensitivity.md)
+        accepted = J is not None and (best.train is None or J < best.train)
+        history.append(_entry(step, Q, R, J, dropped, accepted))
+        if accepted:
+            best, shrink = _Point(candidate, J, grad, opt_state), 1.0
+        else:
+            shrink *= REJECT_SHRINK
+    if progress:
+        progress(_describe(history[-1]))
+    best = min((h for h in history if h["accepted"]), key=lambda h: h["train"],
+               default=history[0])
     out = {"history": history, "objective": objective}
     out["tuned"] = {**best, "held_out": _mean(held_out, config, params, key, objective,
                                               best["Q"], best["R"], **kw)}
@@ -79,7 +138,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     Qs, Rs = grid if grid is not None else (np.geomspace(0.25, 4, 4), np.geomspace(0.0125, 0.2, 4))
     scores = [(_mean(train, config, params, key, objective, q, r, **kw), q, r)
               for q in Qs for r in Rs]
-    score, q, r = min(scores)
+    score, q, r = min(scores, key=lambda x: np.inf if x[0] is None else x[0])
     out["grid_best"] = {"Q": float(q), "R": float(r), "train": score,
                         "held_out": _mean(held_out, config, params, key, objective, q, r,
                                           **kw)}

@@ -139,7 +139,7 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
         tracking_error=dp,
         horizon_error=h, one_step_error=h, manipulability=r.uniform(0.01, 0.1, K),
         cost=r.uniform(size=K), violation=r.uniform(0, 1e-4, K),
-        iterations=np.full(K, 3), converged=np.ones(K, bool), fallback=np.zeros(K, bool),
+        iterations=np.full(K, 3), status=np.full(K, solver.CONVERGED, np.int32),
         skipped=np.zeros((K, S + 1), int), rejected=np.zeros((K, S + 1), int))
     return closed_loop.Trace(**fields)
 

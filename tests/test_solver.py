@@ -162,3 +162,39 @@ def test_implicit_gradient_with_active_clearance_bound():
     res = _solve(config, P, x0, d, o)
     assert float(jnp.max(res.multipliers[:, 8])) > 1e-3 and float(res.violation) <= 1e-9
     gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
+
+
+def test_converged_status_is_a_stationary_point():
+    """A solve stopped by the default tolerance (its next step below 1e-4 half ranges) holds the
+    optimum that tol 1e-14 reaches from the same cold start (float64), before the budget ends.
+    Cold starts converge linearly (14-78 iterations here, docs/nmpc.md), so the budget is
+    CONVERGED's, which this file's single solve has compiled already. U itself is known only
+    to ~0.1 V along the cost's flattest direction there (the step under-reads the distance
+    when convergence is linear), so the cost is what is compared."""
+    stop = nmpc.NMPCConfig.soft_only(**{**CONVERGED, "tol": nmpc.NMPCConfig.tol})
+    reference = nmpc.NMPCConfig.soft_only(**CONVERGED)
+    for seed in range(N_TEST):
+        problem = instance(seed)
+        res, ref = _solve(stop, P, *problem), _solve(reference, P, *problem)
+        assert int(res.status) == solver.CONVERGED, seed
+        assert int(res.iterations) < CONVERGED["iterations"], seed
+        assert float(res.cost) <= float(ref.cost) * (1 + 1e-6), (seed, res.cost, ref.cost)
+
+
+def test_singular_kkt_system_is_regularised():
+    """Dependent active rows and a zero Hessian make the implicit derivative's system singular:
+    it is regularised, so its solve (and the transposed one) is finite."""
+    n, m = 8, 45
+    J = np.zeros((m, n))
+    J[0, :] = J[1, :] = np.arange(1.0, n + 1)  # two active constraints, the same row
+    active = np.zeros(m, bool)
+    active[:2] = True
+    K = solver.kkt_matrix(jnp.zeros((n, n)), jnp.asarray(J), jnp.ones(n, bool),
+                          jnp.asarray(active))
+    rhs = jnp.ones(n + m)
+    assert bool(jnp.all(jnp.isfinite(jnp.linalg.solve(K, rhs))))
+    assert bool(jnp.all(jnp.isfinite(jnp.linalg.solve(K.T, rhs))))
+    # a well-posed system (one of the two rows active, H positive definite) is left as it is
+    one = jnp.asarray(np.arange(m) == 0)
+    K = solver.kkt_matrix(jnp.eye(n), jnp.asarray(J), jnp.ones(n, bool), one)
+    np.testing.assert_array_equal(K[:n, :n], np.eye(n))

@@ -22,7 +22,8 @@ def test_tune_takes_a_descent_step_and_reports_baselines():
     out = tune(train, held_out, CONFIG, P, KEY, steps=1, learning_rate=0.05,
                grid=(np.array([0.5, 2.0]), np.array([0.05])), predictor_config=PCFG)
     h = out["history"]
-    assert h[1]["train"] < h[0]["train"]
+    assert h[1]["train"] < h[0]["train"] and h[1]["accepted"]
+    assert all(x["dropped_scenes"] == 0 for x in h)
     assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
     for k in ("tuned", "preset", "grid_best"):
         assert np.isfinite(out[k]["held_out"])
