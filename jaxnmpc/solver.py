@@ -444,10 +444,13 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     data = _Data(config, params, safe)
     implicit = config.differentiation == "implicit"
     # implicit: the iterations see constants, so autodiff traces nothing through them
-    it = jax.lax.stop_gradient(data) if implicit else data
+    # (the warm start too: the solution does not depend on where the iterations began, and no
+    # tangent may enter the while_loop, which reverse mode cannot pass)
+    it, it_U0, it_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
+                          else (data, U0, lam0))
     it_scales = _scales(it.config, dtype)
     body = functools.partial(_iterate, it.config, it.params, it.problem, it_scales)
-    ctx = _loop(config, body, _init(it.config, it.params, it.problem, it_scales, U0, lam0))
+    ctx = _loop(config, body, _init(it.config, it.params, it.problem, it_scales, it_U0, it_lam0))
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 

@@ -49,13 +49,7 @@ PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
                 "motor": ("R_a", "K_T", "K_E", "J_m", "B_m", "gear")}
 
 
-# measured with the SQP solve: the model and obstacle groups agree to 1.1e-3, not 1e-3
-# (docs/sensitivity.md); kept visible as expected failures until that is understood
-NEAR = pytest.mark.xfail(strict=False, reason="agrees to 1.1e-3 relative, target 1e-3")
-
-
-@pytest.mark.parametrize("group", ["Q", "R", "plant", pytest.param("model", marks=NEAR), "q0",
-                                   pytest.param("obstacle", marks=NEAR)])
+@pytest.mark.parametrize("group", ["Q", "R", "plant", "model", "q0", "obstacle"])
 def test_gradient_matches_central_differences(gradient, group):
     """Per group, relative perturbations p (1 + h s) along random signs s: the derivative
     sum_i dJ/dp_i p_i s_i against the central difference, to 1e-3 relative."""
