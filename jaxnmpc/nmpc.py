@@ -58,7 +58,8 @@ class NMPCConfig:
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
       tol: convergence tolerance: a solve has converged when its next SQP step moves no
         voltage by more than tol half voltage ranges (or would decrease the merit by less than
-        one ulp) and the scaled constraint violation (`constraint_scale`) is below tol.
+        `solver.DECREASE_ULPS` ulps) and the scaled constraint violation (`constraint_scale`)
+        is below tol.
       prediction_margin: 1.0 grows each predicted sphere at step j by its predictor's measured
         error e_j (so the bound reads D_o >= d_safe + e_j for that sphere), 0.0 does not;
         traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.

@@ -213,7 +213,6 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
             + jnp.einsum("kj,j,lj->kl", d_do, h_do, d_do) + jax.hessian(move)(u0))
     # with the clearance's own curvature where that keeps the model positive definite
     full = hess + _clearance_curvature(config, params, pred, d_q, problem, lam)
-    full = 0.5 * (full + full.T)
     ridge = RIDGE * jnp.max(jnp.diag(hess)) * jnp.eye(n, dtype=hess.dtype)
     hess = jnp.where(_all_finite(jnp.linalg.cholesky(full + ridge)), full, hess)
     return _Linearisation(cost=nmpc.prediction_cost(config, pred, U), c=c.reshape(-1),

@@ -40,11 +40,6 @@ def _finite_mean(J, g):
     return float(np.mean(J[ok])), grads[ok].mean(axis=0), int(np.sum(~ok))
 
 
-def _entry(step, Q, R, J, dropped, accepted) -> dict:
-    return {"step": step, "Q": float(Q), "R": float(R), "train": J, "dropped_scenes": dropped,
-            "accepted": accepted}
-
-
 def _describe(h: dict) -> str:
     train = "non-finite" if h["train"] is None else f"{h['train']:.4g}"
     return (f"step {h['step']}: Q={h['Q']:.3g} R={h['R']:.3g} train objective {train}"
@@ -101,14 +96,20 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
                                             "R": R * np.asarray(g["R"])})
         return (Q, R), J, None if grad is None else jnp.asarray(grad, dtype), dropped
 
+    history = []
+
+    def record(step, Q, R, J, dropped, accepted):
+        history.append({"step": step, "Q": float(Q), "R": float(R), "train": J,
+                        "dropped_scenes": dropped, "accepted": accepted})
+        if progress:
+            progress(_describe(history[-1]))
+
     log_w = jnp.log(jnp.array([config.Q, config.R], dtype))
     (Q, R), J, grad, dropped = evaluate(log_w)
     best = _Point(log_w, J, grad, opt.init(log_w))
-    history = [_entry(0, Q, R, J, dropped, J is not None)]
+    record(0, Q, R, J, dropped, J is not None)
     shrink = 1.0
     for step in range(1, steps + 1):
-        if progress:
-            progress(_describe(history[-1]))
         if best.grad is None:  # no scene gave a finite gradient: nothing to step on
             break
         # optax raises its int step counter to float powers: standard promotion, whatever the
@@ -120,18 +121,16 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         # a step that does not lower the training objective is rejected and the next one from
         # the best point is half as long: the landscape is piecewise (docs/sensitivity.md)
         accepted = J is not None and (best.train is None or J < best.train)
-        history.append(_entry(step, Q, R, J, dropped, accepted))
+        record(step, Q, R, J, dropped, accepted)
         if accepted:
             best, shrink = _Point(candidate, J, grad, opt_state), 1.0
         else:
             shrink *= REJECT_SHRINK
-    if progress:
-        progress(_describe(history[-1]))
-    best = min((h for h in history if h["accepted"]), key=lambda h: h["train"],
-               default=history[0])
+    # accepted steps only ever lower the objective: the last accepted entry is the best
+    tuned = next((h for h in reversed(history) if h["accepted"]), history[0])
     out = {"history": history, "objective": objective}
-    out["tuned"] = {**best, "held_out": _mean(held_out, config, params, key, objective,
-                                              best["Q"], best["R"], **kw)}
+    out["tuned"] = {**tuned, "held_out": _mean(held_out, config, params, key, objective,
+                                               tuned["Q"], tuned["R"], **kw)}
     out["preset"] = {"Q": float(config.Q), "R": float(config.R),
                      "held_out": _mean(held_out, config, params, key, objective,
                                        config.Q, config.R, **kw)}
