@@ -14,6 +14,7 @@ import numpy as np
 import optax
 
 from jaxnmpc import nmpc, sensitivity
+from jaxnmpc._validate import concrete
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
@@ -27,6 +28,15 @@ class _Point(NamedTuple):
     train: float  # mean training objective there
     grad: jax.Array | None  # (2,) its gradient in log space over the finite scenes
     opt_state: optax.OptState  # Adam's moments after the step that reached it
+
+
+def _scale_invariant(config: nmpc.NMPCConfig) -> bool:
+    """Whether the closed loop depends on (Q, R) only through Q / R: with no move or terminal
+    weight, scaling Q and R together scales the cost (and the merit's penalty, which follows
+    the weights) and leaves every solve's minimiser where it was. Measured bit-for-bit on the
+    tuner's scenes (docs/sensitivity.md)."""
+    weights = [concrete(config.move_weight), concrete(config.terminal_weight)]
+    return all(w is not None and np.all(w == 0) for w in weights)
 
 
 def _finite_mean(J, g):
@@ -76,8 +86,10 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
        "tuned": {Q, R, train, held_out}, "preset": {...}, "grid_best": {...}}. Scenes whose
       objective or gradient is not finite are left out of the means and counted
       (`dropped_scenes`); a step that does not lower the training objective is rejected
-      (`accepted` False) and the next one, from the best point, is half as long. Every number
-      is finite or None.
+      (`accepted` False) and the next one, from the best point, is half as long. Without move
+      or terminal weights the loop depends on Q / R alone, so the gradient's component along
+      log Q + log R (round-off) is removed and the steps change the ratio. Every number is
+      finite or None.
     """
     if steps < 0:
         raise ValueError(f"steps: must be >= 0, got {steps}")
@@ -85,6 +97,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = config.Q.dtype
     opt = optax.adam(learning_rate)
+    homogeneous = _scale_invariant(config)
 
     def evaluate(log_w):
         Q, R = np.exp(np.asarray(log_w, np.float64))
@@ -94,6 +107,8 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         # chain rule to log space: dJ/dlog w = w dJ/dw
         J, grad, dropped = _finite_mean(J, {"Q": Q * np.asarray(g["Q"]),
                                             "R": R * np.asarray(g["R"])})
+        if grad is not None and homogeneous:
+            grad = grad - np.mean(grad)  # the scale direction's derivative is round-off
         return (Q, R), J, None if grad is None else jnp.asarray(grad, dtype), dropped
 
     history = []

@@ -5,12 +5,13 @@ tests/test_sensitivity.py's (tests/helpers.py), and this file runs in that file'
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
 from helpers import P
 
-from jaxnmpc import scenarios
+from jaxnmpc import scenarios, sensitivity
 from jaxnmpc.tune import tune
 
 KEY = jax.random.PRNGKey(0)
@@ -23,8 +24,26 @@ def test_tune_takes_a_descent_step_and_reports_baselines():
                grid=(np.array([0.5, 2.0]), np.array([0.05])), predictor_config=PCFG)
     h = out["history"]
     assert h[1]["train"] < h[0]["train"] and h[1]["accepted"]
+    # no move or terminal weight: the step changes Q / R only (Q R held), the one direction the
+    # loop depends on
+    np.testing.assert_allclose(h[1]["Q"] * h[1]["R"], h[0]["Q"] * h[0]["R"], rtol=1e-9)
     assert all(x["dropped_scenes"] == 0 for x in h)
     assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
     for k in ("tuned", "preset", "grid_best"):
         assert np.isfinite(out[k]["held_out"])
     assert out["grid_best"]["Q"] in (0.5, 2.0)
+
+
+def test_the_loop_depends_on_the_weights_through_their_ratio():
+    """The tuner's premise: scaling Q and R together moves no solve (float64, bit for bit up to
+    round-off), and changing their ratio does."""
+    scenes, obstacle, phase = scenarios.random_scenes(0, 1, duration=2.0)
+
+    def objective(Q, R):
+        cfg = CONFIG.replace(Q=jnp.asarray(Q), R=jnp.asarray(R))
+        return sensitivity.evaluate(scenes, cfg, P, KEY, "safe_tracking", obstacle=obstacle,
+                                    phase=phase, predictor_config=PCFG)
+
+    base = objective(1.0, 0.05)
+    np.testing.assert_allclose(objective(3.0, 0.15), base, rtol=1e-9)
+    assert abs(float(objective(1.0, 0.2)[0]) - float(base[0])) > 1e-6
