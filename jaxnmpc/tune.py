@@ -30,6 +30,19 @@ class _Point(NamedTuple):
     opt_state: optax.OptState  # Adam's moments after the step that reached it
 
 
+GRID_SPAN = 8.0  # the default grid's ratios Q / R span the config's / 8 to x 8
+GRID_POINTS = 16
+
+
+def _default_grid(config: nmpc.NMPCConfig, homogeneous: bool):
+    """(Qs, Rs): where only Q / R matters, 16 ratios at the config's Q; else 4 x 4 log-spaced."""
+    if homogeneous:
+        Q0, R0 = float(config.Q), float(config.R)
+        ratios = (Q0 / R0) * np.geomspace(1 / GRID_SPAN, GRID_SPAN, GRID_POINTS)
+        return np.array([Q0]), Q0 / ratios
+    return np.geomspace(0.25, 4, 4), np.geomspace(0.0125, 0.2, 4)
+
+
 def _scale_invariant(config: nmpc.NMPCConfig) -> bool:
     """Whether the closed loop depends on (Q, R) only through Q / R: with no move or terminal
     weight, scaling Q and R together scales the cost (and the merit's penalty, which follows
@@ -72,13 +85,16 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
          steps: int = 10, learning_rate: float = 0.1,
          grid: tuple[np.ndarray, np.ndarray] | None = None,
          progress: Callable[[str], None] | None = None, **kw) -> dict:
-    """Adam on (log Q, log R) of the mean training objective.
+    """A grid search, then Adam on (log Q, log R) of the mean training objective from the
+    better of the grid's best point and the config's weights.
 
     Args:
       train, held_out: (scenes, eq9 parameters, phases) as `scenarios.random_scenes` returns.
       config: the starting weights and every other setting (the paper preset is the baseline).
-      grid: Q and R values of the grid baseline (default 4 x 4 log-spaced); its best point on
-        the training batch is evaluated on the held-out one.
+      grid: Q and R values of the grid (the product is searched); default: 16 log-spaced
+        ratios Q / R from 1/8 to 8 times the config's when the loop depends on the ratio alone,
+        else 4 x 4 log-spaced values. Its best point on the training batch is reported with
+        its held-out objective, and Adam starts there if it beats the config's weights.
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:
@@ -119,7 +135,18 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         if progress:
             progress(_describe(history[-1]))
 
-    log_w = jnp.log(jnp.array([config.Q, config.R], dtype))
+    # a coarse global search first: the loop is piecewise in the weights (the arm passes an
+    # obstacle one way or the other), and a gradient step does not cross from one piece to a
+    # better one; the gradient then refines the better of the grid's best and the preset
+    Qs, Rs = grid if grid is not None else _default_grid(config, homogeneous)
+    scores = [(_mean(train, config, params, key, objective, q, r, **kw), float(q), float(r))
+              for q in Qs for r in Rs]
+    score, q, r = min(scores, key=lambda x: np.inf if x[0] is None else x[0])
+    grid_best = {"Q": q, "R": r, "train": score}
+    preset = _mean(train, config, params, key, objective, config.Q, config.R, **kw)
+    start = (q, r) if score is not None and (preset is None or score < preset) else (
+        config.Q, config.R)
+    log_w = jnp.log(jnp.asarray(start, dtype))
     (Q, R), J, grad, dropped = evaluate(log_w)
     best = _Point(log_w, J, grad, opt.init(log_w))
     record(0, Q, R, J, dropped, J is not None)
@@ -149,11 +176,6 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     out["preset"] = {"Q": float(config.Q), "R": float(config.R),
                      "held_out": _mean(held_out, config, params, key, objective,
                                        config.Q, config.R, **kw)}
-    Qs, Rs = grid if grid is not None else (np.geomspace(0.25, 4, 4), np.geomspace(0.0125, 0.2, 4))
-    scores = [(_mean(train, config, params, key, objective, q, r, **kw), q, r)
-              for q in Qs for r in Rs]
-    score, q, r = min(scores, key=lambda x: np.inf if x[0] is None else x[0])
-    out["grid_best"] = {"Q": float(q), "R": float(r), "train": score,
-                        "held_out": _mean(held_out, config, params, key, objective, q, r,
-                                          **kw)}
+    out["grid_best"] = {**grid_best, "held_out": _mean(held_out, config, params, key, objective,
+                                                       grid_best["Q"], grid_best["R"], **kw)}
     return out
