@@ -71,6 +71,18 @@ def _nonneg_float(value):
     return x
 
 
+def _predictor(args):
+    """The predictor settings of `--predictor` (docs/predictor.md)."""
+    from jaxnmpc.predictor import PredictorConfig
+
+    return PredictorConfig(method=args.predictor)
+
+
+_PREDICTOR_HELP = ("the predictor's online update: the sliding window's Levenberg-Marquardt fit "
+                   "(window, more accurate on smooth motions) or recursive least squares "
+                   "(rls: cheaper, and quicker to recover from an abrupt turn)")
+
+
 def _log(msg):
     print(msg, flush=True)
 
@@ -102,7 +114,7 @@ def cmd_simulate(args):
                               clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
     m = paper.run_experiment(args.scenario, scene, config, args.out, seed=args.seed,
                              noise=args.noise, animate=not args.no_animation, progress=_log,
-                             plant=args.plant)
+                             plant=args.plant, predictor_config=_predictor(args))
     _log("\n" + paper.summary({args.scenario: m}))
 
 
@@ -226,7 +238,8 @@ def cmd_monte_carlo(args):
     from jaxnmpc import studies
 
     _distributed(args)
-    studies.monte_carlo(args.out, args.scenes, args.duration, args.seed, args.chunk, log=_log)
+    studies.monte_carlo(args.out, args.scenes, args.duration, args.seed, args.chunk,
+                        predictor_config=_predictor(args), log=_log)
 
 
 def cmd_tune(args):
@@ -283,6 +296,8 @@ def _add_simulate(sub) -> None:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--out", type=_out_dir, default=Path("out"))
     sim.add_argument("--no-animation", action="store_true")
+    sim.add_argument("--predictor", choices=("window", "rls"), default="window",
+                     help=_PREDICTOR_HELP)
     sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
                      help="what integrates the arm: the built-in RK4 plant, or MuJoCo (needs the "
                           "mujoco extra)")
@@ -332,6 +347,8 @@ def _add_monte_carlo(sub) -> None:
     mc.add_argument("--duration", type=_duration, default=30.0)
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--chunk", type=_positive(int), default=None)
+    mc.add_argument("--predictor", choices=("window", "rls"), default="window",
+                    help=_PREDICTOR_HELP)
     _distributed_flags(mc)
     mc.add_argument("--out", type=_out_dir, default=Path("out"))
     mc.set_defaults(func=cmd_monte_carlo)

@@ -9,6 +9,7 @@ mode a traced flag, the shorter scene padded), so `jaxnmpc paper` compiles it on
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -66,7 +67,8 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
                    animate: bool = True, progress: Callable[[str], None] = log_line,
-                   plant: str = "builtin", length: int | None = None) -> dict:
+                   plant: str = "builtin", length: int | None = None,
+                   predictor_config: predictor.PredictorConfig | None = None) -> dict:
     """Simulate one scene, write its figures and return its metrics.
 
     plant: "builtin" (`closed_loop.simulate`, one compiled scan) or "mujoco" (MuJoCo integrates
@@ -74,6 +76,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     length: with the built-in plant, run the scene padded to this many steps
     (`closed_loop.simulate_padded`), in the program that scenes of either mode and of up to
     `length` steps share; the trace and metrics are the scene's own.
+    predictor_config: the predictors' settings (default `PredictorConfig()`).
     """
     params = _float32(ArmParams.paper())
     scenario, config = _float32(scenario), _float32(config)
@@ -86,12 +89,13 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
         progress(f"[{name}] compiling the controller ({scenario.steps} steps, "
                  f"Np={config.Np}, Nc={config.Nc}) ...")
         t0 = time.perf_counter()
-        sample = mujoco_plant.compile_sample(scenario, config, params, key, measurement=meas)
+        sample = mujoco_plant.compile_sample(scenario, config, params, key,
+                                             predictor_config=predictor_config, measurement=meas)
         compile_s = time.perf_counter() - t0
         progress(f"[{name}] compiled in {compile_s:.1f} s; running (mujoco plant) ...")
         t0 = time.perf_counter()
         trace = mujoco_plant.simulate(scenario, config, params, key, measurement=meas,
-                                      sample=sample)
+                                      predictor_config=predictor_config, sample=sample)
     else:
         if length is None:
             fn, first = closed_loop.simulate, scenario
@@ -99,7 +103,8 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
             fn, first = closed_loop.simulate_padded, closed_loop.pad(scenario, length)
         steps = (f"{scenario.steps} steps" if length in (None, scenario.steps)
                  else f"{scenario.steps} of {length} steps")
-        args, kwargs = (first, config, params, key), {"measurement": meas}
+        args = (first, config, params, key)
+        kwargs = {"measurement": meas, "predictor_config": predictor_config}
         run, trace_s, compile_s, loaded = _compiled(fn, args, kwargs, name, steps, config,
                                                     progress)
         t0 = time.perf_counter()
@@ -219,7 +224,8 @@ def run_paper(out: Path, Np: int = 5, Nc: int = 2, seed: int = 0,
                                     progress=log, length=length)
                for name, scene in scenes.items()}
     log("[predictor] Figs. 8-9: predictor accuracy and training time ...")
-    results_pred = run_predictor(out, steps=predictor_steps)
+    # the two online updates' comparison is `jaxnmpc predictor`'s, not the paper's
+    results_pred = run_predictor(out, steps=predictor_steps, compare=False)
     report = {"experiments": results, "predictor": results_pred,
               "settings": {**settings(config), "window": 100}}
     write_json(out / "metrics.json", report)
@@ -254,13 +260,16 @@ def _predictor_run(cfg, path, steps: int, horizon: int):
     return np.array(e), np.array(ms), np.array(p)
 
 
-def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 100) -> dict:
-    """NN (this project's scaling and the paper's plain form) against constant-velocity and
-    constant-acceleration extrapolation on motions (9) and (10); training time per sample."""
+def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 100,
+                  compare: bool = True) -> dict:
+    """NN (this project's scaling, trained by either update, and the paper's plain form) against
+    constant-velocity and constant-acceleration extrapolation on motions (9) and (10); training
+    time per sample; with `compare`, also `compare_methods` (as "methods")."""
     T = SAMPLING_PERIOD
     t = scenarios.sample_times(steps + horizon + 1, T)
     motions = {"obstacle_eq9": scenarios.paper_obstacle, "target_eq10": scenarios.paper_target}
     kinds = {"NN (increment scaling)": predictor.PredictorConfig(window=window),
+             "NN, recursive least squares": predictor.PredictorConfig(method="rls"),
              "NN (paper's plain form)": predictor.PredictorConfig(window=window, scaling="plain"),
              "constant velocity": predictor.PredictorConfig(kind="cv"),
              "constant acceleration": predictor.PredictorConfig(kind="ca")}
@@ -283,13 +292,106 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
                                [k for k in kinds if k.startswith("NN")],
                                f"training time per sample, {mname.replace('_', ' ')} "
                                f"(N = {window})")
+    if compare and steps >= COMPARE_STEPS:
+        results["methods"] = compare_methods(steps, horizon)
+    elif compare:
+        log_line(f"(the online updates' comparison needs --steps >= {COMPARE_STEPS}: skipped)")
     write_json(out / "predictor.json", results)
     return results
+
+
+# --- the two online updates compared (docs/predictor.md) ------------------------------------------
+
+METHODS = {"window": predictor.PredictorConfig(),
+           "rls": predictor.PredictorConfig(method="rls"),
+           "cv": predictor.PredictorConfig(kind="cv"),
+           "ca": predictor.PredictorConfig(kind="ca")}
+TURN_AT, TURN_STEP = 100, (0.02, -0.01, 0.0)  # an abrupt change of velocity [m per sample]
+DROPOUT_FRACTION, GAP = 0.1, (120, 130)  # samples missing at random; a gap of 5 s
+COMPARE_STEPS = GAP[1] + 22  # the last sample the comparison scores
+
+
+def _lead_errors(cfg, path, truth, key, horizon):
+    """One predictor fed `path` (K + horizon, 3; NaN = missing): the error of its forecast at
+    each sample and lead, |p(k + j | k) - truth(k + j)|, (K, horizon)."""
+    def body(s, k):
+        s = predictor.update(s, path[k])
+        ahead = jax.lax.dynamic_slice(truth, (k + 1, 0), (horizon, 3))
+        return s, jnp.linalg.norm(predictor.predict(s, horizon) - ahead, axis=1)
+
+    steps = path.shape[0] - horizon
+    return jax.lax.scan(body, predictor.init(cfg, key, path.dtype), jnp.arange(steps))[1]
+
+
+def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
+                    random_motions: int = 16) -> dict:
+    """The sliding window's Levenberg-Marquardt fit against the recursive least-squares update
+    (and the constant-velocity and -acceleration baselines) on the paper's motions, on random
+    motions of the scenario generator, after an abrupt turn (a velocity added from sample
+    TURN_AT on), with 10% of samples missing at random, and after a 10-sample gap (forecasts
+    from the third sample after it); each run over `seeds` initial weights. Errors in m: the
+    median over seeds (and motions) of each run's maximum after k = 40, at each lead time
+    1..horizon."""
+    t = scenarios.sample_times(steps + horizon + 1, SAMPLING_PERIOD)
+    _, eq9, phase = scenarios.random_scenes(7, random_motions, 30.0)
+    paths = {"obstacle_eq9": jax.vmap(scenarios.paper_obstacle)(t)[None],
+             "target_eq10": jax.vmap(scenarios.paper_target)(t)[None],
+             "random": jax.vmap(lambda p, ph: jax.vmap(
+                 lambda tt: scenarios.eq9_family(tt, p, ph))(t))(eq9, phase)}
+    base = np.asarray(paths["obstacle_eq9"][0])
+    turned = base.copy()
+    after = np.arange(turned.shape[0]) >= TURN_AT
+    turned[after] += np.cumsum(after)[after, None] * np.array(TURN_STEP)
+    dropped = base.copy()
+    dropped[np.random.default_rng(0).random(dropped.shape[0]) < DROPOUT_FRACTION] = np.nan
+    gapped = base.copy()
+    gapped[GAP[0]:GAP[1]] = np.nan
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    first = metrics.HORIZON_ERROR_FROM_STEP
+    out = {"steps": steps, "seeds": seeds, "random_motions": random_motions,
+           "turn_at": TURN_AT, "dropout_fraction": DROPOUT_FRACTION, "gap": list(GAP)}
+    for name, cfg in METHODS.items():
+        run = jax.jit(jax.vmap(jax.vmap(functools.partial(_lead_errors, cfg, horizon=horizon),
+                                        (None, None, 0)), (0, 0, None)))
+        row = {}
+        for motion, p in paths.items():
+            p = jnp.asarray(p, jnp.float32)
+            e = np.asarray(run(p, p, keys))[:, :, first:]  # (motions, seeds, K, lead)
+            row[motion] = np.median(e.max(axis=2), axis=(0, 1)).tolist()
+        truth = jnp.asarray(turned[None], jnp.float32)
+        e = np.asarray(run(truth, truth, keys))[0]
+        row["after_turn_20_samples"] = np.median(e[:, TURN_AT:TURN_AT + 20].max(axis=1),
+                                                 axis=0).tolist()
+        row["20_to_40_samples_after_turn"] = np.median(
+            e[:, TURN_AT + 20:TURN_AT + 40].max(axis=1), axis=0).tolist()
+        truth = jnp.asarray(base[None], jnp.float32)
+        e = np.asarray(run(jnp.asarray(dropped[None], jnp.float32), truth, keys))[0]
+        row["with_dropouts"] = np.median(e[:, first:].max(axis=1), axis=0).tolist()
+        # forecasts from the third sample after the gap on, when the history is measured again
+        e = np.asarray(run(jnp.asarray(gapped[None], jnp.float32), truth, keys))[0]
+        row["after_gap"] = np.median(e[:, GAP[1] + 2:GAP[1] + 22].max(axis=1), axis=0).tolist()
+        out[name] = row
+    return out
+
+
+def report_methods(results: dict, log: Callable[[str], None] = log_line) -> None:
+    """The comparison as a table: max error [mm] at lead 1 and at the last lead."""
+    cases = [k for k, v in results.items() if isinstance(v, dict)]
+    rows = list(results[cases[0]])
+    log(f"\nonline updates compared (median over {results['seeds']} seeds of each run's max "
+        f"error; lead 1 / lead 5, mm)")
+    log(f"  {'case':28s}" + "".join(f"{c:>16s}" for c in cases))
+    for r in rows:
+        log(f"  {r:28s}" + "".join(f"{1e3 * results[c][r][0]:7.2f} /{1e3 * results[c][r][-1]:7.2f}"
+                                  for c in cases))
 
 
 def report_predictor(results: dict, log: Callable[[str], None] = log_line) -> None:
     """The predictor study's main figure per motion and method, one line each."""
     for motion, rows in results.items():
+        if motion == "methods":
+            report_methods(rows, log)
+            continue
         log(f"\n{motion}: max 5-step error after k = 40")
         for name, r in rows.items():
             e = r["max_horizon_error_after_k40_m"]

@@ -152,14 +152,16 @@ def _spread(values) -> dict:
 
 
 def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
-                log: Callable[[str], None] = print) -> dict:
-    """Closed loop on n random scenes: collision rate and the tracking-error distribution."""
+                predictor_config=None, log: Callable[[str], None] = print) -> dict:
+    """Closed loop on n random scenes: collision rate and the tracking-error distribution.
+    predictor_config: the predictors' settings (default `PredictorConfig()`)."""
     t0 = time.perf_counter()
     scenes, _, _ = scenarios.random_scenes(seed, n, duration)
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
     with cache.watch() as w:
-        traces, timing = sweep.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk)
+        traces, timing = sweep.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk,
+                                           predictor_config=predictor_config)
     rows = sweep.table(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
                        T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])

@@ -67,7 +67,7 @@ def written(out) -> dict:
 SHORTEST = {
     "sweep-weights": ["sweep", "weights", "--Q", "0.5,2", "--R", "0.05", "--duration", "0.5"],
     "sweep-horizons": ["sweep", "horizons", "--pairs", "3:2", "--duration", "0.5"],
-    "monte-carlo": ["monte-carlo", "--scenes", "2", "--duration", "0.5"],
+    "monte-carlo": ["monte-carlo", "--scenes", "2", "--duration", "0.5", "--predictor", "rls"],
     "sensitivity": ["sensitivity", "--objective", "safe_tracking", "--duration", "0.5"],
     "tune": ["tune", "--train", "1", "--held-out", "1", "--steps", "1", "--duration", "0.5"],
 }

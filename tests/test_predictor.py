@@ -9,6 +9,8 @@ from jaxnmpc import predictor, scenarios
 T = 0.5
 HORIZON = 5
 CFG = predictor.PredictorConfig(window=40)  # a smaller window keeps the tests quick
+RLS = predictor.PredictorConfig(method="rls")
+METHODS = pytest.mark.parametrize("cfg", [CFG, RLS], ids=["window", "rls"])
 
 
 def run(cfg, path, key=0):
@@ -34,15 +36,17 @@ def obstacle_path():
     return jax.vmap(scenarios.paper_obstacle)(t)
 
 
-def test_learns_straight_line():
+@METHODS
+def test_learns_straight_line(cfg):
     t = scenarios.sample_times(40, T)[:, None]
     path = jnp.array([[0.3, -0.2, 0.1]]) + t * jnp.array([[0.02, 0.01, -0.015]])
-    _, err = run(CFG, path)
+    _, err = run(cfg, path)
     assert float(jnp.max(err[10:])) < 1e-4
 
 
-def test_beats_constant_velocity_on_paper_obstacle(obstacle_path):
-    _, err_nn = run(CFG, obstacle_path)
+@METHODS
+def test_beats_constant_velocity_on_paper_obstacle(obstacle_path, cfg):
+    _, err_nn = run(cfg, obstacle_path)
     _, err_cv = run(predictor.PredictorConfig(kind="cv", window=40), obstacle_path)
     _, err_ca = run(predictor.PredictorConfig(kind="ca", window=40), obstacle_path)
     after = slice(41, None)
@@ -148,9 +152,10 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
         s = got
 
 
-def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
+@METHODS
+def test_missing_and_non_finite_measurements_are_skipped(obstacle_path, cfg):
     update = jax.jit(predictor.update)
-    s = predictor.init(CFG, jax.random.PRNGKey(0))
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
     before = s
@@ -162,6 +167,7 @@ def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
     for a, b in zip(jax.tree.leaves(before.weights), jax.tree.leaves(s.weights), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(s.valid, before.valid)
+    np.testing.assert_array_equal(s.covariance, before.covariance)
     # the history rolled on with the model's own predictions
     np.testing.assert_allclose(s.history[0], predictor.predict(before, 3)[-1], atol=1e-12)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(s))
@@ -171,9 +177,10 @@ def test_missing_and_non_finite_measurements_are_skipped(obstacle_path):
     assert float(jnp.linalg.norm(predictor.predict(s, 1)[0] - obstacle_path[40])) < 2e-3
 
 
-def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path):
+@METHODS
+def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
     update = jax.jit(predictor.update)
-    s = predictor.init(CFG, jax.random.PRNGKey(0))
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
     jump = jnp.array([[1.0, 0.0, 0.0]])
@@ -186,9 +193,10 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path):
     assert float(jnp.linalg.norm(s1.history[0] - moved[-1])) < 1e-12
 
 
-def test_weights_stay_finite_under_garbage():
+@METHODS
+def test_weights_stay_finite_under_garbage(cfg):
     update = jax.jit(predictor.update)
-    s = predictor.init(CFG, jax.random.PRNGKey(0))
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     for _ in range(30):
         s = update(s, jnp.asarray(rng.normal(size=3) * 1e6))
@@ -198,12 +206,13 @@ def test_weights_stay_finite_under_garbage():
     np.testing.assert_array_equal(fresh.weights.W2, 0.0)
 
 
-def test_vmap_equals_loop_and_is_deterministic(obstacle_path):
+@METHODS
+def test_vmap_equals_loop_and_is_deterministic(obstacle_path, cfg):
     paths = jnp.stack([obstacle_path[:30], obstacle_path[:30] + 0.1, obstacle_path[:30][::-1]])
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
 
     def feed(key, path):
-        s = predictor.init(CFG, key)
+        s = predictor.init(cfg, key)
         s = jax.lax.fori_loop(0, path.shape[0], lambda k, s: predictor.update(s, path[k]), s)
         return predictor.predict(s, HORIZON)
 
@@ -241,7 +250,8 @@ def brute_force_error(forecasts, measured, accepted, L, W):
     return out
 
 
-def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
+@pytest.mark.parametrize("method", ["window", "rls"])
+def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, method):
     """e_j (vmapped over two motions, one with an abrupt turn) against its recomputation from
     the stored forecasts and measurements; missing (NaN) and outlying samples score nothing."""
     L, W = SCORED.error_horizon, SCORED.error_window
@@ -258,7 +268,8 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
             s = predictor.update(s, z)
             return s, (predictor.predict(s, L), s.error, s.samples)
 
-        return jax.lax.scan(body, predictor.init(SCORED, jax.random.PRNGKey(0)), path)[1]
+        init = predictor.init(SCORED.replace(method=method), jax.random.PRNGKey(0))
+        return jax.lax.scan(body, init, path)[1]
 
     forecasts, error, samples = jax.tree.map(np.asarray, jax.jit(jax.vmap(go))(paths))
     assert np.all(np.isfinite(error))
@@ -276,7 +287,158 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path):
 
 @pytest.mark.parametrize("field,value", [("window", 0), ("kind", "rnn"), ("damping", -1.0),
                                          ("outlier_gate", float("nan")), ("error_horizon", -1),
-                                         ("error_window", 0)])
+                                         ("error_window", 0), ("method", "kalman"),
+                                         ("forgetting", 1.5), ("forgetting", 0.0),
+                                         ("process_noise", -1.0), ("prior_variance", 0.0),
+                                         ("noise_variance", float("inf"))])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         predictor.PredictorConfig(**{field: value})
+
+
+# --- recursive least squares (method="rls") -------------------------------------------------------
+
+def flat_jacobian(weights, x):
+    values, unravel = jax.flatten_util.ravel_pytree(weights)
+    return jax.jacfwd(lambda th: predictor._mlp(unravel(th), x))(values)
+
+
+def test_output_jacobian_equals_autodiff():
+    key = jax.random.split(jax.random.PRNGKey(2), 5)
+    w = predictor.MLP(*(jax.random.normal(k, shape) for k, shape in
+                        zip(key, [(10, 9), (10,), (3, 10), (3,)], strict=False)))
+    x = jax.random.normal(key[4], (9,))
+    y, J = predictor.output_jacobian(w, x)
+    assert J.shape == (3, RLS.weight_count) == (3, 133)
+    np.testing.assert_allclose(y, predictor._mlp(w, x), rtol=1e-14)
+    np.testing.assert_allclose(J, flat_jacobian(w, x), rtol=1e-13, atol=1e-15)
+
+
+def textbook_ekf(state, x, y):
+    """Reference (float64, NumPy): the extended-Kalman update as textbooks write it, with
+    the forgetting, the process noise and the variance cap written densely, the gain by a
+    general inverse and the short covariance form P- - K S K^T."""
+    cfg = state.config
+    values, unravel = jax.flatten_util.ravel_pytree(state.weights)
+    lam, q, p0, r = (float(v) for v in (cfg.forgetting, cfg.process_noise, cfg.prior_variance,
+                                       cfg.noise_variance))
+    P = np.asarray(state.covariance) / lam + q * np.eye(values.size)
+    D = np.diag(np.sqrt(np.minimum(1.0, p0 / np.diag(P))))
+    P = D @ P @ D
+    J = np.asarray(flat_jacobian(state.weights, x))
+    S = J @ P @ J.T + r * np.eye(3)
+    K = P @ J.T @ np.linalg.inv(S)
+    e = np.asarray(y) - np.asarray(predictor._mlp(state.weights, x))
+    return np.asarray(values) + K @ e, P - K @ S @ K.T
+
+
+@pytest.mark.parametrize("variance_cap", [False, True])
+def test_rls_step_equals_textbook_update(obstacle_path, variance_cap):
+    """On a state after 30 samples of the paper obstacle (a covariance shaped by the motion):
+    with the defaults, where forgetting and process noise take the weights the motion does
+    not excite to the variance cap, and without either, where no variance grows."""
+    cfg = RLS if variance_cap else RLS.replace(forgetting=jnp.asarray(1.0),
+                                               process_noise=jnp.asarray(0.0))
+    s = jax.jit(jax.lax.fori_loop, static_argnums=(0, 1, 2))(
+        0, 30, lambda k, s: predictor.update(s, obstacle_path[k]), predictor.init(cfg, KEY))
+    Pm = np.asarray(s.covariance) / float(cfg.forgetting) + float(cfg.process_noise)
+    assert (np.diag(Pm) > float(cfg.prior_variance)).any() == variance_cap
+    x = predictor._features(cfg, s.history, s.origin)
+    y = predictor._target(cfg, s.history, obstacle_path[30])
+    got = predictor.rls_step(s, x, y)
+    w_ref, P_ref = textbook_ekf(s, x, y)
+    w_got = jax.flatten_util.ravel_pytree(got.weights)[0]
+    assert float(np.max(np.abs(w_ref - jax.flatten_util.ravel_pytree(s.weights)[0]))) > 1e-4
+    np.testing.assert_allclose(w_got, w_ref, rtol=0, atol=1e-9 * np.max(np.abs(w_ref)))
+    np.testing.assert_allclose(got.covariance, P_ref, rtol=0, atol=1e-9 * np.max(np.abs(P_ref)))
+    np.testing.assert_array_equal(got.covariance, got.covariance.T)  # symmetric by construction
+    # `ok` false, or a non-finite pair: nothing changes
+    for kept in (predictor.rls_step(s, x, y, jnp.asarray(False)),
+                 predictor.rls_step(s, x.at[0].set(jnp.nan), y)):
+        np.testing.assert_array_equal(kept.covariance, s.covariance)
+        np.testing.assert_array_equal(jax.flatten_util.ravel_pytree(kept.weights)[0],
+                                      jax.flatten_util.ravel_pytree(s.weights)[0])
+
+
+def test_rls_does_not_learn_a_one_off_jump_but_learns_a_lasting_one():
+    """A pair whose one-step error is beyond `innovation_gate` noise deviations leaves the
+    weights and covariance alone, `outlier_patience - 1` times in a row; the next is learned."""
+    s = predictor.init(RLS, KEY)
+    x = jnp.linspace(-1, 1, 9)
+    big = jnp.array([0.0, 0.0, 1.01 * float(RLS.innovation_gate)])  # scaled, beyond the gate
+    for i in range(int(RLS.outlier_patience) - 1):
+        got = predictor.rls_step(s, x, big)
+        np.testing.assert_array_equal(got.covariance, s.covariance)
+        assert int(got.gated) == i + 1
+        s = s._replace(**got._asdict())
+    got = predictor.rls_step(s, x, big)
+    assert int(got.gated) == 0 and float(jnp.abs(got.weights.b2[2])) > 0
+    small = predictor.rls_step(s._replace(gated=jnp.asarray(1, jnp.int32)), x, 0.5 * big)
+    assert int(small.gated) == 0 and float(jnp.abs(small.weights.b2[2])) > 0
+
+
+def test_rls_resets_an_indefinite_covariance():
+    """Covariances that rounding has made indefinite, as the reset can see them: one with a
+    negative diagonal entry, one whose update makes one (a 2 x 2 block with a small variance
+    and a large covariance). The check sees only the diagonal: milder indefinite blocks pass
+    it (docs/predictor.md), so definiteness rests on the update's form, tested below."""
+    s = predictor.init(RLS, KEY)
+    s = s._replace(weights=s.weights._replace(W2=jnp.ones((3, 10))))  # every weight has a say
+    x, y = jnp.linspace(-1, 1, 9), jnp.ones(3)
+    negative = s.covariance.at[5, 5].set(-1.0)
+    block = s.covariance.at[5, 5].set(1e-6).at[5, 6].set(5e3).at[6, 5].set(5e3)
+    for bad in (negative, block):
+        got = predictor.rls_step(s._replace(covariance=bad), x, y)
+        np.testing.assert_array_equal(got.covariance, RLS.prior_variance * np.eye(133))
+
+
+KEY = jax.random.PRNGKey(0)
+LONG = 20_000  # float32 updates
+
+
+def test_rls_covariance_stays_definite_and_bounded_over_20000_float32_updates():
+    """A 10,000-s motion of the eq. (9) family with dropouts and outliers, float32: the
+    covariance every 1,000 updates is finite, exactly symmetric, positive definite (smallest
+    eigenvalue, in float64, above zero) and within the variance cap, and the predictor still
+    predicts at the end."""
+    _, eq9, phase = scenarios.random_scenes(3, 1, 30.0)
+    t = scenarios.sample_times(LONG + HORIZON + 1, T)
+    path = np.asarray(jax.vmap(lambda tt: scenarios.eq9_family(tt, eq9[0], phase[0]))(t))
+    rng = np.random.default_rng(0)
+    meas = path.copy()
+    meas[rng.choice(LONG, 400, replace=False)] = np.nan  # dropouts
+    meas[rng.choice(LONG, 100, replace=False)] += 0.5  # outliers
+    meas = jnp.asarray(meas, jnp.float32)
+
+    def chunk(s, start):
+        s = jax.lax.fori_loop(start, start + 1000, lambda k, s: predictor.update(s, meas[k]), s)
+        return s, s.covariance
+
+    init = predictor.init(RLS, KEY, jnp.float32)
+    s, Ps = jax.jit(lambda s: jax.lax.scan(chunk, s, jnp.arange(0, LONG, 1000)))(init)
+    Ps = np.asarray(Ps)
+    assert Ps.dtype == np.float32 and np.all(np.isfinite(Ps))
+    np.testing.assert_array_equal(Ps, np.swapaxes(Ps, 1, 2))
+    smallest = np.linalg.eigvalsh(Ps.astype(np.float64))[:, 0]
+    assert np.all(smallest > 0), smallest
+    assert np.all(np.diagonal(Ps, axis1=1, axis2=2) <= float(RLS.prior_variance) * (1 + 1e-6))
+    pred = np.asarray(predictor.predict(s, HORIZON))
+    truth = path[LONG:LONG + HORIZON]
+    assert np.max(np.linalg.norm(pred - truth, axis=1)) < 0.01  # 1 cm over the 5 samples
+
+
+@METHODS
+def test_forecast_derivative_equals_central_differences(obstacle_path, cfg):
+    """The closed loop differentiates through the online training: d(forecast)/d(motion
+    amplitude) after 30 updates, by `jax.grad`, against central differences (float64)."""
+    def forecast(scale):
+        path = obstacle_path[:30] * scale
+        s = jax.lax.fori_loop(0, 30, lambda k, s: predictor.update(s, path[k]),
+                              predictor.init(cfg, KEY))
+        return jnp.sum(predictor.predict(s, HORIZON)[-1])
+
+    g = float(jax.jit(jax.grad(forecast))(1.0))
+    h = 1e-5  # central differences' truncation (~h^2) and round-off (~1e-10 / h) both < 1e-5
+    fd = (float(jax.jit(forecast)(1.0 + h)) - float(jax.jit(forecast)(1.0 - h))) / (2 * h)
+    assert np.isfinite(g)
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
