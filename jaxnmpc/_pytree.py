@@ -1,4 +1,5 @@
-"""A frozen dataclass registered as a pytree, with static fields by annotation.
+"""A frozen dataclass registered as a pytree, with static fields by annotation; and the one
+all-finite test of a pytree.
 
 A field annotated `int`, `bool` or `str` is static (aux data): changing it recompiles, as a
 change of shape or of a loop count must. Every other field (`jax.Array`, a nested pytree) is a
@@ -11,8 +12,14 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 STATIC_TYPES = ("int", "bool", "str")
+
+
+def all_finite(*trees) -> jax.Array:
+    """() bool: every leaf of every tree finite (the one test of a result before it is kept)."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trees)]))
 
 
 def static_fields(cls) -> tuple[str, ...]:

@@ -21,6 +21,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxnmpc._pytree import all_finite
+
 STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
 _TINY = 1e-30
 
@@ -118,8 +120,7 @@ def _ip_step(P: _Problem, v: _Iterate) -> _Iterate:
     alpha = STEP_TO_BOUNDARY * _max_step(v, d)
     new = jax.tree.map(lambda x, dx: x + alpha * dx, v, d)
     # converged to roundoff: the next factorisation would divide 0 by 0, so hold the iterate
-    ok = (mu > jnp.finfo(mu.dtype).tiny) & jnp.all(jnp.stack(
-        [jnp.all(jnp.isfinite(x)) for x in new]))
+    ok = (mu > jnp.finfo(mu.dtype).tiny) & all_finite(new)
     return jax.tree.map(lambda x, y: jnp.where(ok, y, x), v, new)
 
 

@@ -262,3 +262,35 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
         phases.append(phase)
     return (jax.tree.map(lambda *x: jnp.stack(x), *scenes), jnp.asarray(np.array(eq9)),
             jnp.asarray(np.array(phases)))
+
+
+# --- single NMPC problems (the tests' and the benchmark's generator) -----------------------------
+
+# [m] the sphere (its centre moves per seed) and the box of `random_problem`, as NumPy values:
+# built into JAX arrays per call, in the precision then in force
+PROBLEM_SPHERE_CENTRE, PROBLEM_SPHERE_RADIUS = np.array([0.5, 0.0, -0.1]), 0.1
+PROBLEM_BOX_CENTRE, PROBLEM_BOX_HALF = np.array([0.5, -0.4, -0.3]), np.full(3, 0.08)
+
+
+def random_problem(seed: int, tight: bool = False, params: ArmParams | None = None):
+    """A realistic problem: a random reachable pose, a desired path nearby, the sphere close.
+
+    Returns (x0 (8,), desired (5, 3), Obstacles with centres (5, 1, 3)) in JAX's default float.
+    tight: velocity bounds close to the start's speeds (for tests of active constraints).
+    """
+    params = ArmParams.paper() if params is None else params
+    r = np.random.default_rng(seed)
+    q = r.uniform([-0.5, -0.6, -0.5, -0.5], [0.5, 0.3, 1.2, 1.0])
+    scale = np.array([0.03, 0.03, 0.2, 0.2]) if tight else np.array([0.05, 0.05, 0.5, 0.5])
+    qd = r.uniform(-1, 1, 4) * scale
+    x0 = jnp.asarray(np.concatenate([q, qd]))
+    tip = forward_kinematics(params, x0[:4])
+    desired = ((tip + jnp.asarray(r.normal(size=3)) * 0.05)[None, :]
+               + jnp.arange(1.0, 6.0)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
+    centre = PROBLEM_SPHERE_CENTRE + r.normal(size=3) * 0.1
+    base = Obstacles.create([Sphere(PROBLEM_SPHERE_CENTRE, PROBLEM_SPHERE_RADIUS)],
+                            [Box(PROBLEM_BOX_CENTRE, PROBLEM_BOX_HALF)])
+    obstacles = Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
+                                       base.spheres.radius, base.sphere_mask, base.boxes,
+                                       base.box_mask)
+    return x0, desired, obstacles

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxnmpc import nmpc, qp
+from jaxnmpc._pytree import all_finite
 from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.nmpc import NMPCConfig, Prediction
 from jaxnmpc.params import ArmParams
@@ -214,7 +215,7 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
     # with the clearance's own curvature where that keeps the model positive definite
     full = hess + _clearance_curvature(config, params, pred, d_q, problem, lam)
     ridge = RIDGE * jnp.max(jnp.diag(hess)) * jnp.eye(n, dtype=hess.dtype)
-    hess = jnp.where(_all_finite(jnp.linalg.cholesky(full + ridge)), full, hess)
+    hess = jnp.where(all_finite(jnp.linalg.cholesky(full + ridge)), full, hess)
     return _Linearisation(cost=nmpc.prediction_cost(config, pred, U), c=c.reshape(-1),
                           grad=grad, hess=0.5 * (hess + hess.T), jac_c=d_c.reshape(n, -1).T)
 
@@ -384,18 +385,13 @@ def kkt_matrix(H, J, free, active) -> jax.Array:
 
     K = assemble(0.0)
     probe = jnp.linalg.solve(K, jnp.ones(K.shape[0], K.dtype))
-    well_posed = _all_finite(probe) & (jnp.max(jnp.abs(probe)) * tiny < 1.0)
+    well_posed = all_finite(probe) & (jnp.max(jnp.abs(probe)) * tiny < 1.0)
     return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big))
 
 
 def _shift(x):
     """The previous sample's moves (or multipliers), one step on, the last repeated."""
     return jnp.concatenate([x[1:], x[-1:]], axis=0)
-
-
-def _all_finite(*trees) -> jax.Array:
-    """() bool: every leaf of every tree finite."""
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trees)]))
 
 
 def _loop(config: NMPCConfig, body, ctx: _Context) -> _Context:
@@ -437,7 +433,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)), _shift(warm.multipliers), 0.0)
     problem = Problem(x0, desired, obstacles)
-    inputs_ok = _all_finite(x0, desired, obstacles.spheres.center)
+    inputs_ok = all_finite(x0, desired, obstacles.spheres.center)
     # iterate on safe stand-ins so that no NaN is ever produced, then fall back
     safe = jax.tree.map(lambda x: jnp.where(inputs_ok, x, jnp.zeros_like(x)), problem)
     data = _Data(config, params, safe)
@@ -464,7 +460,7 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
     pred = _predict(config, data.params, U, data.problem)
     J = nmpc.prediction_cost(config, pred, U)
     violation = jnp.max(jnp.maximum(nmpc.constraints(config, pred), 0.0))
-    ok = inputs_ok & _all_finite(J, U, lam)
+    ok = inputs_ok & all_finite(J, U, lam)
     return SolveResult(
         U=jnp.where(ok, U, U0), cost=jnp.where(ok, J, jnp.inf),
         violation=jnp.where(ok, violation, jnp.inf),

@@ -6,9 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import casadi_reference, dynamics, geometry, nmpc
-from jaxnmpc.bench.problems import random_problem
+from jaxnmpc import dynamics, geometry, nmpc
+from jaxnmpc.bench import casadi_reference
 from jaxnmpc.params import ArmParams
+from jaxnmpc.scenarios import random_problem
 
 P = ArmParams.paper()
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from jaxnmpc import nmpc
-from jaxnmpc.bench.problems import random_problem as instance
 from jaxnmpc.params import ArmParams
+from jaxnmpc.scenarios import random_problem as instance
 
 P = ArmParams.paper()
 _predict = jax.jit(nmpc.predict)

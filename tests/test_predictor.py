@@ -300,7 +300,7 @@ def test_bad_config_names_the_field(field, value):
 
 def flat_jacobian(weights, x):
     values, unravel = jax.flatten_util.ravel_pytree(weights)
-    return jax.jacfwd(lambda th: predictor._mlp(unravel(th), x))(values)
+    return jax.jacfwd(lambda th: predictor.mlp(unravel(th), x))(values)
 
 
 def test_output_jacobian_equals_autodiff():
@@ -310,7 +310,7 @@ def test_output_jacobian_equals_autodiff():
     x = jax.random.normal(key[4], (9,))
     y, J = predictor.output_jacobian(w, x)
     assert J.shape == (3, RLS.weight_count) == (3, 133)
-    np.testing.assert_allclose(y, predictor._mlp(w, x), rtol=1e-14)
+    np.testing.assert_allclose(y, predictor.mlp(w, x), rtol=1e-14)
     np.testing.assert_allclose(J, flat_jacobian(w, x), rtol=1e-13, atol=1e-15)
 
 
@@ -328,7 +328,7 @@ def textbook_ekf(state, x, y):
     J = np.asarray(flat_jacobian(state.weights, x))
     S = J @ P @ J.T + r * np.eye(3)
     K = P @ J.T @ np.linalg.inv(S)
-    e = np.asarray(y) - np.asarray(predictor._mlp(state.weights, x))
+    e = np.asarray(y) - np.asarray(predictor.mlp(state.weights, x))
     return np.asarray(values) + K @ e, P - K @ S @ K.T
 
 
@@ -343,8 +343,8 @@ def test_rls_step_equals_textbook_update(obstacle_path, variance_cap):
         0, 30, lambda k, s: predictor.update(s, obstacle_path[k]), predictor.init(cfg, KEY))
     Pm = np.asarray(s.covariance) / float(cfg.forgetting) + float(cfg.process_noise)
     assert (np.diag(Pm) > float(cfg.prior_variance)).any() == variance_cap
-    x = predictor._features(cfg, s.history, s.origin)
-    y = predictor._target(cfg, s.history, obstacle_path[30])
+    x = predictor.features(cfg, s.history, s.origin)
+    y = predictor.target(cfg, s.history, obstacle_path[30])
     got = predictor.rls_step(s, x, y)
     w_ref, P_ref = textbook_ekf(s, x, y)
     w_got = jax.flatten_util.ravel_pytree(got.weights)[0]

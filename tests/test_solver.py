@@ -9,7 +9,7 @@ from helpers import P, compiled_programs, gradient_check, stack
 
 from jaxnmpc import nmpc, solver
 from jaxnmpc.bench import slsqp
-from jaxnmpc.bench.problems import random_problem as instance  # shared with the benchmark
+from jaxnmpc.scenarios import random_problem as instance  # shared with the benchmark
 
 TIGHT = dict(qd_min=(-0.05, -0.05, -0.3, -0.3), qd_max=(0.05, 0.05, 0.3, 0.3))
 

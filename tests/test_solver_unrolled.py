@@ -7,7 +7,7 @@ import numpy as np
 from helpers import gradient_check
 
 from jaxnmpc import geometry, nmpc
-from jaxnmpc.bench.problems import random_problem as instance
+from jaxnmpc.scenarios import random_problem as instance
 
 
 def test_unrolled_gradient_matches_finite_differences():

@@ -8,7 +8,7 @@ from jaxnmpc.bench.problems import casadi_problem
 
 
 def _model(config, problems, sym):
-    from jaxnmpc import casadi_reference
+    from jaxnmpc.bench import casadi_reference
     from jaxnmpc.params import ArmParams
 
     first = casadi_problem(problems, 0)
@@ -19,7 +19,7 @@ def _model(config, problems, sym):
 def compiled_path(key, config, plugin, options, problems, cache_dir):
     import casadi as ca
 
-    from jaxnmpc import casadi_reference
+    from jaxnmpc.bench import casadi_reference
 
     return casadi_reference.compiled_path(_model(config, problems, ca.MX), plugin, options, key,
                                           cache_dir)
@@ -29,7 +29,7 @@ def peer(key: str, label: str, config, plugin: str, options: dict, problems,
          compiled: bool = False, cache_dir=None, notes: str = "") -> Peer:
     import casadi as ca
 
-    from jaxnmpc import casadi_reference
+    from jaxnmpc.bench import casadi_reference
 
     # generated C is made from the per-step MX graph: 5x less code than the expanded one
     m = _model(config, problems, ca.MX if compiled else ca.SX)

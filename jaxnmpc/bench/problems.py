@@ -2,7 +2,7 @@
 
 Two sets of the closed-loop kind (1 sphere, 1 box, the paper's horizons): the problems a
 closed-loop rectangle run posed (harvested from its Trace), and random ones from the generator
-the tests use (`random_problem`). The referee judges every solver's answer in float64 by
+the tests use (`scenarios.random_problem`). The referee judges every solver's answer in float64 by
 `nmpc.py`'s own cost and constraints.
 """
 
@@ -16,14 +16,9 @@ import numpy as np
 
 from jaxnmpc import closed_loop, geometry, nmpc, scenarios
 from jaxnmpc.bench.timing import timed
-from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
 FEASIBLE = 1e-3  # [rad/s or m] largest violation that counts as feasible
-RANDOM_OBSTACLES = geometry.Obstacles.create(
-    [geometry.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)],
-    [geometry.Box(np.array([0.5, -0.4, -0.3]), np.full(3, 0.08))])
-
 
 class Problems(NamedTuple):
     """n NMPC problems, stacked."""
@@ -54,32 +49,9 @@ def f64(tree):
                         tree)
 
 
-def random_problem(seed: int, tight: bool = False, params: ArmParams | None = None):
-    """A realistic problem: a random reachable pose, a desired path nearby, the sphere close.
-
-    Returns (x0 (8,), desired (5, 3), Obstacles with centres (5, 1, 3)) in JAX's default float.
-    tight: velocity bounds close to the start's speeds (for tests of active constraints).
-    """
-    params = ArmParams.paper() if params is None else params
-    r = np.random.default_rng(seed)
-    q = r.uniform([-0.5, -0.6, -0.5, -0.5], [0.5, 0.3, 1.2, 1.0])
-    scale = np.array([0.03, 0.03, 0.2, 0.2]) if tight else np.array([0.05, 0.05, 0.5, 0.5])
-    qd = r.uniform(-1, 1, 4) * scale
-    x0 = jnp.asarray(np.concatenate([q, qd]))
-    tip = forward_kinematics(params, x0[:4])
-    desired = ((tip + jnp.asarray(r.normal(size=3)) * 0.05)[None, :]
-               + jnp.arange(1.0, 6.0)[:, None] * jnp.asarray(r.normal(size=3))[None, :] * 0.01)
-    centre = np.array([0.5, 0.0, -0.1]) + r.normal(size=3) * 0.1
-    base = RANDOM_OBSTACLES
-    obstacles = geometry.Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
-                                                base.spheres.radius, base.sphere_mask, base.boxes,
-                                                base.box_mask)
-    return x0, desired, obstacles
-
-
 def random_problems(n: int, seed0: int = 10_000) -> Problems:
     """n random problems (seeds seed0 ...: apart from the tests' seeds), float32."""
-    items = [random_problem(seed0 + i) for i in range(n)]
+    items = [scenarios.random_problem(seed0 + i) for i in range(n)]
     return f32(Problems(*jax.tree.map(lambda *x: jnp.stack(x), *items)))
 
 
@@ -109,7 +81,7 @@ def harvest(n: int, config: nmpc.NMPCConfig, log=print) -> tuple[Problems, dict]
 
 def casadi_problem(problems: Problems, i):
     """Problem i as `casadi_reference.Problem` (float64, live slots only)."""
-    from jaxnmpc.casadi_reference import Problem
+    from jaxnmpc.bench.casadi_reference import Problem
 
     x0, desired, o = f64(problems.at(i))
     s, k = o.sphere_mask, o.box_mask

@@ -13,6 +13,10 @@ the predictor also scores itself: each sample it compares what it predicted j sa
 what it now measures, j = 1..L, and keeps the largest such error of the last `error_window`
 scored samples as its error estimate e_j (`state.error`). Equations: docs/predictor.md.
 
+Here: the settings, the state and the sample's bookkeeping (history, outliers, the training
+pair, self-scoring). `network` holds the MLP, its scaled inputs and its Jacobian; `window` the
+sliding window's Levenberg-Marquardt fit; `recursive` the recursive least-squares fit.
+
 API (`config` travels inside the state, so callers pass the state alone):
     state = init(config, key)
     state = update(state, measurement)      # (3,), NaN / inf = missing
@@ -22,20 +26,27 @@ API (`config` travels inside the state, so callers pass the state alone):
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 
 from jaxnmpc._pytree import pytree_dataclass
 from jaxnmpc._validate import as_array, check, check_int, concrete
+from jaxnmpc.predictor.network import MLP, OUTPUTS, decode, features, mlp, output_jacobian, target
+from jaxnmpc.predictor.recursive import rls_step
+from jaxnmpc.predictor.window import (
+    lm_increment,
+    lm_iteration,
+    lm_step,
+    start_fit,
+    window_loss,
+    window_residuals,
+)
 
-Kind = Literal["mlp", "cv", "ca"]
-Scaling = Literal["increment", "plain"]
-Method = Literal["window", "rls"]
-OUTPUTS = 3  # the network predicts a position
-TINY = 1e-30  # guards a division by a norm that may be zero
+__all__ = ["MLP", "PredictorConfig", "PredictorState", "error_estimate", "features", "init",
+           "lm_increment", "lm_step", "mlp", "one_step", "output_jacobian", "predict", "reset",
+           "rls_step", "target", "update", "window_loss", "window_residuals"]
 
 
 @pytree_dataclass
@@ -146,13 +157,6 @@ class PredictorConfig:
         return cls(**overrides)
 
 
-class MLP(NamedTuple):
-    W1: jax.Array  # (H, 9)
-    b1: jax.Array  # (H,)
-    W2: jax.Array  # (3, H)
-    b2: jax.Array  # (3,)
-
-
 class PredictorState(NamedTuple):
     config: PredictorConfig
     weights: MLP
@@ -246,36 +250,6 @@ def reset(state: PredictorState, key: jax.Array) -> PredictorState:
                           covariance=fresh.covariance)
 
 
-def _mlp(w: MLP, x: jax.Array) -> jax.Array:
-    """(9,) -> (3,)."""
-    return w.W2 @ jnp.tanh(w.W1 @ x + w.b1) + w.b2
-
-
-def _features(config: PredictorConfig, history: jax.Array, origin: jax.Array) -> jax.Array:
-    """Scaled network input from three positions, newest first: (3, 3) -> (9,)."""
-    if config.scaling == "plain":
-        return history.reshape(-1)
-    p0, p1, p2 = history
-    # the last change of step in the output's units: the same information as the previous step,
-    # but an input of the target's own size, which conditions both fits (docs/predictor.md)
-    return jnp.concatenate([(p0 - origin) / config.position_scale,
-                            (p0 - p1) / config.step_scale,
-                            (p0 - 2 * p1 + p2) / config.output_scale])
-
-
-def _target(config: PredictorConfig, history: jax.Array, nxt: jax.Array) -> jax.Array:
-    """Scaled network output for the next position `nxt` (3,)."""
-    if config.scaling == "plain":
-        return nxt
-    return (nxt - 2 * history[0] + history[1]) / config.output_scale
-
-
-def _decode(config: PredictorConfig, history: jax.Array, out: jax.Array) -> jax.Array:
-    if config.scaling == "plain":
-        return out
-    return 2 * history[0] - history[1] + config.output_scale * out
-
-
 def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Array:
     """Prediction of the next position from a (3, 3) history (default: the state's): (3,)."""
     cfg = state.config
@@ -284,7 +258,7 @@ def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Arr
         return 2 * h[0] - h[1]
     if cfg.kind == "ca":
         return 3 * h[0] - 3 * h[1] + h[2]
-    return _decode(cfg, h, _mlp(state.weights, _features(cfg, h, state.origin)))
+    return decode(cfg, h, mlp(state.weights, features(cfg, h, state.origin)))
 
 
 def predict(state: PredictorState, horizon: int) -> jax.Array:
@@ -295,244 +269,6 @@ def predict(state: PredictorState, horizon: int) -> jax.Array:
         return jnp.concatenate([nxt[None], h[:2]]), nxt
 
     return jax.lax.scan(body, state.history, None, length=horizon)[1]
-
-
-def window_loss(weights: MLP, state: PredictorState) -> jax.Array:
-    """Half the sum of squared scaled one-step errors over the valid window pairs."""
-    r = window_residuals(weights, state)
-    return 0.5 * jnp.sum(r * r)
-
-
-def window_residuals(weights: MLP, state: PredictorState) -> jax.Array:
-    """Masked one-step errors of the window, flattened pair-major: (3N,)."""
-    return _forward(weights, state.inputs, state.targets, state.valid)[1].reshape(-1)
-
-
-def _forward(w: MLP, X: jax.Array, Y: jax.Array, valid: jax.Array):
-    """Hidden activations (N, H) and masked residuals (N, 3) of the window pairs X (N, 9) -> Y."""
-    h = jnp.tanh(X @ w.W1.T + w.b1[None, :])
-    return h, jnp.where(valid[:, None], h @ w.W2.T + w.b2[None, :] - Y, 0.0)
-
-
-class _Fit(NamedTuple):
-    """Carry of the Levenberg-Marquardt iterations of one update. The hidden activations and
-    residuals at `weights` come from the previous step's trial, so each step runs one forward
-    pass of the window, not two."""
-
-    weights: MLP
-    damping: jax.Array  # () Levenberg-Marquardt damping
-    loss: jax.Array  # () window loss at `weights`
-    hidden: jax.Array  # (N, H) tanh activations at `weights`
-    residuals: jax.Array  # (N, 3) masked one-step errors at `weights`
-
-
-def _fit(state: PredictorState) -> _Fit:
-    h, r = _forward(state.weights, state.inputs, state.targets, state.valid)
-    return _Fit(state.weights, state.damping, 0.5 * jnp.sum(r * r), h, r)
-
-
-def _lm_solve(fit: _Fit, X: jax.Array, valid: jax.Array):
-    """The Levenberg-Marquardt step (J^T J + lambda (diag(J^T J) + I)) dw = -J^T r, solved
-    exactly without forming J, from the structure of the network (docs/predictor.md).
-
-    With x~ = [x, 1] (10,), h~ = [h, 1] (H + 1,), d = 1 - h^2 and u = d (x) x~ (10 H,) per valid
-    pair, the output weights [W2 | b2] see J^T J = I_3 (x) G with G = sum h~ h~^T (11 x 11), the
-    hidden weights [W1 | b1] see (W2^T W2 (x) 1 1^T) o T with T = sum u u^T, and the coupling is
-    W2[o, j] Q[(j, k), l] with Q = sum u h~^T. One Gram of z = [u, h~] gives T, Q and G at once.
-    The output block, the same damped G for each of the 3 outputs, is eliminated (Schur
-    complement), leaving a 10 H system for the hidden weights and one 11 x 11 system with
-    10 H + 3 right-hand sides.
-
-    Returns the step as MLP-shaped increments.
-    """
-    w, h, r = fit.weights, fit.hidden, fit.residuals
-    N, H = h.shape
-    n = 10 * H
-    lam = fit.damping
-    m = valid[:, None].astype(h.dtype)
-    one = jnp.ones((N, 1), h.dtype)
-    xt = jnp.concatenate([X, one], axis=1)  # (N, 10)
-    u = ((m * (1 - h * h))[:, :, None] * xt[:, None, :]).reshape(N, n)
-    z = jnp.concatenate([u, m * jnp.concatenate([h, one], axis=1)], axis=1)  # (N, n + H + 1)
-    gram = z.T @ z
-    T, Q, G = gram[:n, :n], gram[:n, n:], gram[n:, n:]
-    zr = z.T @ r  # (n + H + 1, 3): the hidden gradient needs only the output weights' mixing
-    g_hidden = (zr[:n].reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
-    g_out = zr[n:]  # (H + 1, 3)
-    # Marquardt scaling uses the diagonal of the full J^T J, before the elimination
-    G_lam = G + _diag(lam * (jnp.diagonal(G) + 1))
-    K = _solve(G_lam, jnp.concatenate([Q.T, g_out], axis=1))  # (H + 1, n + 3)
-    KQ, Kg = K[:, :n], K[:, n:]
-    M = (w.W2.T @ w.W2)[:, None, :, None]  # (H, 1, H, 1): W2^T W2 (x) 1 1^T
-    S = (M * (T - Q @ KQ).reshape(H, 10, H, 10)).reshape(n, n)
-    S = S + _diag(lam * (jnp.diagonal(T) * jnp.repeat(jnp.diagonal(M[:, 0, :, 0]), 10) + 1))
-    rhs = -g_hidden + ((Q @ Kg).reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
-    dh = _solve(S, rhs[:, None])[:, 0].reshape(H, 10)
-    P = (KQ.reshape(H + 1, H, 10) * dh[None]).sum(-1).T  # (H, H + 1)
-    do = -(Kg.T + w.W2 @ P)  # (3, H + 1)
-    return MLP(dh[:, :9], dh[:, 9], do[:, :H], do[:, H])
-
-
-def _diag(v: jax.Array) -> jax.Array:
-    """(n,) -> (n, n) diagonal matrix, as one elementwise op (`jnp.diag` builds a conditional)."""
-    return jnp.eye(v.shape[0], dtype=v.dtype) * v[None, :]
-
-
-def _solve(A: jax.Array, B: jax.Array) -> jax.Array:
-    """A^-1 B for a positive definite A (n, n) and B (n, k), by LU with partial pivoting.
-
-    LU, not Cholesky: batched Cholesky on several CPU devices sharing the host's thread pool
-    deadlocks in this XLA (docs/scaling.md). Called directly rather than via `jnp.linalg.solve`,
-    whose wrapper adds a permutation loop and a custom linear solve of its own.
-    """
-    lu, _, perm = jax.lax.linalg.lu(A)
-    y = jax.lax.linalg.triangular_solve(lu, B[perm], left_side=True, lower=True,
-                                        unit_diagonal=True)
-    return jax.lax.linalg.triangular_solve(lu, y, left_side=True, lower=False)
-
-
-def _lm_iteration(fit: _Fit, X: jax.Array, Y: jax.Array, valid: jax.Array) -> _Fit:
-    """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
-    finite) is rejected, keeping the weights and raising the damping."""
-    step = _lm_solve(fit, X, valid)
-    trial = jax.tree.map(jnp.add, fit.weights, step)
-    h, r = _forward(trial, X, Y, valid)
-    new = 0.5 * jnp.sum(r * r)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(step)]))
-    accept = jnp.isfinite(new) & (new < fit.loss) & finite
-    lam = jnp.clip(jnp.where(accept, fit.damping / 3.0, fit.damping * 4.0), 1e-9, 1e6)
-    kept = jax.tree.map(lambda a, b: jnp.where(accept, a, b),
-                        _Fit(trial, lam, new, h, r), fit)
-    return kept._replace(damping=lam)
-
-
-def output_jacobian(w: MLP, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The network's output at x (9,) and its Jacobian in the flattened weights: (3,), (3, n).
-
-    The weights are flattened as `jax.flatten_util.ravel_pytree` orders them: W1 row-major,
-    b1, W2 row-major, b2. Written out from the network's structure (each output is linear in
-    W2, b2; its derivative in W1 and b1 is W2[o, j] (1 - h_j^2) times [x, 1]), which is cheaper
-    than 133 forward tangents and is checked against `jax.jacfwd` in the tests.
-    """
-    h = jnp.tanh(w.W1 @ x + w.b1)
-    y = w.W2 @ h + w.b2
-    H = h.shape[0]
-    a = w.W2 * (1 - h * h)[None, :]  # (3, H): the outputs' derivatives in the hidden sums
-    eye = jnp.eye(OUTPUTS, dtype=h.dtype)
-    J = jnp.concatenate([(a[:, :, None] * x[None, None, :]).reshape(OUTPUTS, H * x.shape[0]), a,
-                         (eye[:, :, None] * h[None, None, :]).reshape(OUTPUTS, OUTPUTS * H),
-                         eye], axis=1)
-    return y, J
-
-
-def _inverse3(S: jax.Array) -> jax.Array:
-    """Inverse of a symmetric positive definite 3 x 3 matrix by its cofactors: written out
-    elementwise, so a batch of them vectorises instead of looping over LAPACK calls."""
-    c00 = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
-    c01 = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
-    c02 = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
-    c11 = S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]
-    c12 = S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]
-    c22 = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-    det = S[0, 0] * c00 + S[0, 1] * c01 + S[0, 2] * c02
-    adj = jnp.stack([jnp.stack([c00, c01, c02]), jnp.stack([c01, c11, c12]),
-                     jnp.stack([c02, c12, c22])])
-    return adj / det
-
-
-class _Recursive(NamedTuple):
-    """The fields one recursive least-squares update writes."""
-
-    weights: MLP
-    covariance: jax.Array  # (n, n)
-    loss: jax.Array  # () half the squared scaled one-step error before the update
-    gated: jax.Array  # () int32 pairs in a row not learned from (beyond the innovation gate)
-
-
-def rls_step(state: PredictorState, x: jax.Array, y: jax.Array,
-             ok: jax.Array = True) -> _Recursive:
-    """One recursive Gauss-Newton (extended-Kalman) update of all n weights on the pair
-    x (9,) -> y (3,), scaled; the state's weights, covariance and loss where `ok` is false, the
-    update is not finite, or the pair's one-step error exceeds `innovation_gate` standard
-    deviations of the noise (unless `outlier_patience` pairs in a row did). With forgetting
-    factor lambda, process noise q, measurement noise R = r I_3 and
-    D = diag(min(1, sqrt(p_0 / diag(P / lambda + q I)))):
-
-        P- = D (P / lambda + q I) D      (each weight's variance capped at its prior's p_0)
-        S = J P- J^T + R (3 x 3),  K = P- J^T S^-1 (n x 3),  w+ = w + K (y - f(w, x))
-        P+ = (I - K J) P- (I - K J)^T + K R K^T = P- + sym(K (K S - 2 P- J^T)^T)
-
-    reset to P_0 if rounding has left a diagonal entry <= 0. Joseph's form, not P- - K S K^T:
-    S is ill-conditioned when P is large, and the error of K then enters only to second order
-    (the short form lost definiteness within 25 float32 updates on random motions).
-
-    O(n^2) work and a 3 x 3 inverse, no factorisation. Written for memory traffic, which is
-    what a batch of 133 x 133 covariances is bound by: P is read once for P- J^T (D and the
-    forgetting are applied to the vectors) and once by one elementwise pass that forms P+, the
-    reset and the `ok` selection together; sym(.) is written as a difference of outer squares,
-    so P+ is exactly symmetric without a transposed pass (docs/predictor.md).
-    """
-    cfg = state.config
-    P0 = state.covariance
-    flat, unravel = jax.flatten_util.ravel_pytree(state.weights)
-    n = flat.shape[0]
-    dtype = P0.dtype
-    pred, J = output_jacobian(state.weights, x)
-    diag = jnp.diagonal(P0) / cfg.forgetting + cfg.process_noise  # diag(P / lambda + q I)
-    d = jnp.sqrt(jnp.minimum(1.0, cfg.prior_variance / jnp.maximum(diag, TINY)))
-    # (3, n) rows throughout: J P- = (J D P D) / lambda + q J D^2, with J D P one row-times-
-    # matrix product (P is symmetric), twice as fast here as P times the (n, 3) columns
-    JD = J * d[None, :]
-    JP = (JD @ P0) * d[None, :] / cfg.forgetting + cfg.process_noise * JD * d[None, :]
-    S = JP @ J.T + cfg.noise_variance * jnp.eye(OUTPUTS, dtype=dtype)
-    Kt = _inverse3(S) @ JP  # K^T
-    Zt = S @ Kt - 2 * JP  # Z^T
-    e = y - pred
-    # a pair whose one-step error is far beyond the noise (an abrupt turn's one-off change of
-    # step) is not learned from, unless `outlier_patience` such pairs came in a row
-    far = jnp.sqrt(e @ e / cfg.noise_variance) > cfg.innovation_gate
-    patience = cfg.outlier_patience
-    skip = far & ((state.gated + 1).astype(jnp.result_type(patience)) < patience)
-    gated = jnp.where(ok & skip, state.gated + 1, jnp.where(ok, 0, state.gated))
-    ok = ok & ~skip
-    ok = ok & jnp.all(jnp.isfinite(Kt)) & jnp.all(jnp.isfinite(Zt)) & jnp.all(jnp.isfinite(e))
-    # an indefinite covariance shows a diagonal entry <= 0, before or after the update
-    definite = (jnp.min(diag) > 0) & (jnp.min(d * d * diag + jnp.sum(Kt * Zt, axis=0)) > 0)
-    # P+ = (c c^T) o P + diag(v) + sum_k (u_k u_k^T - w_k w_k^T), the three cases by vectors
-    # alone, so that no loop-invariant n x n matrix (a reset value) is read each update:
-    #   update: c = D / sqrt(lambda), v = q d^2, sum_k (...) = sym(K Z^T);
-    #   reset: c = 0, v = p_0, u = w = 0;  keep (not ok): c = 1, v = 0, u = w = 0.
-    run, reset = ok & definite, ok & ~definite
-    c = jnp.where(run, d / jnp.sqrt(cfg.forgetting), jnp.where(reset, 0.0, 1.0))
-    v = jnp.where(run, cfg.process_noise * d * d, jnp.where(reset, cfg.prior_variance, 0.0))
-    # sym(K Z^T) = sum_k (u_k u_k^T - w_k w_k^T) with u, w = (a K_k +- Z_k / a) / 2 and
-    # a^2 = |Z_k| / |K_k|: each element a difference of two products of the i-th and j-th entries
-    # of one vector, so P+ stays exactly symmetric however the compiler fuses multiply-adds,
-    # and the balance a keeps the two products from cancelling beyond the term's own size
-    a = jnp.sqrt(jnp.linalg.norm(Zt, axis=1) / jnp.maximum(jnp.linalg.norm(Kt, axis=1), TINY))
-    a = jnp.where(run & (a > 0), a, 1.0)[:, None]
-    Kr = jnp.where(run, Kt, 0.0) * a
-    Zr = jnp.where(run, Zt, 0.0) / a
-    u, w = 0.5 * (Kr + Zr), 0.5 * (Kr - Zr)
-    P = (c[:, None] * c[None, :]) * P0 + jnp.where(jnp.eye(n, dtype=bool), v[None, :], 0.0)
-    for k in range(OUTPUTS):
-        P = P + (u[k, :, None] * u[k, None, :] - w[k, :, None] * w[k, None, :])
-    weights = unravel(jnp.where(ok, flat + e @ Kt, flat))
-    return _Recursive(weights, P, jnp.where(ok, 0.5 * jnp.sum(e * e), state.loss),
-                      gated.astype(state.gated.dtype))
-
-
-def lm_increment(state: PredictorState) -> MLP:
-    """The Levenberg-Marquardt step of the window at the state's weights and damping, as
-    MLP-shaped increments, not applied (`lm_step` applies it when it lowers the loss)."""
-    return _lm_solve(_fit(state), state.inputs, state.valid)
-
-
-def lm_step(state: PredictorState) -> PredictorState:
-    """One Levenberg-Marquardt step on the window; a step that does not lower the loss (or is not
-    finite) is rejected, keeping the weights and raising the damping."""
-    fit = _lm_iteration(_fit(state), state.inputs, state.targets, state.valid)
-    return state._replace(weights=fit.weights, damping=fit.damping, loss=fit.loss)
 
 
 def _kept(ok: jax.Array, new: dict, state: PredictorState) -> dict:
@@ -568,8 +304,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     # training pair: inputs from the current history, target = this measurement
     pair_ok = accept & ~restart & jnp.all(state.real)
     dtype = state.history.dtype
-    x = _features(cfg, state.history, origin).astype(dtype)
-    y = _target(cfg, state.history, safe_meas).astype(dtype)
+    x = features(cfg, state.history, origin).astype(dtype)
+    y = target(cfg, state.history, safe_meas).astype(dtype)
     slot = state.head
     inputs, targets, valid, head = state.inputs, state.targets, state.valid, state.head
     if cfg.window_size:
@@ -594,8 +330,9 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     if cfg.kind == "mlp" and cfg.method == "rls":
         state = state._replace(**rls_step(state, x, y, pair_ok)._asdict())
     elif cfg.kind == "mlp" and cfg.iterations > 0:
-        fit = jax.lax.fori_loop(
-            0, cfg.iterations, lambda _, f: _lm_iteration(f, inputs, targets, valid), _fit(state))
+        fit = jax.lax.fori_loop(0, cfg.iterations,
+                                lambda _, f: lm_iteration(f, inputs, targets, valid),
+                                start_fit(state))
         state = state._replace(**_kept(pair_ok, {"weights": fit.weights, "damping": fit.damping,
                                                  "loss": fit.loss}, state))
     return _remember(state) if cfg.error_horizon else state
