@@ -2,8 +2,9 @@
 monte-carlo | tune | bench`.
 
 The parser, its argument types and the dispatch; the work is done in `paper` (the paper's
-experiments), `studies` (the studies beyond it) and `benchmark`. JAX is imported only once a
-command runs, after a multi-process run has initialised it.
+experiments), `studies` (the studies beyond it) and `bench`. JAX is imported with the parser,
+but no backend starts (no array is made) until a command runs, after a multi-process run has
+initialised it.
 """
 
 from __future__ import annotations
@@ -251,7 +252,17 @@ def cmd_tune(args):
                  args.learning_rate, log=_log)
 
 
+BENCH_EXTRAS = ("scipy", "casadi")  # the peers' packages: pip install 'jaxnmpc[bench]'
+
+
 def cmd_bench(args):
+    import importlib.util
+
+    missing = [m for m in BENCH_EXTRAS if importlib.util.find_spec(m) is None]
+    if missing:  # said before any work, not as a traceback half-way through
+        print(f"jaxnmpc: error: bench compares against peers that need "
+              f"{' and '.join(missing)}: pip install 'jaxnmpc[bench]'", file=sys.stderr)
+        return 2
     from jaxnmpc import bench
 
     bench.run(args.out, quick=args.quick, problems=args.problems, batches=args.batches,

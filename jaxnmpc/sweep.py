@@ -4,7 +4,7 @@ padded in the program that scenes of either mode and of up to `length` steps sha
 (`closed_loop.simulate_padded`), so a sweep of the other paper scene reuses it.
 
 Grid axes (any subset, one value per grid point):
-  - any traced scalar of `NMPCConfig` (Q, R, d_safe, rho, clearance_constraint, ...);
+  - any traced scalar of `NMPCConfig` (Q, R, d_safe, clearance_constraint, ...);
   - "noise", "dropout", "outlier": the obstacle and target `Measurement`;
   - "obstacle_speed": time scale of the sphere trajectories (1 = as given; docs/sweeps.md);
   - "mass_scale": the plant's link masses times this (model mismatch; the model is unchanged).

@@ -69,6 +69,29 @@ def test_plant_flag():
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--plant" in r.stderr and "Traceback" not in r.stderr
 
+def test_importing_the_cli_starts_no_backend():
+    """A multi-process run must initialise JAX's distributed runtime before any backend starts:
+    importing the CLI (and the modules it imports) makes no array."""
+    code = ("import jaxnmpc.cli; from jax._src import xla_bridge; "
+            "print(len(xla_bridge._backends))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "0", r.stderr
+
+
+def test_bench_without_its_extras_says_which_in_one_line(monkeypatch, tmp_path, capsys):
+    """No peer installed (the README's plain install): one line naming the extra, status 2,
+    before any work (nothing written)."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "casadi" else real(name, *a))
+    assert cli.main(["bench", "--quick", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "casadi" in err and "pip install 'jaxnmpc[bench]'" in err
+    assert not (tmp_path / "b" / "results").exists()
+
+
 @settings(max_examples=6, deadline=None)
 @given(Q=st.floats(0.0, 20.0), R=st.floats(0.0, 2.0), d_safe=st.floats(0.0, 0.05),
        noise=st.floats(0.0, 0.02), seed=st.integers(0, 2**31 - 1),
