@@ -302,10 +302,8 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
 
 # --- the two online updates compared (docs/predictor.md) ------------------------------------------
 
-METHODS = {"window": predictor.PredictorConfig(),
-           "rls": predictor.PredictorConfig(method="rls"),
-           "cv": predictor.PredictorConfig(kind="cv"),
-           "ca": predictor.PredictorConfig(kind="ca")}
+# the compared predictors, as `PredictorConfig` fields (built when run: no array at import)
+METHODS = {"window": {}, "rls": {"method": "rls"}, "cv": {"kind": "cv"}, "ca": {"kind": "ca"}}
 TURN_AT, TURN_STEP = 100, (0.02, -0.01, 0.0)  # an abrupt change of velocity [m per sample]
 DROPOUT_FRACTION, GAP = 0.1, (120, 130)  # samples missing at random; a gap of 5 s
 COMPARE_STEPS = GAP[1] + 22  # the last sample the comparison scores
@@ -332,6 +330,9 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
     from the third sample after it); each run over `seeds` initial weights. Errors in m: the
     median over seeds (and motions) of each run's maximum after k = 40, at each lead time
     1..horizon."""
+    if steps < COMPARE_STEPS:
+        raise ValueError(f"compare_methods: steps must be >= {COMPARE_STEPS} (the gap's "
+                         f"scoring ends there), got {steps}")
     t = scenarios.sample_times(steps + horizon + 1, SAMPLING_PERIOD)
     _, eq9, phase = scenarios.random_scenes(7, random_motions, 30.0)
     paths = {"obstacle_eq9": jax.vmap(scenarios.paper_obstacle)(t)[None],
@@ -350,7 +351,8 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
     first = metrics.HORIZON_ERROR_FROM_STEP
     out = {"steps": steps, "seeds": seeds, "random_motions": random_motions,
            "turn_at": TURN_AT, "dropout_fraction": DROPOUT_FRACTION, "gap": list(GAP)}
-    for name, cfg in METHODS.items():
+    for name, fields in METHODS.items():
+        cfg = predictor.PredictorConfig(**fields)
         run = jax.jit(jax.vmap(jax.vmap(functools.partial(_lead_errors, cfg, horizon=horizon),
                                         (None, None, 0)), (0, 0, None)))
         row = {}

@@ -3,7 +3,8 @@
 A `Scenario` holds arrays sampled at the sampling instants t_k = k T, k = 0 .. steps + lookahead,
 so randomised scenes with the same shapes vmap together; `Scenario.from_functions` samples
 jnp-traceable functions of time. The sizes and positions that the paper leaves open are chosen
-and justified in docs/scenarios.md.
+and justified in docs/scenarios.md. Random scenes (`random_scenes`) and random single NMPC
+problems (`random_problem`, the tests' and the benchmark's generator) are made here too.
 """
 
 from __future__ import annotations
