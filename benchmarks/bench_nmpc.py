@@ -1,5 +1,6 @@
 """Speed of one NMPC solve at paper settings (float32): B = 1 latency, amortised batched time,
-and compile time. Run: python benchmarks/bench_nmpc.py [--batches 1,1024]
+and compile time; with --split, the time of each piece of an SQP iteration (docs/nmpc.md).
+Run: python benchmarks/bench_nmpc.py [--batches 1,1024] [--split]
 """
 
 from __future__ import annotations
@@ -37,9 +38,51 @@ def problems(params, B, seed=0):
     return x0, desired, obstacles
 
 
+def split(config, params, x0, desired, obstacles):
+    """Per-problem time of the pieces of one solve at the zero warm start: the clearance's
+    joint Hessian (inside each linearisation), one whole linearisation, one QP, `_init` and
+    one `_iterate` (a linearisation, the acceptance test, a QP)."""
+    dtype = x0.dtype
+    scales = solver._scales(config, dtype)
+    U = jnp.zeros((config.Nc, 4), dtype)
+    lam = jnp.zeros(config.Np * nmpc.CONSTRAINTS, dtype)
+
+    def problem(x0, d, o):
+        return solver.Problem(x0, d, o)
+
+    def hessian(x0, d, o):
+        p = problem(x0, d, o)
+        return solver.clearance_hessian(config, params, solver._predict(
+            config, params, U, p).states, p)
+
+    def linearise(x0, d, o):
+        return solver._linearise(config, params, U, problem(x0, d, o), scales, lam)
+
+    def qp(lin):
+        return solver._solve_qp(config, U, lin, scales, 0.0, scales.penalty)
+
+    def init(x0, d, o):
+        return solver._init(config, params, problem(x0, d, o), scales, U, lam)
+
+    def iterate(x0, d, o, ctx):
+        return solver._iterate(config, params, problem(x0, d, o), scales, ctx)
+
+    B = x0.shape[0]
+    lin = jax.vmap(linearise)(x0, desired, obstacles)
+    ctx = jax.vmap(init)(x0, desired, obstacles)
+    pieces = {"clearance Hessian": (hessian, (x0, desired, obstacles)),
+              "linearise": (linearise, (x0, desired, obstacles)), "QP": (qp, (lin,)),
+              "init": (init, (x0, desired, obstacles)),
+              "iterate": (iterate, (x0, desired, obstacles, ctx))}
+    for name, (f, args) in pieces.items():
+        _, t, _ = timed(jax.jit(jax.vmap(f)), *args, repeats=5, number=5 if B == 1 else 1)
+        print(f"  B={B:5d} {name:18s} {t / B * 1e3:8.4f} ms per problem")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", default="1,1024")
+    ap.add_argument("--split", action="store_true", help="time each piece of an iteration")
     args = ap.parse_args(argv)
     print(machine())
     params = ArmParams.paper().astype(jnp.float32)
@@ -54,6 +97,8 @@ def main(argv=None):
                                 number=5 if B == 1 else 1)
         print(f"solve B={B:5d} float32: compile {compile_s:.1f} s, {t * 1e3:9.2f} ms per call, "
               f"{t / B * 1e3:8.3f} ms per solve")
+        if args.split:
+            split(config, params, x0, desired, obstacles)
 
 
 if __name__ == "__main__":

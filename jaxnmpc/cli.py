@@ -232,7 +232,8 @@ def cmd_sensitivity(args):
     from jaxnmpc import studies
 
     _precision(args)
-    studies.sensitivity(args.out, args.scenario, args.duration, args.objective, log=_log)
+    studies.sensitivity(args.out, args.scenario, args.duration, args.objective, args.check,
+                        args.differentiation, log=_log)
 
 
 def cmd_monte_carlo(args):
@@ -249,7 +250,7 @@ def cmd_tune(args):
     _distributed(args)
     _precision(args)
     studies.tune(args.out, args.train, args.held_out, args.duration, args.steps,
-                 args.learning_rate, log=_log)
+                 args.learning_rate, args.differentiation, log=_log)
 
 
 BENCH_EXTRAS = ("scipy", "casadi")  # the peers' packages: pip install 'jaxnmpc[bench]'
@@ -336,9 +337,15 @@ def _add_sweep(sub) -> None:
     swp.set_defaults(func=cmd_sweep)
 
 
-def _precision_flag(parser) -> None:
+def _derivative_flags(parser) -> None:
     parser.add_argument("--precision", choices=("float64", "float32"), default="float64",
                         help="floating point of the differentiated loop (default float64)")
+    parser.add_argument("--differentiation", choices=("unrolled", "implicit"),
+                        default="unrolled",
+                        help="derivatives through each solve's iterations (default: the "
+                             "derivative of what ran, also where a solve stopped short) or by "
+                             "the implicit-function theorem at its KKT point (cheaper; right "
+                             "where the solves end stationary; docs/sensitivity.md)")
 
 
 def _add_sensitivity(sub) -> None:
@@ -347,7 +354,11 @@ def _add_sensitivity(sub) -> None:
     sen.add_argument("--objective", default="tracking",
                      choices=("tracking", "soft_min_clearance", "effort", "safe_tracking"))
     sen.add_argument("--duration", type=_duration, default=20.0)
-    _precision_flag(sen)
+    sen.add_argument("--check", action="store_true",
+                     help="each derivative beside central differences at relative steps 1e-3 "
+                          "and 1e-4, flagged where they disagree (the loop is not smooth "
+                          "there) or disagree with the gradient")
+    _derivative_flags(sen)
     sen.add_argument("--out", type=_out_dir, default=Path("out"))
     sen.set_defaults(func=cmd_sensitivity)
 
@@ -372,7 +383,7 @@ def _add_tune(sub) -> None:
     tun.add_argument("--duration", type=_duration, default=20.0)
     tun.add_argument("--steps", type=_positive(int), default=10)
     tun.add_argument("--learning-rate", type=_positive(float), default=0.15)
-    _precision_flag(tun)
+    _derivative_flags(tun)
     _distributed_flags(tun)
     tun.add_argument("--out", type=_out_dir, default=Path("out"))
     tun.set_defaults(func=cmd_tune)

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from jaxnmpc import closed_loop, nmpc
 from jaxnmpc.batching import map_batched
@@ -63,6 +65,14 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
                           objective: Callable[[closed_loop.Trace], jax.Array],
                           obstacle_phase=0.0, **simulate_kwargs) -> jax.Array:
     """The objective of one closed-loop run with the parameters in `theta` (keys in GROUPS)."""
+    return _run(theta, scenario, config, params, key, objective, obstacle_phase,
+                **simulate_kwargs)[0]
+
+
+def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
+         objective, obstacle_phase=0.0, **simulate_kwargs):
+    """(objective, stationary fraction: the share of the run's solves that ended at a
+    recognised stationary point, whose implicit derivative is the one the gradient uses)."""
     _check_wrt(theta)
     config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
     model = theta.get("model", params)
@@ -75,31 +85,27 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
     trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=True,
                                  **simulate_kwargs)
-    return objective(trace)
-
-
-def _split(item, theta):
-    local = {k: item[k] for k in LOCAL if k in item}
-    return {**theta, **local}, local
+    return objective(trace), jnp.mean(trace.converged.astype(trace.cost.dtype))
 
 
 def _value(shared, item, objective):
-    theta, config, params, key, pcfg = shared
-    full, _ = _split(item, theta)
-    return closed_loop_objective(full, item["scene"], config, params, key, objective,
+    """One run whose every parameter group is the item's own (`item["theta"]`)."""
+    config, params, key, pcfg = shared
+    return closed_loop_objective(item["theta"], item["scene"], config, params, key, objective,
                                  item["phase"], predictor_config=pcfg)
 
 
 def _value_and_grad(shared, item, objective):
     theta, config, params, key, pcfg = shared
-    _, local = _split(item, theta)
+    local = {k: item[k] for k in LOCAL if k in item}
 
     def f(theta, local):
-        return closed_loop_objective({**theta, **local}, item["scene"], config, params, key,
-                                     objective, item["phase"], predictor_config=pcfg)
+        return _run({**theta, **local}, item["scene"], config, params, key, objective,
+                    item["phase"], predictor_config=pcfg)
 
-    J, (g_shared, g_local) = jax.value_and_grad(f, argnums=(0, 1))(theta, local)
-    return J, {**g_shared, **g_local}
+    (J, stationary), (g_shared, g_local) = jax.value_and_grad(
+        f, argnums=(0, 1), has_aux=True)(theta, local)
+    return J, {**g_shared, **g_local}, stationary
 
 
 # module-level callables: map_batched caches compiled executables by function identity
@@ -144,12 +150,23 @@ def evaluate(scenes: Scenario, config, params, key, objective="tracking", theta=
     theta: the shared groups (default `shared_theta(config, params)`); the scenes' own q0 and,
     when given, their eq. (9) sphere parameters `obstacle` (n, 7) and `phase` (n,).
     """
+    n = scenes.q0.shape[0]
+    theta = shared_theta(config, params) if theta is None else theta
+    batch = items(scenes, obstacle, phase)
+    local = {k: batch.pop(k) for k in LOCAL if k in batch}
+    batch["theta"] = {**jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), theta),
+                      **local}
+    return _evaluate_items(batch, config, params, key, objective, predictor_config, chunk,
+                           devices)
+
+
+def _evaluate_items(batch, config, params, key, objective, predictor_config, chunk=None,
+                    devices=None):
+    """The objective of each item's run, each with its own parameters `batch["theta"]`."""
     from jaxnmpc.predictor import PredictorConfig
 
-    name = _objective_name(objective)
-    shared = (theta if theta is not None else shared_theta(config, params),
-              config, params, key, predictor_config or PredictorConfig())
-    out, _ = map_batched(VALUE[name], shared, items(scenes, obstacle, phase), chunk=chunk,
+    shared = (config, params, key, predictor_config or PredictorConfig())
+    out, _ = map_batched(VALUE[_objective_name(objective)], shared, batch, chunk=chunk,
                          devices=devices)
     return out
 
@@ -157,8 +174,13 @@ def evaluate(scenes: Scenario, config, params, key, objective="tracking", theta=
 def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
                    wrt: Sequence[str] = ("Q", "R"), obstacle=None, phase=None,
                    predictor_config=None, chunk=None, devices=None):
-    """Each scene's objective and gradient: ((n,), {group: (n, ...)}) as NumPy arrays, for the
-    groups in `wrt` ("obstacle" needs `obstacle` and `phase`)."""
+    """Each scene's objective, gradient and stationary fraction: ((n,), {group: (n, ...)},
+    (n,)) as NumPy arrays, for the groups in `wrt` ("obstacle" needs `obstacle` and `phase`).
+
+    The stationary fraction is the share of a run's solves that ended at a recognised
+    stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
+    the KKT point the solve was approaching, not of the iterate it returned.
+    """
     from jaxnmpc.predictor import PredictorConfig
 
     name = _objective_name(objective)
@@ -167,9 +189,10 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
         raise ValueError("obstacle: needed with wrt 'obstacle' (eq. (9) parameters per scene)")
     shared = (shared_theta(config, params), config, params, key,
               predictor_config or PredictorConfig())
-    (J, grads), _ = map_batched(VALUE_AND_GRAD[name], shared, items(scenes, obstacle, phase),
-                                chunk=chunk, devices=devices)
-    return J, {k: grads[k] for k in wrt}
+    (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared,
+                                            items(scenes, obstacle, phase), chunk=chunk,
+                                            devices=devices)
+    return J, {k: grads[k] for k in wrt}, stationary
 
 
 def _names(group: str, leaf) -> list[str]:
@@ -195,24 +218,103 @@ def table(theta: dict, value: float, grad: dict) -> list[dict]:
     return rows
 
 
+class Sensitivity(NamedTuple):
+    value: float  # the objective J of the run
+    rows: list[dict]  # one per scalar parameter: {parameter, value, derivative, elasticity}
+    stationary: float  # share of the run's solves at a recognised stationary point
+
+
+def _theta(scenario: Scenario, config, params, wrt, obstacle_params) -> dict:
+    theta = {**shared_theta(config, params), "q0": scenario.q0}
+    if "obstacle" in wrt:
+        theta["obstacle"] = jnp.asarray(obstacle_params)
+    return {k: theta[k] for k in wrt}
+
+
 def sensitivity(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
                 objective: str = "tracking",
                 wrt: Sequence[str] = ("Q", "R", "plant", "q0"), obstacle_params=None,
-                obstacle_phase=0.0, predictor_config=None):
-    """The objective of one closed-loop run and its gradient with respect to the `wrt` groups.
-
-    Returns:
-      (J, rows) with one row per scalar parameter: {parameter, value, derivative, elasticity}.
-    """
+                obstacle_phase=0.0, predictor_config=None) -> Sensitivity:
+    """The objective of one closed-loop run and its gradient with respect to the `wrt` groups,
+    with the run's stationary fraction (`value_and_grad`)."""
     _check_wrt(wrt)
     if "obstacle" in wrt and obstacle_params is None:
         raise ValueError("obstacle_params: needed with wrt 'obstacle' (e.g. scenarios.EQ9)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], scenario)
     obstacle = None if obstacle_params is None else jnp.asarray(obstacle_params)[None]
-    J, grads = value_and_grad(one, config, params, key, objective, wrt, obstacle,
-                              jnp.asarray([obstacle_phase]), predictor_config)
-    theta = {**shared_theta(config, params), "q0": scenario.q0}
-    if "obstacle" in wrt:
-        theta["obstacle"] = jnp.asarray(obstacle_params)
-    theta = {k: theta[k] for k in wrt}
-    return float(J[0]), table(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads))
+    J, grads, stationary = value_and_grad(one, config, params, key, objective, wrt, obstacle,
+                                          jnp.asarray([obstacle_phase]), predictor_config)
+    theta = _theta(scenario, config, params, wrt, obstacle_params)
+    return Sensitivity(float(J[0]), table(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads)),
+                       float(stationary[0]))
+
+
+CHECK_STEPS = (1e-3, 1e-4)  # relative steps of `check`'s central differences
+CHECK_RTOL = 0.01  # two derivatives agree within this fraction of the larger
+# ... or within this much in elasticity d log J / d log p: a parameter whose 1% change moves J
+# by less than 1e-8 of itself is immaterial, and its differences are round-off
+CHECK_ATOL = 1e-6
+
+
+def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
+          objective: str = "tracking", wrt: Sequence[str] = ("Q", "R", "plant", "q0"),
+          obstacle_params=None, obstacle_phase=0.0, predictor_config=None,
+          steps: Sequence[float] = CHECK_STEPS, rtol: float = CHECK_RTOL,
+          chunk: int | None = None, result: Sensitivity | None = None) -> Sensitivity:
+    """`sensitivity`, each derivative beside central differences at the relative `steps`.
+
+    Parameter p (scale s = |p|, or 1 where p = 0) is moved to p +- h s for each h; the
+    2 len(steps) runs per parameter are one batch. Each row gains `fd_<h>` for each step and two
+    flags: `smooth` (the two differences agree: the loop is smooth at this scale) and `agrees`
+    (the gradient agrees with the finest difference), agreement meaning within `rtol` of the
+    larger or CHECK_ATOL in elasticity. A derivative to trust is smooth and agrees.
+    result: this run's `sensitivity` if already computed (with the same arguments).
+    """
+    if len(steps) != 2 or min(steps) <= 0:
+        raise ValueError(f"steps: expected two positive relative steps, got {tuple(steps)}")
+    if result is None:
+        result = sensitivity(scenario, config, params, key, objective, wrt, obstacle_params,
+                             obstacle_phase, predictor_config)
+    theta = _theta(scenario, config, params, wrt, obstacle_params)
+    flat, unravel = ravel_pytree(theta)
+    scale = jnp.where(flat != 0, jnp.abs(flat), 1.0)
+    h = jnp.asarray(steps, flat.dtype)
+    eye = jnp.diag(scale)
+    moves = jnp.concatenate([sign * hi * eye for hi in h for sign in (1.0, -1.0)])  # (4n, n)
+    m = moves.shape[0]
+    # every group at its value, as `evaluate` passes them (one compiled program serves both)
+    every = _theta(scenario, config, params, GROUPS if obstacle_params is not None else
+                   tuple(g for g in GROUPS if g != "obstacle"), obstacle_params)
+    tile = lambda x: jnp.broadcast_to(x, (m, *jnp.shape(x)))  # noqa: E731
+    batch = {"scene": jax.tree.map(tile, scenario),
+             "phase": jnp.full(m, obstacle_phase, flat.dtype),
+             "theta": {**jax.tree.map(tile, every), **jax.vmap(unravel)(flat[None] + moves)}}
+    J = np.asarray(_evaluate_items(batch, config, params, key, objective, predictor_config,
+                                   chunk)).reshape(len(steps), 2, flat.size)
+    fd = (J[:, 0] - J[:, 1]) / (2 * np.asarray(h)[:, None] * np.asarray(scale)[None, :])
+    def by_row(v):  # in the rows' order (`table`'s), which is not ravel_pytree's
+        return [r["derivative"] for r in table(theta, 1.0, unravel(jnp.asarray(v)))]
+
+    fd_rows, scales = [by_row(f) for f in fd], by_row(scale)
+    size = abs(result.value) if result.value != 0 else 1.0
+
+    def close(a, b, s):
+        a, b = a * s / size, b * s / size  # as elasticities
+        return bool(abs(a - b) <= rtol * max(abs(a), abs(b)) + CHECK_ATOL)
+
+    rows = []
+    for i, row in enumerate(result.rows):
+        s = scales[i]
+        diffs = [r[i] for r in fd_rows]
+        rows.append({**row, **{f"fd_{hi:.0e}": d for hi, d in zip(steps, diffs, strict=True)},
+                     "smooth": close(diffs[0], diffs[1], s),
+                     "agrees": close(row["derivative"], diffs[int(np.argmin(steps))], s)})
+    return result._replace(rows=rows)
+
+
+def check_summary(rows: list[dict]) -> dict:
+    """Counts over `check`'s rows: parameters, smooth ones, and smooth ones whose gradient
+    agrees with the differences."""
+    smooth = [r for r in rows if r["smooth"]]
+    return {"parameters": len(rows), "smooth": len(smooth),
+            "smooth_and_agrees": sum(r["agrees"] for r in smooth)}

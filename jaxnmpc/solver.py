@@ -173,13 +173,20 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
     return g_tip, h_tip, g_do, h_do
 
 
+def clearance_hessian(config: NMPCConfig, params: ArmParams, states, problem: Problem):
+    """(Np, 4, 4) the Hessian of the soft clearance D_o in the joints at each predicted state
+    (states (Np, 8)), forward over forward: 80% of a linearisation's time in a batch, and still
+    the cheapest way measured (docs/nmpc.md)."""
+    return jax.vmap(lambda q, j: jax.jacfwd(jax.jacfwd(lambda q: soft_clearance(
+        params, q, nmpc.obstacles_at(problem.obstacles, j), config.clearance_temperature)))(q))(
+        states[:, :4], jnp.arange(config.Np))
+
+
 def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction, d_q,
                          problem: Problem, lam) -> jax.Array:
     """(n, n) the curvature of D_o in the joints that the GGN model omits, weighted by its
     coefficient in the Lagrangian: R avoid'(D_o) from the cost and -lam from the bound."""
-    hq = jax.vmap(lambda q, j: jax.jacfwd(jax.jacfwd(lambda q: soft_clearance(
-        params, q, nmpc.obstacles_at(problem.obstacles, j), config.clearance_temperature)))(q))(
-        pred.states[:, :4], jnp.arange(config.Np))  # (Np, 4, 4)
+    hq = clearance_hessian(config, params, pred.states, problem)
     w = (config.R * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do)
          - jnp.where(config.clearance_constraint > 0, lam.reshape(config.Np, -1)[:, -1], 0.0))
     return jnp.einsum("kja,j,jab,ljb->kl", d_q, w, hq, d_q)

@@ -101,18 +101,24 @@ def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
 
 
 def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
-                objective: str = "tracking", log: Callable[[str], None] = print) -> dict:
+                objective: str = "tracking", check: bool = False,
+                differentiation: str = "unrolled",
+                log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
-    forward time; the XLA memory estimate and this process's peak RSS."""
+    forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
+    beside central differences at two step sizes, flagged (`jaxnmpc.sensitivity.check`).
+    differentiation: `NMPCConfig.differentiation` of the controller."""
     s = scene(scenario, duration)
-    config, params, key = NMPCConfig.paper(), ArmParams.paper(), jax.random.PRNGKey(0)
+    config = NMPCConfig.paper(differentiation=differentiation)
+    params, key = ArmParams.paper(), jax.random.PRNGKey(0)
     wrt = jaxnmpc.sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
-        J, rows = jaxnmpc.sensitivity.sensitivity(s, config, params, key, objective, wrt,
-                                                  obstacle_params=scenarios.EQ9)
+        J, rows, stationary = jaxnmpc.sensitivity.sensitivity(
+            s, config, params, key, objective, wrt, obstacle_params=scenarios.EQ9)
     first = w.seconds
-    log(f"[sensitivity] gradient {w.describe()} (first call, run included)")
+    log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
+        f"{100 * stationary:.1f}% of the run's solves stationary")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
@@ -123,9 +129,25 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     jaxnmpc.sensitivity.evaluate(one, config, params, key, objective, **kw)
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
-            "gradient_s": grad_s, "forward_s": forward_s, "gradient_over_forward": grad_s /
-            forward_s, "first_call_s": first, "peak_rss_GB": _peak_rss_gb(),
-            "backend": jax.default_backend()}
+            "differentiation": differentiation, "dtype": str(s.desired.dtype),
+            "stationary_fraction": stationary, "gradient_s": grad_s, "forward_s": forward_s,
+            "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
+            "peak_rss_GB": _peak_rss_gb(), "backend": jax.default_backend()}
+    if check:
+        log(f"[sensitivity] central differences at relative steps "
+            f"{jaxnmpc.sensitivity.CHECK_STEPS}, {4 * len(rows)} runs ...")
+        t0 = time.perf_counter()
+        rows = jaxnmpc.sensitivity.check(
+            s, config, params, key, objective, wrt, obstacle_params=scenarios.EQ9,
+            result=jaxnmpc.sensitivity.Sensitivity(J, rows, stationary)).rows
+        meta["check"] = {**jaxnmpc.sensitivity.check_summary(rows),
+                         "steps": list(jaxnmpc.sensitivity.CHECK_STEPS),
+                         "rtol": jaxnmpc.sensitivity.CHECK_RTOL,
+                         "seconds": time.perf_counter() - t0}
+        c = meta["check"]
+        log(f"[sensitivity] check: {c['smooth']} of {c['parameters']} parameters smooth (the "
+            f"two differences agree), the gradient agrees on {c['smooth_and_agrees']} of them; "
+            f"{c['seconds']:.0f} s")
     sweep.write_table(rows, out / "sensitivity", meta)
     plotting.elasticities(out / "sensitivity.png", rows,
                           f"{scenario}: elasticities of {objective}")
@@ -189,8 +211,10 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
 
 
 def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, steps: int = 10,
-         learning_rate: float = 0.15, log: Callable[[str], None] = print) -> dict:
-    """Adam on log Q, log R over random training scenes; held-out comparison."""
+         learning_rate: float = 0.15, differentiation: str = "unrolled",
+         log: Callable[[str], None] = print) -> dict:
+    """Adam on log Q, log R over random training scenes; held-out comparison.
+    differentiation: `NMPCConfig.differentiation` of the controller."""
     from jaxnmpc.tune import tune as run
 
     train = scenarios.random_scenes(1, n_train, duration)
@@ -201,9 +225,10 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
             log(f"[tune] {m}" + (f" (gradient {w.describe()}, first step)"
                                  if m.startswith("step 0:") else ""))
 
-        result = run(train, held_out, NMPCConfig.paper(), steps=steps, learning_rate=learning_rate,
-                     progress=progress)
+        result = run(train, held_out, NMPCConfig.paper(differentiation=differentiation),
+                     steps=steps, learning_rate=learning_rate, progress=progress)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
+                      "differentiation": differentiation, "dtype": str(train[0].desired.dtype),
                       "total_s": time.perf_counter() - t0, "backend": jax.default_backend(),
                       "processes": jax.process_count(),
                       "written_by_process": jax.process_index()}

@@ -66,6 +66,7 @@ def _finite_mean(J, g):
 def _describe(h: dict) -> str:
     train = "non-finite" if h["train"] is None else f"{h['train']:.4g}"
     return (f"step {h['step']}: Q={h['Q']:.3g} R={h['R']:.3g} train objective {train}"
+            f", {100 * h['stationary']:.1f}% of solves stationary"
             f"{'' if h['accepted'] else ' (rejected)'}"
             + (f", {h['dropped_scenes']} scene(s) dropped" if h["dropped_scenes"] else ""))
 
@@ -98,11 +99,13 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:
-      {"history": [{step, Q, R, train, dropped_scenes, accepted}],
+      {"history": [{step, Q, R, train, dropped_scenes, stationary, accepted}],
        "tuned": {Q, R, train, held_out}, "preset": {...}, "grid_best": {...}}. Scenes whose
       objective or gradient is not finite are left out of the means and counted
-      (`dropped_scenes`); a step that does not lower the training objective is rejected
-      (`accepted` False) and the next one, from the best point, is half as long. Without move
+      (`dropped_scenes`); `stationary` is the mean share of the training runs' solves that
+      ended at a recognised stationary point (`sensitivity.value_and_grad`); a step that
+      does not lower the training objective is rejected (`accepted` False) and the next one,
+      from the best point, is half as long. Without move
       or terminal weights the loop depends on Q / R alone, so the gradient's component along
       log Q + log R (round-off) is removed and the steps change the ratio. Every number is
       finite or None.
@@ -118,20 +121,23 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     def evaluate(log_w):
         Q, R = np.exp(np.asarray(log_w, np.float64))
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
-        J, g = sensitivity.value_and_grad(train[0], cfg, params, key, objective, ("Q", "R"),
-                                          obstacle=train[1], phase=train[2], **kw)
+        J, g, stationary = sensitivity.value_and_grad(
+            train[0], cfg, params, key, objective, ("Q", "R"), obstacle=train[1],
+            phase=train[2], **kw)
         # chain rule to log space: dJ/dlog w = w dJ/dw
         J, grad, dropped = _finite_mean(J, {"Q": Q * np.asarray(g["Q"]),
                                             "R": R * np.asarray(g["R"])})
         if grad is not None and homogeneous:
             grad = grad - np.mean(grad)  # the scale direction's derivative is round-off
-        return (Q, R), J, None if grad is None else jnp.asarray(grad, dtype), dropped
+        grad = None if grad is None else jnp.asarray(grad, dtype)
+        return (Q, R), J, grad, dropped, float(np.mean(stationary))
 
     history = []
 
-    def record(step, Q, R, J, dropped, accepted):
+    def record(step, Q, R, J, dropped, stationary, accepted):
         history.append({"step": step, "Q": float(Q), "R": float(R), "train": J,
-                        "dropped_scenes": dropped, "accepted": accepted})
+                        "dropped_scenes": dropped, "stationary": stationary,
+                        "accepted": accepted})
         if progress:
             progress(_describe(history[-1]))
 
@@ -147,9 +153,9 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     start = (q, r) if score is not None and (preset is None or score < preset) else (
         config.Q, config.R)
     log_w = jnp.log(jnp.asarray(start, dtype))
-    (Q, R), J, grad, dropped = evaluate(log_w)
+    (Q, R), J, grad, dropped, stationary = evaluate(log_w)
     best = _Point(log_w, J, grad, opt.init(log_w))
-    record(0, Q, R, J, dropped, J is not None)
+    record(0, Q, R, J, dropped, stationary, J is not None)
     shrink = 1.0
     for step in range(1, steps + 1):
         if best.grad is None:  # no scene gave a finite gradient: nothing to step on
@@ -159,11 +165,11 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = opt.update(best.grad, best.opt_state)
             candidate = best.log_w + shrink * updates
-        (Q, R), J, grad, dropped = evaluate(candidate)
+        (Q, R), J, grad, dropped, stationary = evaluate(candidate)
         # a step that does not lower the training objective is rejected and the next one from
         # the best point is half as long: the landscape is piecewise (docs/sensitivity.md)
         accepted = J is not None and (best.train is None or J < best.train)
-        record(step, Q, R, J, dropped, accepted)
+        record(step, Q, R, J, dropped, stationary, accepted)
         if accepted:
             best, shrink = _Point(candidate, J, grad, opt_state), 1.0
         else:

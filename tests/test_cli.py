@@ -69,6 +69,19 @@ def test_plant_flag():
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--plant" in r.stderr and "Traceback" not in r.stderr
 
+def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
+    """sensitivity and tune: float64 and unrolled derivatives unless asked (docs/sensitivity.md:
+    the implicit rule is 10x off where solves stop short), --check off."""
+    parse = cli.build_parser().parse_args
+    for command in ("sensitivity", "tune"):
+        args = parse([command])
+        assert (args.precision, args.differentiation) == ("float64", "unrolled")
+        assert parse([command, "--differentiation", "implicit"]).differentiation == "implicit"
+        with pytest.raises(SystemExit):
+            parse([command, "--differentiation", "reverse"])
+    assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
+
+
 def test_importing_the_cli_starts_no_backend():
     """A multi-process run must initialise JAX's distributed runtime before any backend starts:
     importing the CLI (and the modules it imports) makes no array."""

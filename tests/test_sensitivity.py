@@ -41,7 +41,7 @@ def directional_fd(move, h=1e-4):
 
 
 def test_value_matches_forward_run(gradient):
-    J, _ = gradient
+    J, _, _ = gradient
     np.testing.assert_allclose(J, objective(), rtol=1e-12)
 
 
@@ -53,7 +53,7 @@ PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
 def test_gradient_matches_central_differences(gradient, group):
     """Per group, relative perturbations p (1 + h s) along random signs s: the derivative
     sum_i dJ/dp_i p_i s_i against the central difference, to 1e-3 relative."""
-    J, rows = gradient
+    J, rows, _ = gradient
     rng = np.random.default_rng(len(group))
     base = sensitivity.shared_theta(CONFIG, P)
     if group in ("plant", "model"):
@@ -100,3 +100,44 @@ def test_bad_names_are_reported():
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, objective="speed")
     with pytest.raises(ValueError, match="obstacle_params"):
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("obstacle",))
+
+
+def test_stationary_fraction_is_reported(gradient):
+    """DERIVATIVE_CONFIG's solves run to tol = 1e-14 within 60 iterations: most of them end
+    at a recognised stationary point, and the share is a fraction."""
+    assert 0.5 < gradient.stationary <= 1.0
+
+
+def check_q_and_r(result=None):
+    return sensitivity.check(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=("Q", "R"),
+                             obstacle_params=EQ9, predictor_config=PCFG, chunk=1,
+                             result=result)
+
+
+def test_check_puts_central_differences_beside_the_gradient():
+    """Each fd_<h> column is the central difference at relative step h, computed here
+    independently, and on this smooth 2-s run both steps and the gradient agree."""
+    out = check_q_and_r()
+    base = sensitivity.shared_theta(CONFIG, P)
+    for row in out.rows:
+        name = row["parameter"]
+        for h in sensitivity.CHECK_STEPS:
+            up = objective({**base, name: base[name] * (1 + h)})
+            down = objective({**base, name: base[name] * (1 - h)})
+            fd = (up - down) / (2 * h * float(base[name]))
+            np.testing.assert_allclose(row[f"fd_{h:.0e}"], fd, rtol=1e-9)
+        assert row["smooth"] and row["agrees"], row
+    assert sensitivity.check_summary(out.rows) == {"parameters": 2, "smooth": 2,
+                                                   "smooth_and_agrees": 2}
+
+
+def test_check_flags_a_gradient_that_disagrees():
+    """A gradient 5% off is flagged, the differences' smoothness is not."""
+    good = sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=("Q", "R"),
+                                   obstacle_params=EQ9, predictor_config=PCFG)
+    wrong = good._replace(rows=[{**r, "derivative": 1.05 * r["derivative"]} for r in good.rows])
+    out = check_q_and_r(wrong)
+    assert [r["smooth"] for r in out.rows] == [True, True]
+    assert [r["agrees"] for r in out.rows] == [False, False]
+    with pytest.raises(ValueError, match="steps"):
+        sensitivity.check(SCENE, CONFIG, P, KEY, steps=(1e-3,))

@@ -27,7 +27,7 @@ def test_tune_takes_a_descent_step_and_reports_baselines():
     # no move or terminal weight: the step changes Q / R only (Q R held), the one direction the
     # loop depends on
     np.testing.assert_allclose(h[1]["Q"] * h[1]["R"], h[0]["Q"] * h[0]["R"], rtol=1e-9)
-    assert all(x["dropped_scenes"] == 0 for x in h)
+    assert all(x["dropped_scenes"] == 0 and 0 < x["stationary"] <= 1 for x in h)
     assert h[1]["Q"] != h[0]["Q"] and h[1]["R"] != h[0]["R"]
     for k in ("tuned", "preset", "grid_best"):
         assert np.isfinite(out[k]["held_out"])
