@@ -72,7 +72,7 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
 def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
          objective, obstacle_phase=0.0, **simulate_kwargs):
     """(objective, stationary fraction: the share of the run's solves that ended at a
-    recognised stationary point, whose implicit derivative is the one the gradient uses)."""
+    recognised stationary point, where the implicit rule's derivative is that of what ran)."""
     _check_wrt(theta)
     config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
     model = theta.get("model", params)
@@ -292,6 +292,7 @@ def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
     J = np.asarray(_evaluate_items(batch, config, params, key, objective, predictor_config,
                                    chunk)).reshape(len(steps), 2, flat.size)
     fd = (J[:, 0] - J[:, 1]) / (2 * np.asarray(h)[:, None] * np.asarray(scale)[None, :])
+
     def by_row(v):  # in the rows' order (`table`'s), which is not ravel_pytree's
         return [r["derivative"] for r in table(theta, 1.0, unravel(jnp.asarray(v)))]
 
