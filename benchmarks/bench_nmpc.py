@@ -46,9 +46,7 @@ def split(config, params, x0, desired, obstacles):
     scales = solver._scales(config, dtype)
     U = jnp.zeros((config.Nc, 4), dtype)
     lam = jnp.zeros(config.Np * nmpc.CONSTRAINTS, dtype)
-
-    def problem(x0, d, o):
-        return solver.Problem(x0, d, o)
+    problem = solver.Problem
 
     def hessian(x0, d, o):
         p = problem(x0, d, o)

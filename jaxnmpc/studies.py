@@ -114,8 +114,9 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     wrt = jaxnmpc.sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
-        J, rows, stationary = jaxnmpc.sensitivity.sensitivity(
-            s, config, params, key, objective, wrt, obstacle_params=scenarios.EQ9)
+        result = jaxnmpc.sensitivity.sensitivity(s, config, params, key, objective, wrt,
+                                                 obstacle_params=scenarios.EQ9)
+    J, rows, stationary = result
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
         f"{100 * stationary:.1f}% of the run's solves stationary")
@@ -139,7 +140,7 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
         t0 = time.perf_counter()
         rows = jaxnmpc.sensitivity.check(
             s, config, params, key, objective, wrt, obstacle_params=scenarios.EQ9,
-            result=jaxnmpc.sensitivity.Sensitivity(J, rows, stationary)).rows
+            result=result).rows
         meta["check"] = {**jaxnmpc.sensitivity.check_summary(rows),
                          "steps": list(jaxnmpc.sensitivity.CHECK_STEPS),
                          "rtol": jaxnmpc.sensitivity.CHECK_RTOL,

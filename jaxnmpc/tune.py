@@ -105,10 +105,9 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
       (`dropped_scenes`); `stationary` is the mean share of the training runs' solves that
       ended at a recognised stationary point (`sensitivity.value_and_grad`); a step that
       does not lower the training objective is rejected (`accepted` False) and the next one,
-      from the best point, is half as long. Without move
-      or terminal weights the loop depends on Q / R alone, so the gradient's component along
-      log Q + log R (round-off) is removed and the steps change the ratio. Every number is
-      finite or None.
+      from the best point, is half as long. Without move or terminal weights the loop
+      depends on Q / R alone, so the gradient's component along log Q + log R (round-off) is
+      removed and the steps change the ratio. Every number is finite or None.
     """
     if steps < 0:
         raise ValueError(f"steps: must be >= 0, got {steps}")

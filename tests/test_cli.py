@@ -69,6 +69,7 @@ def test_plant_flag():
                        capture_output=True, text=True)
     assert r.returncode == 2 and "--plant" in r.stderr and "Traceback" not in r.stderr
 
+
 def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
     """sensitivity and tune: float64 and unrolled derivatives unless asked (docs/sensitivity.md:
     the implicit rule is 10x off where solves stop short), --check off."""
