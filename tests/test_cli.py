@@ -83,6 +83,25 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
     assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
 
 
+def test_unrolled_derivatives_run_without_the_persistent_cache(monkeypatch, capsys):
+    """Loading the unrolled gradient's executable from the persistent cache segfaults this
+    jaxlib (docs/cache.md): such a run has the cache off, an implicit one keeps it."""
+    import jax
+
+    from jaxnmpc import cache
+
+    seen = []
+    monkeypatch.setattr(cli, "cmd_sensitivity",
+                        lambda args: seen.append(jax.config.jax_compilation_cache_dir))
+    try:
+        assert cli.main(["sensitivity"]) == 0
+        assert "[cache] off" in capsys.readouterr().out
+        assert cli.main(["sensitivity", "--differentiation", "implicit"]) == 0
+        assert seen == [None, str(cache.default_dir())]
+    finally:
+        cache.enable_compilation_cache()  # the session's, as before
+
+
 def test_importing_the_cli_starts_no_backend():
     """A multi-process run must initialise JAX's distributed runtime before any backend starts:
     importing the CLI (and the modules it imports) makes no array."""
