@@ -347,13 +347,17 @@ def _at_solution_jvp(primals, tangents):
         return nmpc.constraints(data.config, _predict(data.config, data.params, U,
                                                       data.problem)).reshape(-1)
 
+    def grad_L(data: _Data, U):
+        # forward mode in the 8 voltages: no reverse pass, so nothing for a reverse-mode
+        # caller to transpose but a forward program (docs/cache.md: compile time)
+        return jax.jacfwd(_lagrangian, argnums=2)(data.config, data.params, U, data.problem,
+                                                 lam).reshape(-1)
+
     def grad_and_c(data: _Data):
-        g = jax.grad(_lagrangian, argnums=2)(data.config, data.params, U, data.problem, lam)
-        return g.reshape(-1), c_of(data, U)
+        return grad_L(data, U), c_of(data, U)
 
     _, (dg, dc) = jax.jvp(grad_and_c, (data,), (ddata,))
-    H = jax.hessian(_lagrangian, argnums=2)(data.config, data.params, U, data.problem,
-                                            lam).reshape(n, n)
+    H = jax.jacfwd(lambda U: grad_L(data, U))(U).reshape(n, n)
     J = jax.jacfwd(lambda U: c_of(data, U))(U).reshape(m, n)
     scales = _scales(data.config, U.dtype)
     u = U.reshape(-1)

@@ -5,6 +5,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxnmpc import cli
 from jaxnmpc.bench.timing import executable, timed
@@ -21,7 +22,11 @@ def test_timed_compiles_apart_and_returns_the_result():
     assert timed(exe, x)[0] == 0.0  # an executable has nothing left to compile
 
 
+@pytest.mark.slow
 def test_bench_quick_smoke(tmp_path):
+    """The whole `jaxnmpc bench --quick` (2-3 minutes: every peer built and solved, five
+    jaxnmpc programs compiled): `-m slow`. Its pieces run by default: the timing helper here,
+    the CasADi model and IPOPT in test_casadi_reference.py."""
     code = cli.main(["bench", "--quick", "--problems", "3", "--batches", "1,2", "--sections",
                      "compare,predictor", "--out", str(tmp_path)])
     assert code == 0

@@ -109,7 +109,11 @@ def _assert_same_row(got: dict, want: dict, tol=1e-6):
             assert abs(x - y) <= tol * max(1.0, abs(y)), (k, x, y)
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_and_only_process_0_writes(procs, tmp_path):
+    """Three CLI runs of the Monte-Carlo (~2 minutes): `-m slow`. By default the gathering
+    across two processes runs on a small function
+    (test_map_batched_over_two_processes_gathers_every_row_in_order)."""
     # 6 s: the table's tracking errors are taken after a 5-s transient, so they are finite.
     # Each of the 2 processes runs its 3 scenes as one call, so the reference runs its 6 in
     # calls of 3: the same program. (Across vmap widths the closed loop's solver turns
