@@ -1,5 +1,5 @@
 """Command-line interface: `jaxnmpc paper | simulate | predictor | sweep | sensitivity |
-monte-carlo | tune | bench`.
+monte-carlo | tune | oracle | bench`.
 
 The parser, its argument types and the dispatch; the work is done in `paper` (the paper's
 experiments), `studies` (the studies beyond it) and `bench`. JAX is imported with the parser,
@@ -82,6 +82,16 @@ def _predictor(args):
 _PREDICTOR_HELP = ("the predictor's online update: the sliding window's Levenberg-Marquardt fit "
                    "(window, more accurate on smooth motions) or recursive least squares "
                    "(rls: cheaper, and quicker to recover from an abrupt turn)")
+
+
+def _nonneg_int(value):
+    try:
+        x = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int, got {value!r}") from None
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return x
 
 
 def _log(msg):
@@ -253,6 +263,20 @@ def cmd_tune(args):
                  args.learning_rate, args.differentiation, log=_log)
 
 
+def cmd_oracle(args):
+    from jaxnmpc import oracle, studies
+
+    try:
+        rungs = oracle.select(args.rungs.split(","))
+    except ValueError as e:
+        print(f"jaxnmpc: error: --{e}", file=sys.stderr)
+        return 2
+    _distributed(args)
+    studies.oracle(args.out, args.scenes, args.duration, args.seed, args.duration_rectangle,
+                   args.duration_target, rungs, args.chunk, log=_log)
+    return 0
+
+
 BENCH_EXTRAS = ("scipy", "casadi")  # the peers' packages: pip install 'jaxnmpc[bench]'
 
 
@@ -389,6 +413,25 @@ def _add_tune(sub) -> None:
     tun.set_defaults(func=cmd_tune)
 
 
+def _add_oracle(sub) -> None:
+    from jaxnmpc.oracle import NAMES
+
+    orc = sub.add_parser("oracle", help="the oracle ladder: the controller beside true "
+                                        "positions, longer horizons and converged solves")
+    orc.add_argument("--scenes", type=_nonneg_int, default=64,
+                     help="random scenes besides the two paper scenes (0: none)")
+    orc.add_argument("--duration", type=_duration, default=30.0, help="of each random scene [s]")
+    orc.add_argument("--duration-rectangle", type=_duration, default=90.0)
+    orc.add_argument("--duration-target", type=_duration, default=60.0)
+    orc.add_argument("--seed", type=int, default=0)
+    orc.add_argument("--rungs", default=",".join(NAMES),
+                     help=f"comma-separated, among {','.join(NAMES)} (default: all)")
+    orc.add_argument("--chunk", type=_positive(int), default=None)
+    _distributed_flags(orc)
+    orc.add_argument("--out", type=_out_dir, default=Path("out"))
+    orc.set_defaults(func=cmd_oracle)
+
+
 def _add_bench(sub) -> None:
     ben = sub.add_parser("bench", help="jaxnmpc against CasADi SQP (also compiled to C), "
                                        "IPOPT and SciPy SLSQP")
@@ -408,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help=_NO_CACHE_HELP)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for add in (_add_paper, _add_simulate, _add_predictor, _add_sweep, _add_sensitivity,
-                _add_monte_carlo, _add_tune, _add_bench):  # one subcommand each
+                _add_monte_carlo, _add_tune, _add_oracle, _add_bench):  # one subcommand each
         add(sub)
     for command in sub.choices.values():
         # accepted after the command too; SUPPRESS keeps an absent one from resetting the above

@@ -149,13 +149,22 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
         rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
 
 
+def foresight(scenario: Scenario, k, Np: int) -> controller.Foresight:
+    """The scene's true sphere centres and target over the horizon after sample k (an
+    oracle's, `jaxnmpc.oracle`)."""
+    return controller.Foresight(jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
+                                _horizon(scenario.desired, k, Np))
+
+
 def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measurement,
            x: jax.Array, ctl: controller.ControllerState, key: jax.Array, k,
-           tracked: jax.Array | None = None):
+           tracked: jax.Array | None = None, oracle: bool = False):
     """Everything of sample k but the plant's motion: measure -> controller.step -> record.
 
     tracked: the mode as a traced () bool, True for a target (`simulate_padded`); None: the
     scenario's static mode.
+    oracle: the controller is given the objects' true future positions (`foresight`) instead
+      of predicting them (static).
 
     Returns:
       (controller state, key, V (4,) to hold over the period, the Trace row).
@@ -163,9 +172,11 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
     key, k_meas = jax.random.split(key)
     z = measure(k_meas, scenario, k, meas)
     one_step = controller.one_step_predictions(ctl)
+    Np = ctl.config.Np
     # a padded scene's static mode is "path", so it always passes its path: `tracked` picks
     ctl, V, info = controller.step(ctl, x, z, controller.World.from_scenario(scenario),
-                                   desired_horizon(scenario, k, ctl.config.Np), tracked)
+                                   desired_horizon(scenario, k, Np), tracked,
+                                   foresight(scenario, k, Np) if oracle else None)
     return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info, tracked)
 
 
@@ -198,7 +209,8 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
              plant_params: ArmParams | None = None,
              predictor_config: predictor.PredictorConfig | None = None,
              measurement: Measurement | None = None,
-             plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False) -> Trace:
+             plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False,
+             oracle: bool = False) -> Trace:
     """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
 
     Each sample: measure (noise, faults) -> `controller.step` -> `dynamics.discrete_step` of the
@@ -213,13 +225,15 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
       plant_substeps: RK4 substeps of the plant per sampling period (static).
       remat: recompute each step in the backward pass (`jax.checkpoint`) instead of storing its
         intermediates, so reverse-mode memory grows with the steps by the loop state only.
+      oracle: the controller sees the objects' true future positions, not its predictions
+        (static; `jaxnmpc.oracle`).
     """
     plant = params if plant_params is None else plant_params
     meas = Measurement() if measurement is None else measurement
 
     def step(state: LoopState, k):
         ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
-                                  state.key, k)
+                                  state.key, k, oracle=oracle)
         x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
         return LoopState(x_next, ctl, key), rec
 
@@ -266,12 +280,13 @@ def pad(scenario: Scenario, steps: int) -> Padded:
                   jnp.asarray(scenario.steps, jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames="plant_substeps")
-def _advance(scenario, params, plant, meas, tracked, state: LoopState, k, plant_substeps):
+@functools.partial(jax.jit, static_argnames=("plant_substeps", "oracle"))
+def _advance(scenario, params, plant, meas, tracked, state: LoopState, k, plant_substeps,
+             oracle):
     """One sample and the plant's motion over the period: (next LoopState, the Trace row).
     Jitted so that `jax.eval_shape` of it and the loop's call share one trace."""
     ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
-                              state.key, k, tracked)
+                              state.key, k, tracked, oracle)
     x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
     return LoopState(x_next, ctl, key), rec
 
@@ -280,7 +295,7 @@ def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, 
                     plant_params: ArmParams | None = None,
                     predictor_config: predictor.PredictorConfig | None = None,
                     measurement: Measurement | None = None,
-                    plant_substeps: int = PLANT_SUBSTEPS) -> Trace:
+                    plant_substeps: int = PLANT_SUBSTEPS, oracle: bool = False) -> Trace:
     """`simulate` of the scene that `padded` holds, in a program that scenes of either mode and
     of up to `padded.scenario.steps` steps share; jit- and vmap-able.
 
@@ -298,7 +313,8 @@ def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, 
     init = initial_state(scenario, config, params, key, predictor_config)
 
     def run(state, k):
-        return _advance(scenario, params, plant, meas, tracked, state, k, plant_substeps)
+        return _advance(scenario, params, plant, meas, tracked, state, k, plant_substeps,
+                        oracle)
 
     ks = jnp.arange(scenario.steps, dtype=steps.dtype)
     row = jax.eval_shape(run, init, ks[0])[1]  # the jitted trace, reused by the loop below

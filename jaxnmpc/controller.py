@@ -56,6 +56,18 @@ class Measurements(NamedTuple):
     target: jax.Array | None = None
 
 
+class Foresight(NamedTuple):
+    """The objects' true positions over the horizon, given to an oracle controller in place of
+    its predictors' (`jaxnmpc.oracle`: what the predictor costs is measured against it).
+
+    spheres: (S, Np, 3) true sphere centres at t_k+1 .. t_k+Np [m].
+    target: (Np, 3) the true target at t_k+1 .. t_k+Np [m]; tracked in target mode.
+    """
+
+    spheres: jax.Array
+    target: jax.Array
+
+
 class World(NamedTuple):
     """What the controller knows of the scene besides the measurements (constant or slowly
     changing; traced, so a new scene of the same shapes does not recompile).
@@ -140,8 +152,10 @@ def perceive(state: ControllerState, measurements: Measurements,
 
 
 def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
-                      desired: jax.Array | None) -> tuple[jax.Array, jax.Array, Obstacles]:
-    """The predicted objects over the horizon, as the solve sees them.
+                      desired: jax.Array | None, foresight: Foresight | None = None
+                      ) -> tuple[jax.Array, jax.Array, Obstacles]:
+    """The predicted objects over the horizon, as the solve sees them; with `foresight`, the
+    true ones (every slot of the world's mask, no margin).
 
     An object not measured even once has no position to predict from (its predictor would say
     the origin): a sphere is left out of the problem, and the arm holds its tip instead of
@@ -161,15 +175,21 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     if L < Np:
         raise ValueError(f"PredictorConfig.error_horizon: the spheres' predictors score {L} lead "
                          f"times, the NMPC needs N_p = {Np} (build the state with controller.init)")
-    sphere_paths = jax.vmap(lambda s: predictor.predict(s, Np))(state.spheres)
-    if desired is None:
-        tip = forward_kinematics(state.params, x[:4])
-        target_path = jnp.where(state.target.samples > 0, predictor.predict(state.target, Np),
-                                jnp.broadcast_to(tip, (Np, 3)))
+    if foresight is not None:
+        sphere_paths, seen = foresight.spheres, True
+        target_path = foresight.target if desired is None else desired
+        margin = jnp.zeros(sphere_paths.shape[:2], sphere_paths.dtype)
     else:
-        target_path = desired
-    seen = state.spheres.samples > 0
-    margin = cfg.prediction_margin * jnp.minimum(state.spheres.error[:, :Np], cfg.margin_cap)
+        sphere_paths = jax.vmap(lambda s: predictor.predict(s, Np))(state.spheres)
+        if desired is None:
+            tip = forward_kinematics(state.params, x[:4])
+            target_path = jnp.where(state.target.samples > 0,
+                                    predictor.predict(state.target, Np),
+                                    jnp.broadcast_to(tip, (Np, 3)))
+        else:
+            target_path = desired
+        seen = state.spheres.samples > 0
+        margin = cfg.prediction_margin * jnp.minimum(state.spheres.error[:, :Np], cfg.margin_cap)
     obstacles = Obstacles.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
                                        world.sphere_radius[None, :] + margin.T,
                                        world.sphere_mask & seen, world.boxes, world.box_mask)
@@ -183,7 +203,7 @@ def decide(state: ControllerState, x: jax.Array, target_path: jax.Array,
 
 
 def _check(state: ControllerState, x, measurements: Measurements, world: World, desired,
-           track):
+           track, foresight):
     S = state.spheres.samples.shape[0]
     Np = state.config.Np
     shapes = [("x", x, (8,)), ("Measurements.spheres", measurements.spheres, (S, 3)),
@@ -201,14 +221,17 @@ def _check(state: ControllerState, x, measurements: Measurements, world: World, 
         shapes.append(("Measurements.target", measurements.target, (3,)))
     if desired is not None:
         shapes.append(("desired", desired, (Np, 3)))
+    if foresight is not None:
+        shapes += [("Foresight.spheres", foresight.spheres, (S, Np, 3)),
+                   ("Foresight.target", foresight.target, (Np, 3))]
     for name, value, shape in shapes:
         if jnp.shape(value) != shape:
             raise ValueError(f"{name}: expected shape {shape}, got {jnp.shape(value)}")
 
 
 def step(state: ControllerState, x: jax.Array, measurements: Measurements, world: World,
-         desired: jax.Array | None = None, track: jax.Array | None = None
-         ) -> tuple[ControllerState, jax.Array, StepInfo]:
+         desired: jax.Array | None = None, track: jax.Array | None = None,
+         foresight: Foresight | None = None) -> tuple[ControllerState, jax.Array, StepInfo]:
     """One sample of the controller: perceive -> horizon obstacles -> decide -> first move.
 
     Args:
@@ -222,16 +245,19 @@ def step(state: ControllerState, x: jax.Array, measurements: Measurements, world
         the measured target exactly as `desired=None` does, False follows `desired`. One
         compiled step then serves both modes (docs/controller.md). None: the mode is static,
         set by `desired`.
+      foresight: the objects' true future positions (an oracle, `jaxnmpc.oracle`): the solve
+        sees them instead of the predictions, and the predictors are left untrained.
 
     Returns:
       (next state, V (4,) the voltages to hold over [t_k, t_k+1) [V], StepInfo). V is always
       finite: a solve that fails falls back on the shifted previous plan (`info.solve.fallback`).
     """
-    _check(state, x, measurements, world, desired, track)
+    _check(state, x, measurements, world, desired, track, foresight)
     tracked = desired is None if track is None else jnp.asarray(track)
-    state = perceive(state, measurements, tracked)
+    if foresight is None:
+        state = perceive(state, measurements, tracked)
     sphere_paths, target_path, obstacles = horizon_obstacles(
-        state, x, world, desired if track is None else None)
+        state, x, world, desired if track is None else None, foresight)
     if track is not None:  # the target's prediction (target mode) or the given path
         target_path = jnp.where(tracked, target_path, desired)
     result = decide(state, x, target_path, obstacles)

@@ -1,6 +1,7 @@
 """The studies users run with the library, each writing a table (CSV + JSON) and figures:
 weight and horizon sweeps, closed-loop sensitivities, Monte-Carlo over random scenes, weight
-tuning. Called by `jaxnmpc sweep | sensitivity | monte-carlo | tune` and by experiments/.
+tuning, the oracle ladder. Called by `jaxnmpc sweep | sensitivity | monte-carlo | tune | oracle`
+and by experiments/.
 All run in float32 (the library default) unless JAX is set to float64.
 """
 
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jaxnmpc.oracle  # qualified: `oracle` here is the study of that name
 import jaxnmpc.sensitivity  # qualified: `sensitivity` here is the study of that name
 from jaxnmpc import cache, plotting, scenarios, sweep
 from jaxnmpc.nmpc import NMPCConfig
@@ -241,3 +243,69 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
         log(f"[tune] {k:9s} Q={r['Q']:.3g} R={r['R']:.3g}: held-out objective "
             f"{r['held_out']:.4g}")
     return result
+
+
+PAPER_TRANSIENT = 10.0  # [s] the paper scenes' tracking figures start here (`jaxnmpc paper`'s)
+
+
+def oracle(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
+           rectangle_s: float = 90.0, target_s: float = 60.0, rungs=None, chunk=None,
+           log: Callable[[str], None] = print) -> dict:
+    """The oracle ladder (`jaxnmpc.oracle`) on both paper scenes (one program per rung for the
+    two) and on n random scenes: a table per (scene, rung), a summary per scene set, the tip
+    paths of the rungs over each other for each paper scene."""
+    ladder = jaxnmpc.oracle
+    rungs = ladder.RUNGS if rungs is None else rungs
+    t0 = time.perf_counter()
+    config = NMPCConfig.paper()
+    papers = {"rectangle": scenarios.rectangle(duration=rectangle_s),
+              "moving_target": scenarios.moving_target(duration=target_s)}
+    length = max(s.steps for s in papers.values())
+    rows, summaries = [], {}
+    for name, scene in papers.items():
+        runs = ladder.run(scene, config, rungs, length=length, chunk=chunk,
+                          progress=lambda m, name=name: log(f"[oracle] {name}: {m}"))
+        mine = ladder.table(runs, scene.mode, float(scene.T), PAPER_TRANSIENT, [name])
+        rows += mine
+        summaries[name] = ladder.summary(mine)
+        if _writes(log, "oracle"):
+            plotting.tip_paths(out / f"oracle_{name}.png", scene,
+                               {k: trace.tip[0] for k, (trace, _, _) in runs.items()},
+                               f"{name.replace('_', ' ')}: the oracle ladder's tip paths")
+    if n:
+        scenes, _, _ = scenarios.random_scenes(seed, n, duration)
+        runs = ladder.run(scenes, config, rungs, chunk=chunk,
+                          progress=lambda m: log(f"[oracle] {n} random scenes: {m}"))
+        mine = ladder.table(runs, "path", float(scenes.T[0]), MC_TRANSIENT,
+                            [f"random_{i}" for i in range(n)])
+        rows += mine
+        summaries["random"] = ladder.summary(mine)
+    meta = {"rungs": [r._asdict() for r in rungs], "random_scenes": n, "duration_s": duration,
+            "seed": seed, "rectangle_s": rectangle_s, "moving_target_s": target_s,
+            "summary": summaries, "total_s": time.perf_counter() - t0,
+            "backend": jax.default_backend(), "processes": jax.process_count(),
+            "written_by_process": jax.process_index()}
+    if _writes(log, "oracle"):
+        sweep.write_table(rows, out / "oracle", meta)
+    for line in oracle_report(summaries):
+        log(f"[oracle] {line}")
+    log(f"[oracle] wrote {out}/oracle.csv, oracle.json in {meta['total_s']:.0f} s")
+    return {"rows": rows, "meta": meta}
+
+
+def oracle_report(summaries: dict) -> list[str]:
+    """The ladder as text: per rung and scene set, the median RMS tracking [mm], its ratio to
+    oracle (a)'s, and the minimum clearance [mm]."""
+    key = "median_rms_over_true_positions"
+    lines = []
+    for where, rungs in summaries.items():
+        for rung, s in rungs.items():
+            rms, ratio, clear = s["median_rms_tracking_m"], s[key], s["min_clearance_m"]
+            lines.append(f"{where:14s} {rung:15s} RMS {_fmt(rms, 1e3)} mm "
+                         f"(x{_fmt(ratio, 1.0, 2)} of true_positions), min clearance "
+                         f"{_fmt(clear, 1e3)} mm, collisions {s['collisions']}/{s['scenes']}")
+    return lines
+
+
+def _fmt(v, scale, digits=1) -> str:
+    return "n/a" if v is None else f"{v * scale:.{digits}f}"

@@ -87,20 +87,30 @@ def _item_point(config, params, measurement, item):
     return apply_point(item["scene"], config, params, measurement, point)
 
 
-def _run(shared, item) -> closed_loop.Trace:
+def _run(shared, item, oracle: bool = False) -> closed_loop.Trace:
     config, params, key, pcfg, measurement = shared
     scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
     return closed_loop.simulate(scenario, cfg, params, key, plant_params=plant,
-                                predictor_config=pcfg, measurement=meas)
+                                predictor_config=pcfg, measurement=meas, oracle=oracle)
 
 
-def _run_padded(shared, item) -> closed_loop.Trace:
+def _run_oracle(shared, item) -> closed_loop.Trace:
+    """`_run` with the objects' true future positions in place of the predictions (a function
+    of its own: it keys a program of its own)."""
+    return _run(shared, item, oracle=True)
+
+
+def _run_padded(shared, item, oracle: bool = False) -> closed_loop.Trace:
     *rest, tracked, steps = shared  # the mode and step count shared: real branches under vmap
     config, params, key, pcfg, measurement = rest
     scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
     padded = closed_loop.Padded(scenario, tracked, steps)
     return closed_loop.simulate_padded(padded, cfg, params, key, plant_params=plant,
-                                       predictor_config=pcfg, measurement=meas)
+                                       predictor_config=pcfg, measurement=meas, oracle=oracle)
+
+
+def _run_padded_oracle(shared, item) -> closed_loop.Trace:
+    return _run_padded(shared, item, oracle=True)
 
 
 def _shared(config, params, key, predictor_config, measurement, dtype):
@@ -113,12 +123,13 @@ def _shared(config, params, key, predictor_config, measurement, dtype):
 
 def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray], *,
           params: ArmParams | None = None, key=None, predictor_config=None, measurement=None,
-          chunk: int | None = None, devices=None,
-          length: int | None = None) -> tuple[closed_loop.Trace, Timing]:
+          chunk: int | None = None, devices=None, length: int | None = None,
+          oracle: bool = False) -> tuple[closed_loop.Trace, Timing]:
     """Simulate the scenario at every grid point, vmapped (and sharded) in compiled chunks.
 
     length: run the scene padded to this many steps (`closed_loop.pad`), in the program that
       scenes of either mode and of up to `length` steps share; the traces are the scene's own.
+    oracle: the controller sees the objects' true future positions (`closed_loop.simulate`).
 
     Returns:
       (Trace with a leading grid axis P, as NumPy arrays; Timing).
@@ -128,7 +139,7 @@ def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.n
         scenes = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), scenario)
         return monte_carlo(scenes, config, points, params=params, key=key,
                            predictor_config=predictor_config, measurement=measurement,
-                           chunk=chunk, devices=devices)
+                           chunk=chunk, devices=devices, oracle=oracle)
     padded = closed_loop.pad(scenario, length)
     dtype = jnp.result_type(scenario.desired)
     batch = {"scene": jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)),
@@ -136,16 +147,18 @@ def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.n
              **{k: np.asarray(v, dtype) for k, v in points.items()}}
     shared = (*_shared(config, params, key, predictor_config, measurement, dtype),
               padded.tracked, padded.steps)
-    traces, timing = map_batched(_run_padded, shared, batch, chunk=chunk, devices=devices)
+    traces, timing = map_batched(_run_padded_oracle if oracle else _run_padded, shared, batch,
+                                 chunk=chunk, devices=devices)
     return jax.tree.map(lambda x: x[:, : scenario.steps], traces), timing
 
 
 def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
                 points: Mapping[str, np.ndarray] | None = None, *, params=None, key=None,
                 predictor_config=None, measurement=None, chunk=None,
-                devices=None) -> tuple[closed_loop.Trace, Timing]:
+                devices=None, oracle: bool = False) -> tuple[closed_loop.Trace, Timing]:
     """Simulate a batch of scenarios (a Scenario whose leaves have a leading axis B), each at
-    its own grid point when `points` (B values per axis) is given.
+    its own grid point when `points` (B values per axis) is given; with `oracle`, the
+    controller sees the objects' true future positions (`closed_loop.simulate`).
 
     Returns:
       (Trace with a leading axis B, as NumPy arrays; Timing).
@@ -155,7 +168,8 @@ def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
         check_grid(points)
     batch = {"scene": scenarios, **{k: np.asarray(v, dtype) for k, v in (points or {}).items()}}
     shared = _shared(config, params, key, predictor_config, measurement, dtype)
-    return map_batched(_run, shared, batch, chunk=chunk, devices=devices)
+    return map_batched(_run_oracle if oracle else _run, shared, batch, chunk=chunk,
+                       devices=devices)
 
 
 def horizons(scenario: Scenario, config: nmpc.NMPCConfig,

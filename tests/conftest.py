@@ -20,10 +20,19 @@ def paper_params():
 SHARES_WITH = {"test_tune.py": "test_sensitivity.py", "test_sweep.py": "test_closed_loop.py"}
 
 
+# The longest groups start first, so that no worker is left with one at the end (measured:
+# the sensitivity group alone runs ~5 of the suite's ~10 minutes on a worker).
+LONGEST_FIRST = ("test_sensitivity.py", "test_tune.py", "test_solver.py", "test_closed_loop.py",
+                 "test_sweep.py", "test_mujoco_plant.py", "test_solver_unrolled.py",
+                 "test_oracle.py")
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
         name = item.path.name
         item.add_marker(pytest.mark.xdist_group(SHARES_WITH.get(name, name)))
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -144,20 +144,27 @@ def test_two_processes_match_one_and_only_process_0_writes(procs, tmp_path):
         _assert_same_row(g, w)
 
 
-GATHER = """
+def _map_rows(init: str, chunk: str) -> str:
+    """A script that maps a small function over 5 rows (after `init`) and prints the result."""
+    return f"""
 import json, sys
 import numpy as np
 from jaxnmpc import distributed
 from jaxnmpc.batching import map_batched
-distributed.initialize(distributed.settings(sys.argv[1], 2, int(sys.argv[2]), 60, 30))
+{init}
 
 def f(scale, row):
-    return {"y": scale * row["x"] + row["k"], "k": row["k"]}
+    return {{"y": scale * row["x"] + row["k"], "k": row["k"]}}
 
-batch = {"x": np.arange(5.0, dtype=np.float32), "k": np.arange(5, dtype=np.int32) * 10}
-out, t = map_batched(f, np.float32(3), batch, chunk=2)
-print("RESULT" + json.dumps({"y": out["y"].tolist(), "k": out["k"].tolist(), **t._asdict()}))
+batch = {{"x": np.arange(5.0, dtype=np.float32), "k": np.arange(5, dtype=np.int32) * 10}}
+out, t = map_batched(f, np.float32(3), batch, chunk={chunk})
+print("RESULT" + json.dumps({{"y": out["y"].tolist(), "k": out["k"].tolist(), **t._asdict()}}))
 """
+
+
+GATHER = _map_rows(
+    "distributed.initialize(distributed.settings(sys.argv[1], 2, int(sys.argv[2]), 60, 30))", "2")
+FOUR_DEVICES = _map_rows("", "None")
 
 
 def test_map_batched_over_two_processes_gathers_every_row_in_order():
@@ -180,6 +187,20 @@ def test_map_batched_over_two_processes_gathers_every_row_in_order():
         assert res["k"] == [10 * x for x in range(5)]
         assert (res["devices"], res["processes"], res["batch"], res["padded"], res["chunk"]) \
             == (2, 2, 5, 8, 2)
+
+
+def test_map_batched_over_four_devices_keeps_every_row_in_order():
+    """5 rows split across 4 forced host devices of one process (each device loops over its
+    rows, docs/scaling.md), padded to 8: all 5 come back, in order. (The closed loop itself
+    over 4 devices against one: tests/test_sweep.py, `-m slow`.)"""
+    proc = subprocess.run([sys.executable, "-c", FOUR_DEVICES], capture_output=True, text=True,
+                          timeout=START_BOUND_S,
+                          env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))[6:])
+    assert res["y"] == [3.0 * x + 10 * x for x in range(5)]
+    assert res["k"] == [10 * x for x in range(5)]
+    assert (res["devices"], res["processes"], res["batch"], res["padded"]) == (4, 1, 5, 8)
 
 
 @pytest.mark.parametrize("pid", [0, 1])

@@ -96,9 +96,11 @@ print("RESULT" + json.dumps(dict(mc=np.asarray(mc.q).tolist(), sweep=np.asarray(
 """
 
 
+@pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device(batched):
     """In a subprocess, since the device count is fixed when JAX starts: the batch axis split
-    across 4 forced host devices, 5 instances padded to 8, gives the one-device results."""
+    across 4 forced host devices, 5 instances padded to 8, gives the one-device results.
+    `-m slow` (a subprocess compiling the closed loop twice more, ~45 s)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", SHARDED, os.path.dirname(__file__)], env=env,

@@ -10,6 +10,7 @@ from jaxnmpc.plotting.paper_figures import (
     predictions,
     predictor_accuracy,
     scene,
+    tip_paths,
     tracking,
     training_time,
 )
@@ -27,5 +28,5 @@ from jaxnmpc.plotting.study_figures import (
 
 __all__ = ["animate", "avoidance", "benchmark", "clearance_runs", "coordinates", "distribution",
            "elasticities", "error_estimate", "heatmap", "horizons", "joints", "manipulability",
-           "pareto", "predictions", "predictor_accuracy", "scene", "tracking", "training_time",
-           "tuning"]
+           "pareto", "predictions", "predictor_accuracy", "scene", "tip_paths", "tracking",
+           "training_time", "tuning"]

@@ -270,3 +270,22 @@ def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int
                       .quantize(colors=GIF_COLORS))
     plt.close(fig)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
+
+
+def tip_paths(path, scenario, tips: dict, title):
+    """The end-effector's path of several runs of one scene over each other (the oracle
+    ladder's rungs), with the desired path (or target) and the spheres' centres."""
+    fig = plt.figure(figsize=(7, 6))
+    ax = _axes3d(fig)
+    K = max(np.shape(t)[0] for t in tips.values())
+    ax.plot(*_np(scenario.desired)[:K].T, "k--",
+            label="desired" if scenario.mode == "path" else "target")
+    for i in np.flatnonzero(_np(scenario.sphere_mask)):
+        ax.plot(*_np(scenario.sphere_centers)[:K, i].T, "r:", linewidth=1,
+                label="sphere centre" if i == 0 else None)
+    for name, tip in tips.items():
+        ax.plot(*_np(tip).T, "-", linewidth=1.2, label=name)
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
