@@ -116,6 +116,26 @@ def rectangle_runs():
     return scene, jax.tree.map(np.asarray, ref), run
 
 
+def test_a_short_closed_loop_on_mujoco_runs():
+    """The controller on the MuJoCo plant for 2 s of the rectangle: a Trace of the built-in
+    loop's shapes, finite, never fallen back. (The 20-s comparison with the built-in plant
+    below compiles two closed loops, ~90 s: `-m slow`.)"""
+    scene = scenarios.rectangle(duration=2.0)
+    key = jax.random.PRNGKey(0)
+    tr = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)
+    want = jax.eval_shape(lambda s: closed_loop.simulate(s, CONFIG, P, key,
+                                                         predictor_config=PCFG), scene)
+    assert jax.tree.structure(tr) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(tr), jax.tree.leaves(want), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    assert all(bool(np.all(np.isfinite(x))) for x in jax.tree.leaves(tr)
+               if np.issubdtype(x.dtype, np.floating))
+    assert not bool(np.any(tr.fallback)) and float(np.min(tr.clearance)) > 0.0
+    # the controller moved the arm: the tip left its start
+    assert float(np.linalg.norm(tr.tip[-1] - tr.tip[0])) > 1e-3
+
+
+@pytest.mark.slow
 def test_rectangle_with_the_mujoco_plant_tracks_the_builtin_plant(rectangle_runs):
     """The same Trace, and a max tip difference under 2 mm over the run. (Against the default
     4-substep plant the plants differ by 5e-8 m, which the solve amplifies to centimetres at the
@@ -135,6 +155,7 @@ def test_rectangle_with_the_mujoco_plant_tracks_the_builtin_plant(rectangle_runs
     np.testing.assert_allclose(tr.V[0], ref.V[0], rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_replaying_the_builtin_voltages_in_mujoco_gives_its_path(rectangle_runs):
     """Open loop, the plants alone: the built-in run's voltages, held over each period in
     MuJoCo, reproduce its states over all 40 periods."""

@@ -1,11 +1,11 @@
 """The oracle ladder (jaxnmpc/oracle.py, `jaxnmpc oracle`): every rung end to end on the line
 past a sphere, the truth reaching the solve, and the true-position rungs holding the bound.
 
-One batched run of the first two rungs serves every test but two marked `-m slow`: the whole
-command (one rung more, for the paper scenes) and the longer horizons (three programs of ~40 s
-each, which differ from true_positions only in the static numbers `rung_config` sets).
-The batch has the shapes of tests/test_sweep.py's Monte-Carlo batch, so the controller rung's
-program is that one, loaded from the session's cache."""
+One batched run of the true-position rung serves every test but two marked `-m slow`: the
+whole command (one rung more, for the paper scenes) and the other rungs (four programs of
+~40 s each, which differ from true_positions in the predictor and in the static numbers
+`rung_config` sets; the controller rung is the closed loop that test_sweep.py and
+test_closed_loop.py test)."""
 
 import json
 
@@ -33,8 +33,8 @@ NAMES = [f"offset {o}" for o in OFFSETS] + ["sinking"]
 WEIGHTS = {"Q": np.full(5, 1.0), "R": np.full(5, 0.05)}  # test_sweep.py's batch: its program
 
 
-SHORT = oracle.select(["controller", "true_positions"])
-LONG = oracle.select(["horizon_10", "horizon_20", "converged"])
+SHORT = oracle.select(["true_positions"])
+LONG = oracle.select(["controller", "horizon_10", "horizon_20", "converged"])
 
 
 def run(rungs):
@@ -105,18 +105,19 @@ def test_long_horizon_rungs():
 
 
 def test_table_and_summary(ladder):
-    rows = oracle.table(ladder, "path", float(SCENES.T[0]), 5.0, NAMES)
-    assert len(rows) == len(NAMES) * len(SHORT)
-    assert {r["rung"] for r in rows} == {r.name for r in SHORT}
+    # a second rung made of the first with its errors doubled: the ratio is known
+    trace, timing, cfg = ladder["true_positions"]
+    doubled = trace._replace(tracking_error=2 * np.asarray(trace.tracking_error))
+    runs = {**ladder, "controller": (doubled, timing, cfg)}
+    rows = oracle.table(runs, "path", float(SCENES.T[0]), 5.0, NAMES)
+    assert len(rows) == len(NAMES) * 2
+    assert {r["rung"] for r in rows} == {"true_positions", "controller"}
     s = oracle.summary(rows)
     for name in s:
         want = np.median([r["rms_tracking_error_m"] for r in rows if r["rung"] == name])
         assert s[name]["median_rms_tracking_m"] == pytest.approx(want)
     assert s["true_positions"]["median_rms_over_true_positions"] == pytest.approx(1.0)
-    ratio = [r["rms_tracking_error_m"] for r in rows if r["rung"] == "controller"]
-    ref = [r["rms_tracking_error_m"] for r in rows if r["rung"] == "true_positions"]
-    assert s["controller"]["median_rms_over_true_positions"] == pytest.approx(
-        np.median(np.divide(ratio, ref)))
+    assert s["controller"]["median_rms_over_true_positions"] == pytest.approx(2.0)
 
 
 def test_tip_paths_figure(ladder, tmp_path):
