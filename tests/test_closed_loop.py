@@ -124,7 +124,9 @@ def test_the_controller_must_sample_at_the_scenes_period():
 
 def test_padded_runs_of_both_modes_equal_their_own_runs(sim):
     """A path scene and a shorter target scene, padded to one length, run in one compiled
-    program (as `jaxnmpc paper` runs its two scenes) and give `simulate`'s trace of each."""
+    program (as `jaxnmpc paper` runs its two scenes) and give `simulate`'s trace of each.
+    (~1.5 minutes under load: the padded and the target-mode programs, the only check that
+    `jaxnmpc paper`'s shared program computes each scene's own run.)"""
     shared = jax.jit(lambda padded, key: closed_loop.simulate_padded(
         padded, LOOP_CONFIG, P, key, predictor_config=LOOP_PREDICTOR, measurement=CLEAN))
     path = scenarios.rectangle(duration=LINE_DURATION)  # the shapes of this module's `sim`

@@ -21,6 +21,9 @@ EQ9 = jnp.asarray(scenarios.EQ9)
 
 @pytest.fixture(scope="module")
 def gradient():
+    """The suite's heaviest program (~3-4 minutes of a worker under load): the reverse-mode
+    derivative of a whole closed loop through every parameter group, the product's central
+    claim, compiled once for this file and test_tune.py."""
     return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=sensitivity.GROUPS,
                                    obstacle_params=EQ9, predictor_config=PCFG)
 

@@ -71,7 +71,8 @@ def against_slsqp(batched_solve, config, problems):
 
 def test_cold_start_against_slsqp_paper_settings(batched_solve):
     """Cold start at the default budget: optimal, or at a local minimum that SLSQP started
-    from our solution cannot improve (docs/nmpc.md has the measured rates)."""
+    from our solution cannot improve (docs/nmpc.md has the measured rates). (~1 minute under
+    load: the batched solve's compile and 40 SLSQP runs, the independent check of optimality.)"""
     config = nmpc.NMPCConfig.soft_only()
     rows = against_slsqp(batched_solve, config, [instance(seed) for seed in range(N_TEST)])
     assert all(r["violation"] <= 1e-6 and not r["fallback"] for r in rows), rows
@@ -140,6 +141,8 @@ ACTIVE_RTOL, ACTIVE_EPS = 5e-3, 1e-3
 
 
 def test_implicit_gradient_through_solve_matches_finite_differences():
+    """(~1.5 minutes under load: it compiles the forward-mode derivative of the solve that the
+    three implicit-gradient tests share.)"""
     gradient_check(nmpc.NMPCConfig.soft_only(**CONVERGED), *instance(1), rtol=1e-4)
 
 

@@ -56,6 +56,8 @@ def batched_runs(devices=None):
 
 @pytest.fixture(scope="module")
 def batched():
+    """A Monte-Carlo batch and a sweep of the line scenes (~1 minute under load: the one
+    batched closed-loop program, which the vmap-equals-single checks need)."""
     return batched_runs()
 
 
