@@ -37,7 +37,7 @@ def main() -> None:
     config, params, key = f32(NMPCConfig.paper()), f32(ArmParams.paper()), jax.random.PRNGKey(0)
     rect, target = f32(scenarios.rectangle()), f32(scenarios.moving_target())
     # the measurement as `jaxnmpc paper` passes it, so that its cached programs serve here
-    meas = {"measurement": closed_loop.Measurement(noise=jnp.float32(0.0))}
+    meas = {"measurement": closed_loop.MeasurementNoise(noise=jnp.float32(0.0))}
     length = max(rect.steps, target.steps)
     own, shared, pad = closed_loop.simulate, closed_loop.simulate_padded, closed_loop.pad
     runs = {"rectangle, own program": (own, rect, rect.steps),

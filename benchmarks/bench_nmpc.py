@@ -34,7 +34,8 @@ def problems(params, B, seed=0):
     centres = jnp.asarray(np.array([0.5, 0.0, -0.1]) + 0.1 * r.normal(size=(B, 1, 1, 3)),
                           jnp.float32)
     centres = jnp.broadcast_to(centres, (B, 5, 1, 3))
-    obstacles = jax.vmap(lambda c: base.replace(spheres=base.spheres.replace(center=c)))(centres)
+    obstacles = jax.vmap(
+        lambda c: base.replace(spheres=base.spheres.replace_stacked(center=c)))(centres)
     return x0, desired, obstacles
 
 

@@ -54,7 +54,7 @@ def paper_scenes(log):
     params = f32(ArmParams.paper())
     base = f32(NMPCConfig.paper(prediction_margin=0.0))
     key = jax.random.PRNGKey(0)
-    meas = closed_loop.Measurement(noise=jnp.float32(0.0))
+    meas = closed_loop.MeasurementNoise(noise=jnp.float32(0.0))
     out, curves = {}, {}
     for name, scene in (("rectangle", scenarios.rectangle(90.0)),
                         ("moving_target", scenarios.moving_target(60.0))):
@@ -104,7 +104,7 @@ def monte_carlo(n, duration, log):
     for label, on in RUNS.items():
         cfg = NMPCConfig.paper(prediction_margin=on)
         traces, timing = sweep.monte_carlo(scenes, cfg)
-        rows = sweep.table(traces, cfg, "path", transient=TRANSIENT, T=float(scenes.T[0]))
+        rows = sweep.metric_rows(traces, cfg, "path", transient=TRANSIENT, T=float(scenes.T[0]))
         clear = np.asarray(traces.clearance)  # (n, K)
         rms = np.array([np.nan if r["rms_tracking_error_m"] is None else r["rms_tracking_error_m"]
                         for r in rows])

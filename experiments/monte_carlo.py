@@ -9,4 +9,4 @@ if __name__ == "__main__":
     out = Path(__file__).parent / "out"
     out.mkdir(exist_ok=True)
     enable_compilation_cache()  # docs/cache.md
-    studies.monte_carlo(out)
+    studies.monte_carlo_study(out)

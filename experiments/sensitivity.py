@@ -9,4 +9,4 @@ if __name__ == "__main__":
     out = Path(__file__).parent / "out"
     out.mkdir(exist_ok=True)
     enable_compilation_cache()  # docs/cache.md
-    studies.sensitivity(out, duration=200.0)  # 400 steps: the memory target
+    studies.sensitivity_study(out, duration=200.0)  # 400 steps: the memory target

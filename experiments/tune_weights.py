@@ -9,4 +9,4 @@ if __name__ == "__main__":
     out = Path(__file__).parent / "out"
     out.mkdir(exist_ok=True)
     enable_compilation_cache()  # docs/cache.md
-    studies.tune(out, n_train=6, n_eval=6, duration=20.0, steps=6)
+    studies.tune_study(out, n_train=6, n_eval=6, duration=20.0, steps=6)

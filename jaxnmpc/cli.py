@@ -224,10 +224,10 @@ def cmd_sweep(args):
 
     _distributed(args)
     if args.kind == "weights":
-        studies.weights(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
-                        log=_log)
+        studies.weights_study(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
+                              log=_log)
     else:
-        studies.horizons(args.out, args.scenario, args.pairs, args.duration, log=_log)
+        studies.horizons_study(args.out, args.scenario, args.pairs, args.duration, log=_log)
 
 
 def _precision(args) -> None:
@@ -242,16 +242,16 @@ def cmd_sensitivity(args):
     from jaxnmpc import studies
 
     _precision(args)
-    studies.sensitivity(args.out, args.scenario, args.duration, args.objective, args.check,
-                        args.differentiation, log=_log)
+    studies.sensitivity_study(args.out, args.scenario, args.duration, args.objective, args.check,
+                              args.differentiation, log=_log)
 
 
 def cmd_monte_carlo(args):
     from jaxnmpc import studies
 
     _distributed(args)
-    studies.monte_carlo(args.out, args.scenes, args.duration, args.seed, args.chunk,
-                        predictor_config=_predictor(args), log=_log)
+    studies.monte_carlo_study(args.out, args.scenes, args.duration, args.seed, args.chunk,
+                              predictor_config=_predictor(args), log=_log)
 
 
 def cmd_tune(args):
@@ -259,8 +259,8 @@ def cmd_tune(args):
 
     _distributed(args)
     _precision(args)
-    studies.tune(args.out, args.train, args.held_out, args.duration, args.steps,
-                 args.learning_rate, args.differentiation, log=_log)
+    studies.tune_study(args.out, args.train, args.held_out, args.duration, args.steps,
+                       args.learning_rate, args.differentiation, log=_log)
 
 
 def cmd_oracle(args):
@@ -272,8 +272,8 @@ def cmd_oracle(args):
         print(f"jaxnmpc: error: --{e}", file=sys.stderr)
         return 2
     _distributed(args)
-    studies.oracle(args.out, args.scenes, args.duration, args.seed, args.duration_rectangle,
-                   args.duration_target, rungs, args.chunk, log=_log)
+    studies.oracle_study(args.out, args.scenes, args.duration, args.seed, args.duration_rectangle,
+                         args.duration_target, rungs, args.chunk, log=_log)
     return 0
 
 

@@ -14,7 +14,6 @@ traced flag, the padded tail skipped): `jaxnmpc paper` compiles its two scenes o
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -31,7 +30,7 @@ from jaxnmpc.scenarios import Scenario
 PLANT_SUBSTEPS = 4  # docs/model.md: 4e-7 m tip error over 20 s
 
 
-class Measurement(NamedTuple):
+class MeasurementNoise(NamedTuple):
     """How the obstacles and the target are measured (all traced, so they sweep).
 
     noise: std of Gaussian noise on each coordinate [m]; dropout: probability a measurement is
@@ -85,7 +84,7 @@ class LoopState(NamedTuple):
     key: jax.Array  # PRNG key of the measurement faults
 
 
-def _measure(key, truth, m: Measurement):
+def _measure(key, truth, m: MeasurementNoise):
     k1, k2, k3, k4 = jax.random.split(key, 4)
     z = truth + m.noise * jax.random.normal(k1, truth.shape, truth.dtype)
     direction = jax.random.normal(k4, truth.shape, truth.dtype)
@@ -94,7 +93,7 @@ def _measure(key, truth, m: Measurement):
     return jnp.where(jax.random.uniform(k2, truth.shape[:-1] + (1,)) < m.dropout, jnp.nan, z)
 
 
-def measure(key: jax.Array, scenario: Scenario, k, m: Measurement) -> controller.Measurements:
+def measure(key: jax.Array, scenario: Scenario, k, m: MeasurementNoise) -> controller.Measurements:
     """The spheres and the target of sample k as a sensor with noise and faults `m` sees them."""
     S = scenario.sphere_radius.shape[0]
     truth = jnp.concatenate([scenario.sphere_centers[k], scenario.desired[k][None]])
@@ -156,7 +155,7 @@ def foresight(scenario: Scenario, k, Np: int) -> controller.Foresight:
                                 _horizon(scenario.desired, k, Np))
 
 
-def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measurement,
+def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: MeasurementNoise,
            x: jax.Array, ctl: controller.ControllerState, key: jax.Array, k,
            tracked: jax.Array | None = None, oracle: bool = False):
     """Everything of sample k but the plant's motion: measure -> controller.step -> record.
@@ -208,7 +207,7 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
 def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
              plant_params: ArmParams | None = None,
              predictor_config: predictor.PredictorConfig | None = None,
-             measurement: Measurement | None = None,
+             measurement: MeasurementNoise | None = None,
              plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False,
              oracle: bool = False) -> Trace:
     """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
@@ -217,7 +216,9 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     plant -> record, in one `lax.scan`.
 
     Args:
-      scenario: the scene. config: the controller. params: the controller's model.
+      scenario: the scene.
+      config: the controller.
+      params: the controller's model.
       key: PRNG key (predictor initialisation, measurement noise and faults).
       plant_params: the simulated plant's parameters (default: the model's).
       predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
@@ -229,13 +230,10 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
         (static; `jaxnmpc.oracle`).
     """
     plant = params if plant_params is None else plant_params
-    meas = Measurement() if measurement is None else measurement
+    meas = MeasurementNoise() if measurement is None else measurement
 
     def step(state: LoopState, k):
-        ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
-                                  state.key, k, oracle=oracle)
-        x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
-        return LoopState(x_next, ctl, key), rec
+        return _advance(scenario, params, plant, meas, None, state, k, plant_substeps, oracle)
 
     init = initial_state(scenario, config, params, key, predictor_config)
     return jax.lax.scan(jax.checkpoint(step) if remat else step, init,
@@ -280,21 +278,24 @@ def pad(scenario: Scenario, steps: int) -> Padded:
                   jnp.asarray(scenario.steps, jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("plant_substeps", "oracle"))
-def _advance(scenario, params, plant, meas, tracked, state: LoopState, k, plant_substeps,
-             oracle):
+def _advance(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: MeasurementNoise,
+             tracked: jax.Array | None, state: LoopState, k, plant_substeps: int, oracle: bool):
     """One sample and the plant's motion over the period: (next LoopState, the Trace row).
-    Jitted so that `jax.eval_shape` of it and the loop's call share one trace."""
+    `tracked` and `oracle` as for `sample`."""
     ctl, key, V, rec = sample(scenario, params, plant, meas, state.x, state.controller,
                               state.key, k, tracked, oracle)
     x_next = dynamics.discrete_step(plant, state.x, V, scenario.T, plant_substeps)
     return LoopState(x_next, ctl, key), rec
 
 
+# jitted so that `jax.eval_shape` of it and the padded loop's call share one trace
+_advance_jit = jax.jit(_advance, static_argnames=("plant_substeps", "oracle"))
+
+
 def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
                     plant_params: ArmParams | None = None,
                     predictor_config: predictor.PredictorConfig | None = None,
-                    measurement: Measurement | None = None,
+                    measurement: MeasurementNoise | None = None,
                     plant_substeps: int = PLANT_SUBSTEPS, oracle: bool = False) -> Trace:
     """`simulate` of the scene that `padded` holds, in a program that scenes of either mode and
     of up to `padded.scenario.steps` steps share; jit- and vmap-able.
@@ -309,12 +310,12 @@ def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, 
     """
     scenario, tracked, steps = padded
     plant = params if plant_params is None else plant_params
-    meas = Measurement() if measurement is None else measurement
+    meas = MeasurementNoise() if measurement is None else measurement
     init = initial_state(scenario, config, params, key, predictor_config)
 
     def run(state, k):
-        return _advance(scenario, params, plant, meas, tracked, state, k, plant_substeps,
-                        oracle)
+        return _advance_jit(scenario, params, plant, meas, tracked, state, k, plant_substeps,
+                            oracle)
 
     ks = jnp.arange(scenario.steps, dtype=steps.dtype)
     row = jax.eval_shape(run, init, ks[0])[1]  # the jitted trace, reused by the loop below

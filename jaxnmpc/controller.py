@@ -17,7 +17,6 @@ vmaps (one instance here, batch outside) and differentiates. The built-in plant
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -103,7 +102,8 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
     """A fresh controller: untrained predictors, a zero-voltage warm start.
 
     Args:
-      config: the NMPC. params: the controller's model of the arm.
+      config: the NMPC.
+      params: the controller's model of the arm.
       predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
       spheres: S, the number of sphere slots (static; the measurements' rows).
       key: PRNG key of the predictors' initial weights (split into S + 1).
@@ -117,7 +117,7 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
     dtype = dtype or jnp.result_type(float)
     pcfg = predictor.PredictorConfig() if predictor_config is None else predictor_config
     if pcfg.error_horizon < config.Np:  # each sphere scores the N_p lead times of its margin
-        pcfg = dataclasses.replace(pcfg, error_horizon=config.Np)
+        pcfg = pcfg.replace(error_horizon=config.Np)
     keys = jax.random.split(key, spheres + 1)
     return ControllerState(
         config=config, params=params,

@@ -222,7 +222,9 @@ def joint_acceleration(params: ArmParams, q, qd, V) -> jax.Array:
 
     Args:
       params: arm parameters.
-      q: (4,) joint angles [rad]. qd: (4,) joint velocities [rad/s]. V: (4,) armature voltages [V].
+      q: (4,) joint angles [rad].
+      qd: (4,) joint velocities [rad/s].
+      V: (4,) armature voltages [V].
     """
     return _acceleration(params, _model(params), q, qd, V)
 

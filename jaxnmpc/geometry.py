@@ -13,8 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc._pytree import pytree_dataclass
-from jaxnmpc._validate import as_array, check
+from jaxnmpc._pytree import leaf, pytree_dataclass
+from jaxnmpc._validate import as_array, check, concrete
 from jaxnmpc.kinematics import link_segments
 from jaxnmpc.params import ArmParams
 
@@ -27,48 +27,41 @@ FAR = 1e3
 class Sphere:
     """center: (3,) [m]; radius: () [m] > 0. Batched as (n, 3), (n,) inside `Obstacles`."""
 
-    center: jax.Array
-    radius: jax.Array
-
-    def __post_init__(self):
-        object.__setattr__(self, "center", as_array(self.center))
-        object.__setattr__(self, "radius", as_array(self.radius))
-        check("Sphere.center", self.center, shape=(3,))
-        check("Sphere.radius", self.radius, shape=(), positive=True)
+    center: jax.Array = leaf(shape=(3,))
+    radius: jax.Array = leaf(shape=(), positive=True)
 
     @classmethod
     def stacked(cls, center, radius) -> Sphere:
         """Spheres with leading axes, center (..., 3) and radius (...), as `Obstacles` and the
         horizon hold them. Not validated: the fields may be traced."""
-        return cls.__new__(cls).replace(center=center, radius=radius)
+        return cls.__new__(cls).replace_stacked(center=center, radius=radius)
 
 
 @pytree_dataclass
 class Box:
     """center: (3,) [m]; half_extents: (3,) [m] > 0; rotation: (3, 3) box-to-world, default I."""
 
-    center: jax.Array
-    half_extents: jax.Array
-    rotation: jax.Array = None
+    center: jax.Array = leaf(shape=(3,))
+    half_extents: jax.Array = leaf(shape=(3,), positive=True)
+    rotation: jax.Array = leaf(None)  # None: the identity
 
     def __post_init__(self):
-        rotation = np.eye(3) if self.rotation is None else self.rotation
-        object.__setattr__(self, "center", as_array(self.center))
-        object.__setattr__(self, "half_extents", as_array(self.half_extents))
-        object.__setattr__(self, "rotation", as_array(rotation))
-        check("Box.center", self.center, shape=(3,))
-        check("Box.half_extents", self.half_extents, shape=(3,), positive=True)
+        if self.rotation is None:
+            object.__setattr__(self, "rotation", as_array(np.eye(3)))
+        else:
+            object.__setattr__(self, "rotation", as_array(self.rotation))
         check("Box.rotation", self.rotation, shape=(3, 3))
-        r = np.asarray(self.rotation)
-        if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0:
+        r = concrete(self.rotation)
+        if r is not None and (not np.allclose(r.T @ r, np.eye(3), atol=1e-5)
+                              or np.linalg.det(r) < 0):
             raise ValueError("Box.rotation: must be a proper rotation matrix (R^T R = I, det 1)")
 
     @classmethod
     def stacked(cls, center, half_extents, rotation) -> Box:
         """Boxes with leading axes, center and half_extents (..., 3), rotation (..., 3, 3).
         Not validated: the fields may be traced."""
-        return cls.__new__(cls).replace(center=center, half_extents=half_extents,
-                                        rotation=rotation)
+        return cls.__new__(cls).replace_stacked(center=center, half_extents=half_extents,
+                                                rotation=rotation)
 
 
 @pytree_dataclass

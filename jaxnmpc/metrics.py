@@ -66,9 +66,12 @@ def summary(trace: Trace, config: NMPCConfig, mode: str, transient: float = 10.0
     returned is NaN, so it serialises as strict JSON.
 
     Args:
-      trace: one run's Trace, leading axis K >= 1. config: the controller (its bounds).
-      mode: "path" or "target". transient: [s] excluded from the tracking errors.
-      wall: timings to add. T: sampling period [s] (default: read off trace.t, K >= 2).
+      trace: one run's Trace, leading axis K >= 1.
+      config: the controller (its bounds).
+      mode: "path" or "target".
+      transient: [s] excluded from the tracking errors.
+      wall: timings to add.
+      T: sampling period [s] (default: read off trace.t, K >= 2).
     """
     t = np.asarray(trace.t)
     T = _period(t, T)

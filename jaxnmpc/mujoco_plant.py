@@ -193,10 +193,10 @@ def move_obstacles(data, scenario: Scenario, k: int) -> None:
 
 def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
                    key: jax.Array, predictor_config: predictor.PredictorConfig | None = None,
-                   measurement: closed_loop.Measurement | None = None):
+                   measurement: closed_loop.MeasurementNoise | None = None):
     """`closed_loop.sample` (measure -> controller.step -> record) compiled ahead of time for
     this scene's shapes: the controller part of `simulate`, to time its compilation apart."""
-    meas = closed_loop.Measurement() if measurement is None else measurement
+    meas = closed_loop.MeasurementNoise() if measurement is None else measurement
     init = closed_loop.initial_state(scenario, config, params, key, predictor_config)
     return _SAMPLE.lower(
         scenario, params, params, meas, init.x, init.controller, init.key,
@@ -205,7 +205,7 @@ def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParam
 
 def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
              predictor_config: predictor.PredictorConfig | None = None,
-             measurement: closed_loop.Measurement | None = None, timestep: float = TIMESTEP,
+             measurement: closed_loop.MeasurementNoise | None = None, timestep: float = TIMESTEP,
              sample=None) -> closed_loop.Trace:
     """The closed loop with MuJoCo integrating the arm between samples: the same Trace (and so
     the same metrics and figures) as `closed_loop.simulate`, its leaves NumPy arrays.
@@ -227,7 +227,7 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     if n_sub < 1 or abs(n_sub * timestep - T) > 1e-9 * T:
         raise ValueError(f"timestep: the sampling period T = {T} s must be a whole number of "
                          f"MuJoCo steps, got timestep = {timestep}")
-    meas = closed_loop.Measurement() if measurement is None else measurement
+    meas = closed_loop.MeasurementNoise() if measurement is None else measurement
     model, data = load(params, scenario, timestep)
     state = closed_loop.initial_state(scenario, config, params, key, predictor_config)
     dtype = state.x.dtype

@@ -6,7 +6,6 @@ over the horizon, cost (5) and constraints (7)-(8) over the N_c voltage moves.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -14,11 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnmpc import dynamics
-from jaxnmpc._pytree import pytree_dataclass, static_fields
-from jaxnmpc._validate import as_array, check, check_int, concrete
+from jaxnmpc._pytree import leaf, leaf_fields, pytree_dataclass, static, static_fields
+from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import Obstacles, soft_clearance
 from jaxnmpc.kinematics import forward_kinematics
-from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
+from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
 DIFFERENTIATION = ("implicit", "unrolled")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
@@ -67,53 +66,37 @@ class NMPCConfig:
         would otherwise push the arm away by its whole error).
     """
 
-    Np: int = 5
-    Nc: int = 2
-    iterations: int = 12
-    qp_iterations: int = 12
-    substeps: int = 1
-    differentiation: str = "implicit"
-    T: jax.Array = SAMPLING_PERIOD
-    Q: jax.Array = 1.0
-    R: jax.Array = 0.05
-    dp_min: jax.Array = 0.0
-    dp_max: jax.Array = 2.4
-    do_min: jax.Array = 0.0
-    do_max: jax.Array = 1.2
-    v_min: jax.Array = (-VOLTAGE_BOUND,) * 4
-    v_max: jax.Array = (VOLTAGE_BOUND,) * 4
-    qd_min: jax.Array = (-np.deg2rad(400.0),) * 4
-    qd_max: jax.Array = (np.deg2rad(400.0),) * 4
-    d_safe: jax.Array = 0.02
-    clearance_constraint: jax.Array = 1.0
-    move_weight: jax.Array = 0.0
-    terminal_weight: jax.Array = 0.0
-    clearance_temperature: jax.Array = 0.005
-    dp_smoothing: jax.Array = 1e-3
-    merit_penalty: jax.Array = 10.0
-    tol: jax.Array = 1e-4
-    prediction_margin: jax.Array = 0.0
-    margin_cap: jax.Array = 0.05
+    Np: int = static(5, minimum=1)
+    Nc: int = static(2, minimum=1)
+    iterations: int = static(12, minimum=1)
+    qp_iterations: int = static(12, minimum=1)
+    substeps: int = static(1, minimum=1)
+    differentiation: str = static("implicit", choices=DIFFERENTIATION)
+    T: jax.Array = leaf(SAMPLING_PERIOD, shape=(), positive=True)
+    Q: jax.Array = leaf(1.0, shape=(), nonnegative=True)
+    R: jax.Array = leaf(0.05, shape=(), nonnegative=True)
+    dp_min: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    dp_max: jax.Array = leaf(2.4, shape=())
+    do_min: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    do_max: jax.Array = leaf(1.2, shape=())
+    v_min: jax.Array = leaf((-VOLTAGE_BOUND,) * 4, shape=JOINTS)
+    v_max: jax.Array = leaf((VOLTAGE_BOUND,) * 4, shape=JOINTS)
+    qd_min: jax.Array = leaf((-np.deg2rad(400.0),) * 4, shape=JOINTS)
+    qd_max: jax.Array = leaf((np.deg2rad(400.0),) * 4, shape=JOINTS)
+    d_safe: jax.Array = leaf(0.02, shape=())
+    clearance_constraint: jax.Array = leaf(1.0, shape=(), nonnegative=True)
+    move_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    terminal_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    clearance_temperature: jax.Array = leaf(0.005, shape=(), positive=True)
+    dp_smoothing: jax.Array = leaf(1e-3, shape=(), nonnegative=True)
+    merit_penalty: jax.Array = leaf(10.0, shape=(), positive=True)
+    tol: jax.Array = leaf(1e-4, shape=(), nonnegative=True)
+    prediction_margin: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    margin_cap: jax.Array = leaf(0.05, shape=(), nonnegative=True)
 
     def __post_init__(self):
-        for name in STATIC:
-            if name != "differentiation":
-                check_int(f"NMPCConfig.{name}", getattr(self, name), 1)
-        if self.differentiation not in DIFFERENTIATION:
-            raise ValueError(f"NMPCConfig.differentiation: expected one of {DIFFERENTIATION}, "
-                             f"got {self.differentiation!r}")
         if self.Nc > self.Np:
             raise ValueError(f"NMPCConfig.Nc: must be <= Np = {self.Np}, got {self.Nc}")
-        for name in SCALARS + JOINT_VECTORS:
-            object.__setattr__(self, name, as_array(getattr(self, name)))
-        for name in SCALARS:
-            check(f"NMPCConfig.{name}", getattr(self, name), shape=(),
-                  positive=name in ("T", "clearance_temperature", "merit_penalty"),
-                  nonnegative=name in ("Q", "R", "move_weight", "terminal_weight", "dp_smoothing",
-                                       "dp_min", "do_min", "clearance_constraint", "tol",
-                                       "prediction_margin", "margin_cap"))
-        for name in JOINT_VECTORS:
-            check(f"NMPCConfig.{name}", getattr(self, name), shape=(4,))
         for lo, hi in (("v_min", "v_max"), ("qd_min", "qd_max"), ("dp_min", "dp_max"),
                        ("do_min", "do_max")):
             a, b = (concrete(getattr(self, n)) for n in (lo, hi))
@@ -138,14 +121,12 @@ class NMPCConfig:
         return jax.tree.map(lambda x: jnp.asarray(x, dtype), self)
 
 
-# The kinds of field, read off the class: static (int or str annotations: a change recompiles),
-# traced (4,) per-joint bounds (tuple defaults), and traced scalars (every other field), the
-# numbers that sweeps, sensitivities and tuning may change without recompiling.
+# The kinds of field, as the class declares them: static (a change recompiles), traced (4,)
+# per-joint bounds, and traced scalars, the numbers that sweeps, sensitivities and tuning may
+# change without recompiling.
 STATIC = static_fields(NMPCConfig)
-JOINT_VECTORS = tuple(f.name for f in dataclasses.fields(NMPCConfig)
-                      if f.name not in STATIC and isinstance(f.default, tuple))
-SCALARS = tuple(f.name for f in dataclasses.fields(NMPCConfig)
-                if f.name not in STATIC + JOINT_VECTORS)
+JOINT_VECTORS = leaf_fields(NMPCConfig, shape=JOINTS)
+SCALARS = leaf_fields(NMPCConfig, shape=())
 
 
 class Prediction(NamedTuple):
@@ -166,13 +147,15 @@ def obstacles_at(obstacles: Obstacles, j) -> Obstacles:
     radii are (S,), or (Np, S) when they change over the horizon (a prediction margin)."""
     sph = obstacles.spheres
     radius = sph.radius[j] if jnp.ndim(sph.radius) == 2 else sph.radius
-    return obstacles.replace(spheres=sph.replace(center=sph.center[j], radius=radius))
+    return obstacles.replace_stacked(spheres=sph.replace_stacked(center=sph.center[j],
+                                                                radius=radius))
 
 
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:
     """Roll the model over the horizon and evaluate the distances of eq. (5).
 
-    Args: as for `cost` (U (Nc, 4) [V], x0 (8,), desired (Np, 3) [m], obstacles over the horizon).
+    Args:
+      as for `cost`: U (Nc, 4) [V], x0 (8,), desired (Np, 3) [m], obstacles over the horizon.
 
     Returns:
       Prediction: states (Np, 8) at k+1..k+Np, tip (Np, 3) [m], D_p (Np,) smoothed [m] and the
@@ -245,8 +228,10 @@ def cost(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> ja
     """Eq. (5) (plus the optional move-suppression and terminal terms), scalar.
 
     Args:
-      config: controller settings. params: the model's arm parameters.
-      U: (Nc, 4) voltage moves [V]. x0: (8,) current state.
+      config: controller settings.
+      params: the model's arm parameters.
+      U: (Nc, 4) voltage moves [V].
+      x0: (8,) current state.
       desired: (Np, 3) desired end-effector positions at k+1..k+Np [m].
       obstacles: Obstacles whose sphere centres are (Np, S, 3), predicted over the horizon;
         radii (S,), or (Np, S) per horizon step.

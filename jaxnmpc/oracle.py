@@ -13,7 +13,6 @@ short horizon's, horizon_20 -> converged the solver budget's; what is left the s
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
@@ -54,7 +53,7 @@ def rung_config(config: NMPCConfig, rung: Rung) -> NMPCConfig:
     if rung.converged:
         changes.update(iterations=max(config.iterations, CONVERGED_ITERATIONS),
                        qp_iterations=max(config.qp_iterations, CONVERGED_QP_ITERATIONS))
-    return dataclasses.replace(config, **changes)  # validates, unlike .replace
+    return config.replace(**changes)
 
 
 def select(names) -> tuple[Rung, ...]:
@@ -90,14 +89,14 @@ def run(scenes: Scenario, config: NMPCConfig, rungs=RUNGS, *, length: int | None
     return out
 
 
-def table(ladder: Mapping, mode: str, T: float, transient: float, scene_names=None
-          ) -> list[dict]:
+def rung_rows(ladder: Mapping, mode: str, T: float, transient: float, scene_names=None
+              ) -> list[dict]:
     """One row per (scene, rung) of `run`'s result: the rung, its horizons, the `COLUMNS`
     metrics (`metrics.summary`) and the run's milliseconds per closed-loop scenario-step."""
     rows = []
     for name, (trace, timing, cfg) in ladder.items():
         per_step_ms = 1e3 * timing.run_s / (timing.batch * trace.t.shape[1])
-        for i, r in enumerate(sweep.table(trace, cfg, mode, transient=transient, T=T)):
+        for i, r in enumerate(sweep.metric_rows(trace, cfg, mode, transient=transient, T=T)):
             rows.append({"scene": i if scene_names is None else scene_names[i], "rung": name,
                          "Np": cfg.Np, "Nc": cfg.Nc, "iterations": cfg.iterations,
                          **{k: r.get(k) for k in COLUMNS}, "ms_per_step": per_step_ms})

@@ -80,7 +80,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     """
     params = _float32(ArmParams.paper())
     scenario, config = _float32(scenario), _float32(config)
-    meas = closed_loop.Measurement(noise=jnp.float32(noise))
+    meas = closed_loop.MeasurementNoise(noise=jnp.float32(noise))
     key = jax.random.PRNGKey(seed)
     loaded, trace_s, compile_s = False, 0.0, 0.0
     if plant == "mujoco":

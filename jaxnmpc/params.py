@@ -8,19 +8,13 @@ plane turned by joint 1.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc._pytree import pytree_dataclass
-from jaxnmpc._validate import as_array, check
-
-_POSITIVE = ("lengths", "masses", "R_a", "K_T", "J_m", "gear", "radii")
-_NONNEGATIVE = ("K_E", "B_m", "viscous", "coulomb", "g")
-
+from jaxnmpc._pytree import leaf, pytree_dataclass
 
 SAMPLING_PERIOD = 0.5  # [s] T of the paper's experiments (Sec. 5)
+JOINTS = (4,)  # the shape of a per-joint (per-link) parameter
 
 
 @pytree_dataclass
@@ -43,32 +37,19 @@ class ArmParams:
       g: () gravitational acceleration [m/s^2].
     """
 
-    lengths: jax.Array
-    masses: jax.Array
-    R_a: jax.Array
-    K_E: jax.Array
-    K_T: jax.Array
-    B_m: jax.Array
-    J_m: jax.Array
-    gear: jax.Array
-    viscous: jax.Array
-    coulomb: jax.Array
-    coulomb_speed: jax.Array
-    radii: jax.Array
-    g: jax.Array
-
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, as_array(getattr(self, f.name)))
-        scalar = ("coulomb_speed", "g")
-        for name in _POSITIVE + _NONNEGATIVE + ("coulomb_speed",):
-            check(
-                f"ArmParams.{name}",
-                getattr(self, name),
-                shape=() if name in scalar else (4,),
-                positive=name in _POSITIVE or name == "coulomb_speed",
-                nonnegative=name in _NONNEGATIVE,
-            )
+    lengths: jax.Array = leaf(shape=JOINTS, positive=True)
+    masses: jax.Array = leaf(shape=JOINTS, positive=True)
+    R_a: jax.Array = leaf(shape=JOINTS, positive=True)
+    K_E: jax.Array = leaf(shape=JOINTS, nonnegative=True)
+    K_T: jax.Array = leaf(shape=JOINTS, positive=True)
+    B_m: jax.Array = leaf(shape=JOINTS, nonnegative=True)
+    J_m: jax.Array = leaf(shape=JOINTS, positive=True)
+    gear: jax.Array = leaf(shape=JOINTS, positive=True)
+    viscous: jax.Array = leaf(shape=JOINTS, nonnegative=True)
+    coulomb: jax.Array = leaf(shape=JOINTS, nonnegative=True)
+    coulomb_speed: jax.Array = leaf(shape=(), positive=True)
+    radii: jax.Array = leaf(shape=JOINTS, positive=True)
+    g: jax.Array = leaf(shape=(), nonnegative=True)
 
     @classmethod
     def paper(cls, **overrides) -> ArmParams:

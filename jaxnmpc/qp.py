@@ -137,8 +137,9 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int) -> QPSolution:
     """Solve the elastic box QP above.
 
     Args:
-      H: (n, n) symmetric positive definite. g: (n,).
-      G: (m, n), h: (m,): the inequalities G x <= h, penalised by nu (m,) > 0 per unit of
+      H: (n, n) symmetric positive definite.
+      g: (n,).
+      G, h: (m, n), (m,): the inequalities G x <= h, penalised by nu (m,) > 0 per unit of
         violation when they cannot hold.
       lo, hi: (n,) bounds, lo < hi.
       iterations: interior-point iterations (static).

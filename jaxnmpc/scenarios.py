@@ -15,14 +15,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc._pytree import pytree_dataclass
+from jaxnmpc._pytree import leaf, pytree_dataclass, static
 from jaxnmpc._validate import check, concrete
 from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
 from jaxnmpc.kinematics import forward_kinematics
-from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
+from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
 REACH = 1.2  # l2 + l3 + l4 [m]
 LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <= 40)
+MODES = ("path", "target")
 # [m] each coordinate of an unused (masked) sphere slot: far outside the arm's reach
 UNUSED_SPHERE_CENTRE = 10.0
 
@@ -71,35 +72,28 @@ class Scenario:
       sphere_radius: (S,) [m]. sphere_mask: (S,) bool.
       boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
       T: sampling period [s].
-      mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
       steps: number of control steps.
+      mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
     """
 
-    q0: jax.Array
-    qd0: jax.Array
-    desired: jax.Array
-    sphere_centers: jax.Array
-    sphere_radius: jax.Array
-    sphere_mask: jax.Array
-    boxes: Box
-    box_mask: jax.Array
-    T: jax.Array
-    mode: str = "path"
-    steps: int = 0
+    q0: jax.Array = leaf(shape=JOINTS)
+    qd0: jax.Array = leaf(shape=JOINTS)
+    desired: jax.Array = leaf()  # shapes that depend on steps: checked below
+    sphere_centers: jax.Array = leaf()
+    sphere_radius: jax.Array = leaf()
+    sphere_mask: jax.Array = leaf()
+    boxes: Box = leaf()
+    box_mask: jax.Array = leaf()
+    T: jax.Array = leaf(shape=(), positive=True)
+    steps: int = static(minimum=1)
+    mode: str = static("path", choices=MODES)
 
     def __post_init__(self):
-        if self.mode not in ("path", "target"):
-            raise ValueError(f"Scenario.mode: expected 'path' or 'target', got {self.mode!r}")
-        if not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
-            raise ValueError(f"Scenario.steps: expected an int >= 1, got {self.steps!r}")
         L = self.steps + 1 + LOOKAHEAD
         S = np.shape(self.sphere_radius)[0] if np.ndim(self.sphere_radius) else None
-        check("Scenario.q0", self.q0, shape=(4,))
-        check("Scenario.qd0", self.qd0, shape=(4,))
         check("Scenario.desired", self.desired, shape=(L, 3))
         check("Scenario.sphere_centers", self.sphere_centers, shape=(L, S, 3))
         check("Scenario.sphere_radius", self.sphere_radius, positive=True)
-        check("Scenario.T", self.T, shape=(), positive=True)
         d = concrete(self.desired)
         if d is not None:
             far = np.linalg.norm(d[: self.steps + 1], axis=1) > REACH
@@ -114,7 +108,9 @@ class Scenario:
         """Sample jnp-traceable functions of time at t_k = k T.
 
         Args:
-          q0: (4,) initial angles. duration: [s] of the run. T: sampling period [s].
+          q0: (4,) initial angles.
+          duration: [s] of the run.
+          T: sampling period [s].
           desired: t -> (3,) path point or target position.
           spheres: sequence of (center function t -> (3,), radius).
           boxes: sequence of Box (static).

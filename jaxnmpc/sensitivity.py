@@ -203,7 +203,7 @@ def _names(group: str, leaf) -> list[str]:
     return [f"{group}[{i}]" for i in range(np.size(leaf))]
 
 
-def table(theta: dict, value: float, grad: dict) -> list[dict]:
+def derivative_rows(theta: dict, value: float, grad: dict) -> list[dict]:
     """Rows {parameter, value, derivative, elasticity}; elasticity = d log J / d log p (None
     where p = 0)."""
     rows = []
@@ -245,8 +245,8 @@ def sensitivity(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, 
     J, grads, stationary = value_and_grad(one, config, params, key, objective, wrt, obstacle,
                                           jnp.asarray([obstacle_phase]), predictor_config)
     theta = _theta(scenario, config, params, wrt, obstacle_params)
-    return Sensitivity(float(J[0]), table(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads)),
-                       float(stationary[0]))
+    rows = derivative_rows(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads))
+    return Sensitivity(float(J[0]), rows, float(stationary[0]))
 
 
 CHECK_STEPS = (1e-3, 1e-4)  # relative steps of `check`'s central differences
@@ -293,8 +293,8 @@ def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
                                    chunk)).reshape(len(steps), 2, flat.size)
     fd = (J[:, 0] - J[:, 1]) / (2 * np.asarray(h)[:, None] * np.asarray(scale)[None, :])
 
-    def by_row(v):  # in the rows' order (`table`'s), which is not ravel_pytree's
-        return [r["derivative"] for r in table(theta, 1.0, unravel(jnp.asarray(v)))]
+    def by_row(v):  # in the rows' order (`derivative_rows`'s), which is not ravel_pytree's
+        return [r["derivative"] for r in derivative_rows(theta, 1.0, unravel(jnp.asarray(v)))]
 
     fd_rows, scales = [by_row(f) for f in fd], by_row(scale)
     size = abs(result.value) if result.value != 0 else 1.0

@@ -153,8 +153,9 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
 
     The tracking term tau(D_p) of each step is a cone in the tip error e: its exact curvature
     along e is tiny, so a Newton step overshoots by ~1 m. Its model instead majorises
-    S = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least squares
-    does), curvature tau'/S on every axis plus tau'' along e: a step then lands on the target.
+    rho = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least
+    squares does), curvature tau'/rho on every axis plus tau'' along e: a step then lands on
+    the target.
     The obstacle term is convex in D_o: its curvature is exact.
     """
     weights = nmpc.step_weights(config, pred.dp.dtype)
@@ -163,10 +164,10 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
     d1 = jax.vmap(jax.grad(track))(pred.dp) * weights
     d2 = jax.vmap(jax.grad(jax.grad(track)))(pred.dp) * weights
     e = pred.tip - desired
-    S = jnp.sqrt(jnp.sum(e * e, axis=1) + config.dp_smoothing**2)  # (Np,)
-    g_tip = (d1 / S)[:, None] * e
+    rho = jnp.sqrt(jnp.sum(e * e, axis=1) + config.dp_smoothing**2)  # (Np,) smoothed |e|
+    g_tip = (d1 / rho)[:, None] * e
     eye = jnp.eye(3, dtype=e.dtype)[None]
-    h_tip = (d1 / S)[:, None, None] * eye + (d2 / S**2)[:, None, None] * (
+    h_tip = (d1 / rho)[:, None, None] * eye + (d2 / rho**2)[:, None, None] * (
         e[:, :, None] * e[:, None, :])  # (Np, 3, 3), positive definite
     g_do = config.R * jax.vmap(jax.grad(avoid))(pred.do)
     h_do = config.R * jax.vmap(jax.grad(jax.grad(avoid)))(pred.do)
@@ -452,11 +453,12 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     # implicit: the iterations see constants, so autodiff traces nothing through them
     # (the warm start too: the solution does not depend on where the iterations began, and no
     # tangent may enter the while_loop, which reverse mode cannot pass)
-    it, it_U0, it_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
-                          else (data, U0, lam0))
-    it_scales = _scales(it.config, dtype)
-    body = functools.partial(_iterate, it.config, it.params, it.problem, it_scales)
-    ctx = _loop(config, body, _init(it.config, it.params, it.problem, it_scales, it_U0, it_lam0))
+    seen, seen_U0, seen_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
+                                else (data, U0, lam0))  # what the iterations see
+    scales = _scales(seen.config, dtype)
+    body = functools.partial(_iterate, seen.config, seen.params, seen.problem, scales)
+    ctx = _loop(config, body, _init(seen.config, seen.params, seen.problem, scales, seen_U0,
+                                    seen_lam0))
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 
@@ -469,11 +471,11 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
     if config.differentiation == "implicit":
         U = _at_solution(U, lam, data)
     pred = _predict(config, data.params, U, data.problem)
-    J = nmpc.prediction_cost(config, pred, U)
+    cost = nmpc.prediction_cost(config, pred, U)
     violation = jnp.max(jnp.maximum(nmpc.constraints(config, pred), 0.0))
-    ok = inputs_ok & all_finite(J, U, lam)
+    ok = inputs_ok & all_finite(cost, U, lam)
     return SolveResult(
-        U=jnp.where(ok, U, U0), cost=jnp.where(ok, J, jnp.inf),
+        U=jnp.where(ok, U, U0), cost=jnp.where(ok, cost, jnp.inf),
         violation=jnp.where(ok, violation, jnp.inf),
         multipliers=jnp.where(ok, lam, lam0), step_norm=jnp.max(jnp.abs(ctx.step.x)),
         iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK))

@@ -1,7 +1,7 @@
 """The studies users run with the library, each writing a table (CSV + JSON) and figures:
 weight and horizon sweeps, closed-loop sensitivities, Monte-Carlo over random scenes, weight
-tuning, the oracle ladder. Called by `jaxnmpc sweep | sensitivity | monte-carlo | tune | oracle`
-and by experiments/.
+tuning, the oracle ladder. Each `<name>_study` is the command `jaxnmpc <name>` (the weight and
+horizon sweeps are `jaxnmpc sweep weights | horizons`), and experiments/ call them too.
 All run in float32 (the library default) unless JAX is set to float64.
 """
 
@@ -16,9 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxnmpc.oracle  # qualified: `oracle` here is the study of that name
-import jaxnmpc.sensitivity  # qualified: `sensitivity` here is the study of that name
-from jaxnmpc import cache, plotting, scenarios, sweep
+from jaxnmpc import cache, oracle, plotting, scenarios, sensitivity, sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
@@ -53,8 +51,8 @@ def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
-            chunk=None, log: Callable[[str], None] = print) -> dict:
+def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
+                  chunk=None, log: Callable[[str], None] = print) -> dict:
     """A Q x R sweep (default 8 x 8 log-spaced) of a paper scene: table, heatmaps, Pareto."""
     Q = np.geomspace(0.25, 8.0, 8) if Q is None else np.asarray(Q, float)
     R = np.geomspace(0.01, 0.32, 8) if R is None else np.asarray(R, float)
@@ -64,7 +62,7 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
         f"({s.steps} steps each) ...")
     with cache.watch() as w:
         traces, timing = sweep.sweep(s, NMPCConfig.paper(), points, chunk=chunk)
-    rows = sweep.table(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
+    rows = sweep.metric_rows(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
     meta = _meta(timing, scenario=scenario, steps=s.steps,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
     if _writes(log, "sweep"):
@@ -84,8 +82,8 @@ def weights(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=Non
     return {"rows": rows, "meta": meta}
 
 
-def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
-             log: Callable[[str], None] = print) -> dict:
+def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
+                   log: Callable[[str], None] = print) -> dict:
     """Metrics and time per step over (N_p, N_c) pairs: one compile per pair, which both paper
     scenes share (each padded to the longer one's steps at this duration, docs/sweeps.md)."""
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
@@ -102,21 +100,21 @@ def horizons(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
     return {"rows": rows}
 
 
-def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
-                objective: str = "tracking", check: bool = False,
-                differentiation: str = "unrolled",
-                log: Callable[[str], None] = print) -> dict:
+def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
+                      objective: str = "tracking", check: bool = False,
+                      differentiation: str = "unrolled",
+                      log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
-    beside central differences at two step sizes, flagged (`jaxnmpc.sensitivity.check`).
+    beside central differences at two step sizes, flagged (`sensitivity.check`).
     differentiation: `NMPCConfig.differentiation` of the controller."""
     s = scene(scenario, duration)
     config = NMPCConfig.paper(differentiation=differentiation)
     params, key = ArmParams.paper(), jax.random.PRNGKey(0)
-    wrt = jaxnmpc.sensitivity.GROUPS
+    wrt = sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
-        result = jaxnmpc.sensitivity.sensitivity(s, config, params, key, objective, wrt,
+        result = sensitivity.sensitivity(s, config, params, key, objective, wrt,
                                                  obstacle_params=scenarios.EQ9)
     J, rows, stationary = result
     first = w.seconds
@@ -125,11 +123,11 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
-    jaxnmpc.sensitivity.value_and_grad(one, config, params, key, objective, wrt, **kw)
+    sensitivity.value_and_grad(one, config, params, key, objective, wrt, **kw)
     grad_s = time.perf_counter() - t0
-    jaxnmpc.sensitivity.evaluate(one, config, params, key, objective, **kw)  # compile
+    sensitivity.evaluate(one, config, params, key, objective, **kw)  # compile
     t0 = time.perf_counter()
-    jaxnmpc.sensitivity.evaluate(one, config, params, key, objective, **kw)
+    sensitivity.evaluate(one, config, params, key, objective, **kw)
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
             "differentiation": differentiation, "dtype": str(s.desired.dtype),
@@ -138,14 +136,14 @@ def sensitivity(out: Path, scenario: str = "rectangle", duration: float = 20.0,
             "peak_rss_GB": _peak_rss_gb(), "backend": jax.default_backend()}
     if check:
         log(f"[sensitivity] central differences at relative steps "
-            f"{jaxnmpc.sensitivity.CHECK_STEPS}, {4 * len(rows)} runs ...")
+            f"{sensitivity.CHECK_STEPS}, {4 * len(rows)} runs ...")
         t0 = time.perf_counter()
-        rows = jaxnmpc.sensitivity.check(
+        rows = sensitivity.check(
             s, config, params, key, objective, wrt, obstacle_params=scenarios.EQ9,
             result=result).rows
-        meta["check"] = {**jaxnmpc.sensitivity.check_summary(rows),
-                         "steps": list(jaxnmpc.sensitivity.CHECK_STEPS),
-                         "rtol": jaxnmpc.sensitivity.CHECK_RTOL,
+        meta["check"] = {**sensitivity.check_summary(rows),
+                         "steps": list(sensitivity.CHECK_STEPS),
+                         "rtol": sensitivity.CHECK_RTOL,
                          "seconds": time.perf_counter() - t0}
         c = meta["check"]
         log(f"[sensitivity] check: {c['smooth']} of {c['parameters']} parameters smooth (the "
@@ -176,8 +174,8 @@ def _spread(values) -> dict:
             "p95": float(np.percentile(v, 95)), "max": float(v.max())}
 
 
-def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
-                predictor_config=None, log: Callable[[str], None] = print) -> dict:
+def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
+                      predictor_config=None, log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution.
     predictor_config: the predictors' settings (default `PredictorConfig()`)."""
     t0 = time.perf_counter()
@@ -187,8 +185,8 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     with cache.watch() as w:
         traces, timing = sweep.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk,
                                            predictor_config=predictor_config)
-    rows = sweep.table(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
-                       T=float(scenes.T[0]))
+    rows = sweep.metric_rows(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
+                             T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
@@ -213,9 +211,9 @@ def monte_carlo(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, 
     return {"rows": rows, "meta": meta}
 
 
-def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, steps: int = 10,
-         learning_rate: float = 0.15, differentiation: str = "unrolled",
-         log: Callable[[str], None] = print) -> dict:
+def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0,
+               steps: int = 10, learning_rate: float = 0.15, differentiation: str = "unrolled",
+               log: Callable[[str], None] = print) -> dict:
     """Adam on log Q, log R over random training scenes; held-out comparison.
     differentiation: `NMPCConfig.differentiation` of the controller."""
     from jaxnmpc.tune import tune as run
@@ -248,14 +246,13 @@ def tune(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0, s
 PAPER_TRANSIENT = 10.0  # [s] the paper scenes' tracking figures start here (`jaxnmpc paper`'s)
 
 
-def oracle(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
-           rectangle_s: float = 90.0, target_s: float = 60.0, rungs=None, chunk=None,
-           log: Callable[[str], None] = print) -> dict:
-    """The oracle ladder (`jaxnmpc.oracle`) on both paper scenes (one program per rung for the
+def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
+                 rectangle_s: float = 90.0, target_s: float = 60.0, rungs=None, chunk=None,
+                 log: Callable[[str], None] = print) -> dict:
+    """The oracle ladder (`oracle`) on both paper scenes (one program per rung for the
     two) and on n random scenes: a table per (scene, rung), a summary per scene set, the tip
     paths of the rungs over each other for each paper scene."""
-    ladder = jaxnmpc.oracle
-    rungs = ladder.RUNGS if rungs is None else rungs
+    rungs = oracle.RUNGS if rungs is None else rungs
     t0 = time.perf_counter()
     config = NMPCConfig.paper()
     papers = {"rectangle": scenarios.rectangle(duration=rectangle_s),
@@ -263,23 +260,23 @@ def oracle(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
     length = max(s.steps for s in papers.values())
     rows, summaries = [], {}
     for name, scene in papers.items():
-        runs = ladder.run(scene, config, rungs, length=length, chunk=chunk,
+        runs = oracle.run(scene, config, rungs, length=length, chunk=chunk,
                           progress=lambda m, name=name: log(f"[oracle] {name}: {m}"))
-        mine = ladder.table(runs, scene.mode, float(scene.T), PAPER_TRANSIENT, [name])
+        mine = oracle.rung_rows(runs, scene.mode, float(scene.T), PAPER_TRANSIENT, [name])
         rows += mine
-        summaries[name] = ladder.summary(mine)
+        summaries[name] = oracle.summary(mine)
         if _writes(log, "oracle"):
             plotting.tip_paths(out / f"oracle_{name}.png", scene,
                                {k: trace.tip[0] for k, (trace, _, _) in runs.items()},
                                f"{name.replace('_', ' ')}: the oracle ladder's tip paths")
     if n:
         scenes, _, _ = scenarios.random_scenes(seed, n, duration)
-        runs = ladder.run(scenes, config, rungs, chunk=chunk,
+        runs = oracle.run(scenes, config, rungs, chunk=chunk,
                           progress=lambda m: log(f"[oracle] {n} random scenes: {m}"))
-        mine = ladder.table(runs, "path", float(scenes.T[0]), MC_TRANSIENT,
-                            [f"random_{i}" for i in range(n)])
+        mine = oracle.rung_rows(runs, "path", float(scenes.T[0]), MC_TRANSIENT,
+                                [f"random_{i}" for i in range(n)])
         rows += mine
-        summaries["random"] = ladder.summary(mine)
+        summaries["random"] = oracle.summary(mine)
     meta = {"rungs": [r._asdict() for r in rungs], "random_scenes": n, "duration_s": duration,
             "seed": seed, "rectangle_s": rectangle_s, "moving_target_s": target_s,
             "summary": summaries, "total_s": time.perf_counter() - t0,

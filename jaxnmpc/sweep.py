@@ -5,14 +5,13 @@ padded in the program that scenes of either mode and of up to `length` steps sha
 
 Grid axes (any subset, one value per grid point):
   - any traced scalar of `NMPCConfig` (Q, R, d_safe, clearance_constraint, ...);
-  - "noise", "dropout", "outlier": the obstacle and target `Measurement`;
+  - "noise", "dropout", "outlier": the obstacle and target `MeasurementNoise`;
   - "obstacle_speed": time scale of the sphere trajectories (1 = as given; docs/sweeps.md);
   - "mass_scale": the plant's link masses times this (model mismatch; the model is unchanged).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -60,7 +59,7 @@ def check_grid(points: Mapping[str, np.ndarray]) -> int:
 
 
 def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
-                measurement: closed_loop.Measurement, point: Mapping[str, jax.Array]):
+                measurement: closed_loop.MeasurementNoise, point: Mapping[str, jax.Array]):
     """Set one grid point's values.
 
     Args:
@@ -118,7 +117,7 @@ def _shared(config, params, key, predictor_config, measurement, dtype):
     return (config.astype(dtype), params.astype(dtype),
             jax.random.PRNGKey(0) if key is None else key,
             PredictorConfig() if predictor_config is None else predictor_config,
-            closed_loop.Measurement() if measurement is None else measurement)
+            closed_loop.MeasurementNoise() if measurement is None else measurement)
 
 
 def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray], *,
@@ -181,13 +180,13 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
     points = points or {"Q": np.array([float(config.Q)])}
     rows = []
     for i, (Np, Nc) in enumerate(pairs):
-        cfg = dataclasses.replace(config, Np=int(Np), Nc=int(Nc))  # validates, unlike .replace
+        cfg = config.replace(Np=int(Np), Nc=int(Nc))
         with cache.watch() as w:
             trace, timing = sweep(scenario, cfg, points, **kwargs)
         if progress:
             progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: {w.describe(timing.compile_s)}, "
                      f"run {timing.run_s:.1f} s ({w.seconds:.1f} s)")
-        for row in table(trace, cfg, scenario.mode, points, T=float(scenario.T)):
+        for row in metric_rows(trace, cfg, scenario.mode, points, T=float(scenario.T)):
             rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
                          "run_s": timing.run_s})
     return rows
@@ -202,9 +201,9 @@ SCALAR_METRICS = ("transient_s", "rms_tracking_error_m", "max_tracking_error_m",
                   "rms_distance_after_capture_m")
 
 
-def table(traces: closed_loop.Trace, config: nmpc.NMPCConfig, mode: str,
-          points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0,
-          T: float | None = None) -> list[dict]:
+def metric_rows(traces: closed_loop.Trace, config: nmpc.NMPCConfig, mode: str,
+                points: Mapping[str, np.ndarray] | None = None, transient: float = 10.0,
+                T: float | None = None) -> list[dict]:
     """One tidy row per batch element: the grid values and the closed-loop metrics
     (`metrics.summary`; T the sampling period, needed for one-step runs)."""
     n = traces.t.shape[0]

@@ -94,7 +94,7 @@ LINE_VELOCITY = np.array([0.0, 0.03, 0.0])  # 3 cm/s sideways
 LINE_DURATION = 10.0  # every scene run by `simulate` has these shapes: one compile serves them all
 LOOP_CONFIG = nmpc.NMPCConfig.paper()
 LOOP_PREDICTOR = predictor.PredictorConfig(window=20)
-CLEAN = closed_loop.Measurement()
+CLEAN = closed_loop.MeasurementNoise()
 
 
 LINE_BOX = Box(np.array([-0.6, -0.6, -0.6]), np.full(3, 0.05))  # far away: the scene's one box

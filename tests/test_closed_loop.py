@@ -90,7 +90,7 @@ def test_faulty_measurements(sim, name):
     2x of the clean run, the faults counted; and the same key gives bitwise the same trace."""
     s = scenarios.rectangle(duration=LINE_DURATION) if name == "rectangle" else line_scene()
     key = jax.random.PRNGKey(3)
-    faulty = closed_loop.Measurement(noise=0.002, dropout=0.1, outlier=0.01)
+    faulty = closed_loop.MeasurementNoise(noise=0.002, dropout=0.1, outlier=0.01)
     clean, bad = sim(s, LOOP_CONFIG, key, CLEAN), sim(s, LOOP_CONFIG, key, faulty)
     assert finite(bad) and not bool(jnp.any(bad.fallback))
     assert float(jnp.min(bad.clearance)) > 0.0
@@ -98,7 +98,8 @@ def test_faulty_measurements(sim, name):
     assert rms[1] <= 2 * rms[0], rms
     assert int(bad.skipped[-1, 0]) > 0
     # 1 % outliers in 20 samples may draw none: a run with many checks that they are gated
-    many = sim(s, LOOP_CONFIG, key, closed_loop.Measurement(noise=0.002, dropout=0.1, outlier=0.2))
+    noisy = closed_loop.MeasurementNoise(noise=0.002, dropout=0.1, outlier=0.2)
+    many = sim(s, LOOP_CONFIG, key, noisy)
     assert int(many.rejected[-1, 0]) > 0 and finite(many)
     assert float(jnp.min(many.clearance)) > 0.0
     assert float(jnp.sqrt(jnp.mean(many.tracking_error[2:] ** 2))) <= 2 * rms[0]
@@ -111,7 +112,7 @@ def test_other_weights_and_scenes_of_the_same_shapes_do_not_recompile(sim):
     key = jax.random.PRNGKey(0)
     size = compiled_programs(sim)
     sim(scenarios.rectangle(duration=LINE_DURATION), nmpc.NMPCConfig.soft_only(Q=3.0, R=0.2), key,
-        closed_loop.Measurement(noise=0.01))
+        closed_loop.MeasurementNoise(noise=0.01))
     sim(line_scene(0.2), nmpc.NMPCConfig.soft_only(d_safe=0.05, clearance_constraint=1.0), key,
         CLEAN)
     assert compiled_programs(sim) == size

@@ -109,7 +109,7 @@ def test_table_and_summary(ladder):
     trace, timing, cfg = ladder["true_positions"]
     doubled = trace._replace(tracking_error=2 * np.asarray(trace.tracking_error))
     runs = {**ladder, "controller": (doubled, timing, cfg)}
-    rows = oracle.table(runs, "path", float(SCENES.T[0]), 5.0, NAMES)
+    rows = oracle.rung_rows(runs, "path", float(SCENES.T[0]), 5.0, NAMES)
     assert len(rows) == len(NAMES) * 2
     assert {r["rung"] for r in rows} == {"true_positions", "controller"}
     s = oracle.summary(rows)

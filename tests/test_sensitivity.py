@@ -31,7 +31,7 @@ def gradient():
 def objective(theta=None, q0=None, obstacle=None):
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], SCENE)
     if q0 is not None:
-        one = one.replace(q0=q0[None])
+        one = one.replace_stacked(q0=q0[None])
     return float(sensitivity.evaluate(one, CONFIG, P, KEY, "safe_tracking", theta=theta,
                                       obstacle=(EQ9 if obstacle is None else obstacle)[None],
                                       phase=jnp.zeros(1), predictor_config=PCFG)[0])

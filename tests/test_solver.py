@@ -108,7 +108,8 @@ def test_non_finite_input_gives_warm_start_and_flag(single_solve):
     x0, d, o = instance(0)
     solve = single_solve
     warm = solve(config, P, x0, d, o)
-    bad = o.replace(spheres=o.spheres.replace(center=o.spheres.center.at[2, 0, 1].set(jnp.nan)))
+    nan_centre = o.spheres.center.at[2, 0, 1].set(jnp.nan)
+    bad = o.replace(spheres=o.spheres.replace_stacked(center=nan_centre))
     res = solve(config, P, x0, d, bad, warm)
     assert bool(res.fallback)
     np.testing.assert_allclose(res.U, jnp.concatenate([warm.U[1:], warm.U[-1:]]))

@@ -15,6 +15,6 @@ def test_unrolled_gradient_matches_finite_differences():
                                        differentiation="unrolled")
     x0, d, _ = instance(4)
     sphere = geometry.Obstacles.create([geometry.Sphere(np.array([0.5, 0.0, -0.1]), 0.1)], [])
-    o = sphere.replace(spheres=sphere.spheres.replace(
+    o = sphere.replace_stacked(spheres=sphere.spheres.replace_stacked(
         center=jnp.broadcast_to(jnp.array([0.5, 0.0, -0.1]), (5, 1, 3))))
     gradient_check(config, x0, d, o, rtol=1e-4)

@@ -78,7 +78,7 @@ def test_sweep_points_equal_single_runs_and_reuse_the_executable(sim, batched):
                                        d_safe=0.02)
         single = sim(line_scene(OFFSETS[0]), config, KEY, CLEAN)
         np.testing.assert_allclose(traces.q[i], single.q, atol=1e-6)
-    rows = sweep.table(traces, LOOP_CONFIG, "path", GRID)
+    rows = sweep.metric_rows(traces, LOOP_CONFIG, "path", GRID)
     assert [r["Q"] for r in rows] == [0.5, 2.0, 4.0, 6.0, 8.0]
     assert all(np.isfinite(r["min_clearance_m"]) for r in rows)
 
@@ -131,7 +131,7 @@ def test_bad_grid_names_the_axis():
 def test_sweep_table_of_short_traces_is_strict(tmp_path):
     traces = jax.tree.map(lambda *x: np.stack(x), synthetic_trace(1), synthetic_trace(1))
     points = {"Q": np.array([1.0, 2.0])}
-    rows = sweep.table(traces, NMPCConfig.soft_only(), "path", points, T=0.5)
+    rows = sweep.metric_rows(traces, NMPCConfig.soft_only(), "path", points, T=0.5)
     assert [r["Q"] for r in rows] == [1.0, 2.0]
     assert all(r["rms_tracking_error_m"] is None and r["transient_s"] == 10.0 for r in rows)
     sweep.write_table(rows, tmp_path / "t", {"steps": 1})

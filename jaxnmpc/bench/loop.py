@@ -27,7 +27,7 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
     @jax.jit
     def pose(ctl: controller.ControllerState, x, key, k):
         key, k_meas = jax.random.split(key)
-        z = closed_loop.measure(k_meas, scene, k, closed_loop.Measurement())
+        z = closed_loop.measure(k_meas, scene, k, closed_loop.MeasurementNoise())
         ctl = controller.perceive(ctl, z, tracked=False)
         desired = closed_loop.desired_horizon(scene, k, ctl.config.Np)
         _, path, obstacles = controller.horizon_obstacles(ctl, x, world, desired)

@@ -31,8 +31,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc._pytree import pytree_dataclass
-from jaxnmpc._validate import as_array, check, check_int, concrete
+from jaxnmpc._pytree import leaf, pytree_dataclass, static
+from jaxnmpc._validate import concrete
 from jaxnmpc.predictor.network import MLP, OUTPUTS, decode, features, mlp, output_jacobian, target
 from jaxnmpc.predictor.recursive import rls_step
 from jaxnmpc.predictor.window import (
@@ -47,6 +47,10 @@ from jaxnmpc.predictor.window import (
 __all__ = ["MLP", "PredictorConfig", "PredictorState", "error_estimate", "features", "init",
            "lm_increment", "lm_step", "mlp", "one_step", "output_jacobian", "predict", "reset",
            "rls_step", "target", "update", "window_loss", "window_residuals"]
+
+KINDS = ("mlp", "cv", "ca")  # the network, constant velocity, constant acceleration
+METHODS = ("window", "rls")  # how the network is trained online
+SCALINGS = ("increment", "plain")
 
 
 @pytree_dataclass
@@ -89,47 +93,28 @@ class PredictorConfig:
         throw the weights far), unless `outlier_patience` pairs in a row were.
     """
 
-    kind: str = "mlp"
-    method: str = "window"
-    window: int = 100
-    hidden: int = 10
-    iterations: int = 2
-    scaling: str = "increment"
-    position_scale: jax.Array = 0.5
-    step_scale: jax.Array = 0.02
-    output_scale: jax.Array = 0.002
-    damping: jax.Array = 1e-2
-    init_scale: jax.Array = 0.25
-    outlier_gate: jax.Array = 0.25
-    outlier_patience: jax.Array = 3
-    error_horizon: int = 0
-    error_window: int = 20
-    forgetting: jax.Array = 0.99
-    process_noise: jax.Array = 1.0
-    prior_variance: jax.Array = 1e4
-    noise_variance: jax.Array = 1.0
-    innovation_gate: jax.Array = 5.0
+    kind: str = static("mlp", choices=KINDS)
+    method: str = static("window", choices=METHODS)
+    window: int = static(100, minimum=1)
+    hidden: int = static(10, minimum=1)
+    iterations: int = static(2, minimum=0)
+    scaling: str = static("increment", choices=SCALINGS)
+    position_scale: jax.Array = leaf(0.5, shape=(), positive=True)
+    step_scale: jax.Array = leaf(0.02, shape=(), positive=True)
+    output_scale: jax.Array = leaf(0.002, shape=(), positive=True)
+    damping: jax.Array = leaf(1e-2, shape=(), positive=True)
+    init_scale: jax.Array = leaf(0.25, shape=(), positive=True)
+    outlier_gate: jax.Array = leaf(0.25, shape=(), positive=True)
+    outlier_patience: jax.Array = leaf(3, shape=(), positive=True)
+    error_horizon: int = static(0, minimum=0)
+    error_window: int = static(20, minimum=1)
+    forgetting: jax.Array = leaf(0.99, shape=(), positive=True)
+    process_noise: jax.Array = leaf(1.0, shape=(), nonnegative=True)
+    prior_variance: jax.Array = leaf(1e4, shape=(), positive=True)
+    noise_variance: jax.Array = leaf(1.0, shape=(), positive=True)
+    innovation_gate: jax.Array = leaf(5.0, shape=(), positive=True)
 
     def __post_init__(self):
-        if self.kind not in ("mlp", "cv", "ca"):
-            raise ValueError(f"PredictorConfig.kind: expected 'mlp', 'cv' or 'ca', "
-                             f"got {self.kind!r}")
-        if self.method not in ("window", "rls"):
-            raise ValueError(f"PredictorConfig.method: expected 'window' or 'rls', "
-                             f"got {self.method!r}")
-        if self.scaling not in ("increment", "plain"):
-            raise ValueError(f"PredictorConfig.scaling: expected 'increment' or 'plain', "
-                             f"got {self.scaling!r}")
-        for name in ("window", "hidden", "iterations", "error_horizon", "error_window"):
-            check_int(f"PredictorConfig.{name}", getattr(self, name),
-                      0 if name in ("iterations", "error_horizon") else 1)
-        for name in ("position_scale", "step_scale", "output_scale", "damping", "init_scale",
-                     "outlier_gate", "outlier_patience", "forgetting", "prior_variance",
-                     "noise_variance", "innovation_gate"):
-            object.__setattr__(self, name, as_array(getattr(self, name)))
-            check(f"PredictorConfig.{name}", getattr(self, name), shape=(), positive=True)
-        object.__setattr__(self, "process_noise", as_array(self.process_noise))
-        check("PredictorConfig.process_noise", self.process_noise, shape=(), nonnegative=True)
         factor = concrete(self.forgetting)  # None while traced
         if factor is not None and not factor <= 1.0:
             raise ValueError(f"PredictorConfig.forgetting: expected a factor in (0, 1], "

@@ -92,8 +92,8 @@ def _lm_solve(fit: Fit, X: jax.Array, valid: jax.Array):
     rhs = -g_hidden + ((Q @ Kg).reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
     dh = _solve(S, rhs[:, None])[:, 0].reshape(H, 10)
     P = (KQ.reshape(H + 1, H, 10) * dh[None]).sum(-1).T  # (H, H + 1)
-    do = -(Kg.T + w.W2 @ P)  # (3, H + 1)
-    return MLP(dh[:, :9], dh[:, 9], do[:, :H], do[:, H])
+    d_out = -(Kg.T + w.W2 @ P)  # (3, H + 1) the output layer's step
+    return MLP(dh[:, :9], dh[:, 9], d_out[:, :H], d_out[:, H])
 
 
 def _diag(v: jax.Array) -> jax.Array:
