@@ -54,6 +54,26 @@ def _joint_attributes(params: ArmParams, i: int) -> str:
     return attrs
 
 
+def _link_body(p: ArmParams, i: int, depth: int, pos: float, ind: str) -> str:
+    """Link i + 1 (0-based i >= 1) as a body `pos` along its parent, with the links beyond it
+    nested inside and the tip site on the last."""
+    l, m, rad = p.lengths, p.masses, p.radii
+    rod = m[i] * l[i] ** 2 / 12.0  # thin rod about its centre, transverse
+    pad = ind * depth
+    inertia = _vec([AXIAL_FRACTION * rod, rod, rod])
+    inner = (_link_body(p, i + 1, depth + 1, l[i], ind) if i < 3
+             else f'{pad}{ind}<site name="tip" pos="{_num(l[3])} 0 0" size="0.01"/>\n')
+    return (f'{pad}<body name="link{i + 1}" pos="{_num(pos)} 0 0">\n'
+            # joints 2-4 turn about -y: at q1 = 0 a positive angle raises the link (eq. 1)
+            f'{pad}{ind}<joint name="joint{i + 1}" axis="0 -1 0" '
+            f'{_joint_attributes(p, i)}/>\n'
+            f'{pad}{ind}<inertial pos="{_num(l[i] / 2)} 0 0" mass="{_num(m[i])}" '
+            f'diaginertia="{inertia}"/>\n'
+            f'{pad}{ind}<geom name="link{i + 1}" type="capsule" '
+            f'fromto="0 0 0 {_num(l[i])} 0 0" size="{_num(rad[i])}" rgba="0.3 0.5 0.8 1"/>\n'
+            f'{inner}{pad}</body>\n')
+
+
 def mjcf(params: ArmParams, scenario: Scenario | None = None, timestep: float = TIMESTEP) -> str:
     """The arm (and the scenario's obstacles as mocap bodies) as an MJCF document.
 
@@ -66,24 +86,7 @@ def mjcf(params: ArmParams, scenario: Scenario | None = None, timestep: float = 
     p = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
     l, m, rad = p.lengths, p.masses, p.radii
     i1 = 2.0 / 3.0 * m[0] * l[0] ** 2  # link 1 about its own vertical axis, as dynamics.py
-    rods = [m[i] * l[i] ** 2 / 12.0 for i in range(4)]  # thin rod about its centre, transverse
     ind = "  "
-
-    def link(i: int, depth: int, pos: float) -> str:
-        pad = ind * depth
-        inertia = _vec([AXIAL_FRACTION * rods[i], rods[i], rods[i]])
-        inner = (link(i + 1, depth + 1, l[i]) if i < 3
-                 else f'{pad}{ind}<site name="tip" pos="{_num(l[3])} 0 0" size="0.01"/>\n')
-        return (f'{pad}<body name="link{i + 1}" pos="{_num(pos)} 0 0">\n'
-                # joints 2-4 turn about -y: at q1 = 0 a positive angle raises the link (eq. 1)
-                f'{pad}{ind}<joint name="joint{i + 1}" axis="0 -1 0" '
-                f'{_joint_attributes(p, i)}/>\n'
-                f'{pad}{ind}<inertial pos="{_num(l[i] / 2)} 0 0" mass="{_num(m[i])}" '
-                f'diaginertia="{inertia}"/>\n'
-                f'{pad}{ind}<geom name="link{i + 1}" type="capsule" '
-                f'fromto="0 0 0 {_num(l[i])} 0 0" size="{_num(rad[i])}" rgba="0.3 0.5 0.8 1"/>\n'
-                f'{inner}{pad}</body>\n')
-
     obstacles = "" if scenario is None else _obstacle_bodies(scenario, ind)
     motors = _motors(p, ind)
     return (
@@ -108,7 +111,7 @@ def mjcf(params: ArmParams, scenario: Scenario | None = None, timestep: float = 
         f'diaginertia="{_vec([i1, i1, i1])}"/>\n'
         f'      <geom name="link1" type="capsule" fromto="0 0 {_num(-l[0])} 0 0 0" '
         f'size="{_num(rad[0])}" rgba="0.5 0.5 0.5 1"/>\n'
-        f'{link(1, 3, 0.0)}'
+        f'{_link_body(p, 1, 3, 0.0, ind)}'
         '    </body>\n'
         f'{obstacles}'
         '  </worldbody>\n'

@@ -84,7 +84,7 @@ def ran(monkeypatch):
     """The predictor command replaced by a stand-in that records the cache it ran with (the
     command's own work is not what these tests are about)."""
     runs = []
-    monkeypatch.setattr(cli, "cmd_predictor",
+    monkeypatch.setattr(cli.commands, "cmd_predictor",
                         lambda args: runs.append(jax.config.jax_compilation_cache_dir))
     return runs
 

@@ -91,7 +91,7 @@ def test_unrolled_derivatives_run_without_the_persistent_cache(monkeypatch, caps
     from jaxnmpc import cache
 
     seen = []
-    monkeypatch.setattr(cli, "cmd_sensitivity",
+    monkeypatch.setattr(cli.commands, "cmd_sensitivity",
                         lambda args: seen.append(jax.config.jax_compilation_cache_dir))
     try:
         assert cli.main(["sensitivity"]) == 0

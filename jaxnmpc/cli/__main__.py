@@ -1,0 +1,5 @@
+import sys
+
+from jaxnmpc.cli import main
+
+sys.exit(main())
