@@ -40,10 +40,15 @@ def clear_compiled() -> None:
     _CLOSED_LOOPS.clear()
 
 
-def _float32(tree):
-    return jax.tree.map(
-        lambda x: jnp.asarray(x, jnp.float32) if getattr(x, "dtype", None) == jnp.float64 else x,
-        tree)
+def _default_float(tree):
+    """Every float leaf in the library's float type: float32, or float64 under jax_enable_x64
+    (`--precision`)."""
+    dtype = jnp.result_type(float)
+
+    def cast(x):
+        return jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x
+
+    return jax.tree.map(cast, tree)
 
 
 def _compiled(fn, args, kwargs, name, steps, config, progress):
@@ -69,7 +74,8 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
                    animate: bool = True, progress: Callable[[str], None] = log_line,
                    plant: str = "builtin", length: int | None = None,
                    predictor_config: predictor.PredictorConfig | None = None) -> dict:
-    """Simulate one scene, write its figures and return its metrics.
+    """Simulate one scene, write its figures and return its metrics, in the library's float
+    type (float32, or float64 under jax_enable_x64: `--precision`; docs/controller.md).
 
     plant: "builtin" (`closed_loop.simulate`, one compiled scan) or "mujoco" (MuJoCo integrates
     the arm between samples, `controller.step` decides every T: `mujoco_plant.simulate`).
@@ -78,9 +84,9 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     `length` steps share; the trace and metrics are the scene's own.
     predictor_config: the predictors' settings (default `PredictorConfig()`).
     """
-    params = _float32(ArmParams.paper())
-    scenario, config = _float32(scenario), _float32(config)
-    meas = closed_loop.MeasurementNoise(noise=jnp.float32(noise))
+    params = _default_float(ArmParams.paper())
+    scenario, config = _default_float(scenario), _default_float(config)
+    meas = closed_loop.MeasurementNoise(noise=jnp.asarray(noise, jnp.result_type(float)))
     key = jax.random.PRNGKey(seed)
     loaded, trace_s, compile_s = False, 0.0, 0.0
     if plant == "mujoco":
@@ -115,8 +121,8 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     if not all(np.all(np.isfinite(x)) for x in jax.tree.leaves(trace)
                if np.issubdtype(x.dtype, np.floating)):
         progress(f"[{name}] WARNING: non-finite values in the trace")
-    wall = {"plant": plant, "compile_s": compile_s, "trace_s": trace_s,
-            "loaded_from_cache": loaded, "run_s": run_s,
+    wall = {"plant": plant, "precision": str(jnp.result_type(float)), "compile_s": compile_s,
+            "trace_s": trace_s, "loaded_from_cache": loaded, "run_s": run_s,
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
     m = metrics.summary(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
     write_json(out / f"{name}_metrics.json", m)

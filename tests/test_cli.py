@@ -102,6 +102,33 @@ def test_unrolled_derivatives_run_without_the_persistent_cache(monkeypatch, caps
         cache.enable_compilation_cache()  # the session's, as before
 
 
+def test_closed_loop_commands_run_in_the_precision_asked_and_put_it_back(monkeypatch):
+    """--precision on every command that runs the closed loop (float32 by default, the
+    library's; docs/controller.md, "The loop and round-off"), applied for the command only."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnmpc import cache
+
+    parse = cli.build_parser().parse_args
+    for command in (["paper"], ["simulate"], ["sweep", "weights"], ["monte-carlo"], ["oracle"]):
+        assert parse(command).precision == "float32"
+        assert parse(command + ["--precision", "float64"]).precision == "float64"
+        with pytest.raises(SystemExit):
+            parse(command + ["--precision", "float16"])
+    seen = []
+    monkeypatch.setattr(cli.commands, "cmd_simulate",
+                        lambda args: seen.append(jnp.result_type(float)))
+    before = jax.config.jax_enable_x64
+    try:
+        for precision in ("float32", "float64"):
+            assert cli.main(["simulate", "--precision", precision]) == 0
+            assert jax.config.jax_enable_x64 == before
+    finally:
+        cache.enable_compilation_cache()  # the session's, as before
+    assert seen == [jnp.float32, jnp.float64]
+
+
 def test_importing_the_cli_starts_no_backend():
     """A multi-process run must initialise JAX's distributed runtime before any backend starts:
     importing the CLI (and the modules it imports) makes no array."""

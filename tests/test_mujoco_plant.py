@@ -13,6 +13,7 @@ from jaxnmpc import (  # noqa: E402
     closed_loop,  # noqa: E402
     dynamics,
     kinematics,
+    metrics,
     mujoco_plant,  # noqa: E402
     nmpc,
     predictor,  # noqa: E402
@@ -153,6 +154,25 @@ def test_rectangle_with_the_mujoco_plant_tracks_the_builtin_plant(rectangle_runs
     np.testing.assert_array_equal(tr.desired, ref.desired)
     # the first sample sees the same state, so the first decision is the same
     np.testing.assert_allclose(tr.V[0], ref.V[0], rtol=0, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_in_float64_the_loop_does_not_amplify_the_plants_difference():
+    """The 30-s rectangle at the library's defaults, MuJoCo against the default built-in plant
+    (4 RK4 substeps: the plants differ by 5e-8 m). In float32 the loop's way round the sphere
+    is decided by round-off and the RMS is 30 or 61 mm (docs/controller.md, "The loop and
+    round-off"); in float64 the loop is continuous and the two runs agree (measured: 2.4e-5 mm
+    max tip difference). `-m slow`: two 30-s closed loops, ~90 s."""
+    scene = scenarios.rectangle(duration=30.0)
+    key = jax.random.PRNGKey(0)
+    ref = jax.tree.map(np.asarray, jax.jit(
+        lambda s: closed_loop.simulate(s, CONFIG, P, key))(scene))
+    run = mujoco_plant.simulate(scene, CONFIG, P, key)
+    assert ref.tip.dtype == np.float64
+    assert float(np.max(np.linalg.norm(run.tip - ref.tip, axis=1))) < 1e-6
+    rms = [metrics.summary(t, CONFIG, "path", T=float(scene.T))["rms_tracking_error_m"]
+           for t in (ref, run)]
+    np.testing.assert_allclose(rms[1], rms[0], rtol=1e-4)
 
 
 @pytest.mark.slow

@@ -31,6 +31,7 @@ from jaxnmpc.cli.arguments import (
     out_dir,
     pairs,
     positive,
+    precision_flag,
     sections,
 )
 
@@ -45,6 +46,7 @@ def _add_paper(sub) -> None:
     paper.add_argument("--duration-target", type=duration, default=60.0)
     paper.add_argument("--predictor-steps", type=positive(int), default=200)
     paper.add_argument("--no-animation", action="store_true")
+    precision_flag(paper, "float32")
     paper.set_defaults(func=commands.cmd_paper)
 
 
@@ -67,6 +69,7 @@ def _add_simulate(sub) -> None:
     sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
                      help="what integrates the arm: the built-in RK4 plant, or MuJoCo (needs the "
                           "mujoco extra)")
+    precision_flag(sim, "float32")
     sim.set_defaults(func=commands.cmd_simulate)
 
 
@@ -88,6 +91,7 @@ def _add_sweep(sub) -> None:
     swp.add_argument("--chunk", type=positive(int), default=None, help="points per call")
     distributed_flags(swp)
     swp.add_argument("--out", type=out_dir, default=Path("out"))
+    precision_flag(swp, "float32")
     swp.set_defaults(func=commands.cmd_sweep)
 
 
@@ -116,6 +120,7 @@ def _add_monte_carlo(sub) -> None:
                     help=PREDICTOR_HELP)
     distributed_flags(mc)
     mc.add_argument("--out", type=out_dir, default=Path("out"))
+    precision_flag(mc, "float32")
     mc.set_defaults(func=commands.cmd_monte_carlo)
 
 
@@ -148,6 +153,7 @@ def _add_oracle(sub) -> None:
     orc.add_argument("--chunk", type=positive(int), default=None)
     distributed_flags(orc)
     orc.add_argument("--out", type=out_dir, default=Path("out"))
+    precision_flag(orc, "float32")
     orc.set_defaults(func=commands.cmd_oracle)
 
 
@@ -218,9 +224,9 @@ def main(argv=None) -> int:
             return 2
         if not distributed.is_worker():  # the runtime's failures abort: watch from outside
             return distributed.supervise(sys.argv[1:] if argv is None else argv, s)
-        distributed.run_worker(lambda: args.func(args))
+        distributed.run_worker(lambda: commands.run(args))
         return 0
-    return args.func(args) or 0
+    return commands.run(args) or 0
 
 
 if __name__ == "__main__":

@@ -142,9 +142,17 @@ def distributed_flags(p):
                             f"{getattr(Settings, name + '_timeout')})")
 
 
+def precision_flag(parser, default: str) -> None:
+    """--precision: the floating point of every array of the run (docs/controller.md, "The loop
+    and round-off": in float32 round-off can decide the way round an obstacle)."""
+    parser.add_argument("--precision", choices=("float32", "float64"), default=default,
+                        help=f"floating point of the run (default {default}; float64 makes the "
+                             f"closed loop reproducible across plants and devices, "
+                             f"docs/controller.md)")
+
+
 def derivative_flags(parser) -> None:
-    parser.add_argument("--precision", choices=("float64", "float32"), default="float64",
-                        help="floating point of the differentiated loop (default float64)")
+    precision_flag(parser, "float64")
     parser.add_argument("--differentiation", choices=("unrolled", "implicit"),
                         default="unrolled",
                         help="derivatives through each solve's iterations (default: the "

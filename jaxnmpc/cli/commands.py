@@ -20,6 +20,24 @@ def log(msg):
     print(msg, flush=True)
 
 
+def run(args):
+    """The parsed command, in the floating point of its --precision (every command that runs
+    the closed loop has one: float64 for those that differentiate, whose float32 loop is
+    piecewise at the scale of a finite-difference step, docs/sensitivity.md; float32, the
+    library's default, for the others). The setting is the process's and is put back after, so
+    a command called in-process leaves its caller's as it was."""
+    if not hasattr(args, "precision"):
+        return args.func(args)
+    import jax
+
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", args.precision == "float64")
+    try:
+        return args.func(args)
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
 def cmd_paper(args):
     from jaxnmpc import paper
 
@@ -70,11 +88,11 @@ def join_distributed(args):
 
         s = distributed_settings(args)
         log(f"[distributed] {s.describe()} joining via {s.coordinator or 'detection'} "
-             f"(timeouts: initialization {s.init_timeout} s, heartbeat {s.heartbeat_timeout} s)")
+            f"(timeouts: initialization {s.init_timeout} s, heartbeat {s.heartbeat_timeout} s)")
         distributed.initialize(s)
         i, n = distributed.process()
         log(f"[distributed] process {i} of {n} joined; devices: {len(jax.local_devices())} "
-             f"here, {len(jax.devices())} in all")
+            f"here, {len(jax.devices())} in all")
 
 
 def cmd_sweep(args):
@@ -88,18 +106,9 @@ def cmd_sweep(args):
         studies.horizons_study(args.out, args.scenario, args.pairs, args.duration, log=log)
 
 
-def set_precision(args) -> None:
-    """The commands that differentiate run in float64 unless asked otherwise: the float32 loop
-    is piecewise at the scale of a finite-difference step (docs/sensitivity.md)."""
-    import jax
-
-    jax.config.update("jax_enable_x64", args.precision == "float64")
-
-
 def cmd_sensitivity(args):
     from jaxnmpc import studies
 
-    set_precision(args)
     studies.sensitivity_study(args.out, args.scenario, args.duration, args.objective, args.check,
                               args.differentiation, log=log)
 
@@ -116,7 +125,6 @@ def cmd_tune(args):
     from jaxnmpc import studies
 
     join_distributed(args)
-    set_precision(args)
     studies.tune_study(args.out, args.train, args.held_out, args.duration, args.steps,
                        args.learning_rate, args.differentiation, log=log)
 

@@ -87,10 +87,11 @@ def _lm_solve(fit: Fit, X: jax.Array, valid: jax.Array):
     K = _solve(G_lam, jnp.concatenate([Q.T, g_out], axis=1))  # (H + 1, n + 3)
     KQ, Kg = K[:, :n], K[:, n:]
     M = (w.W2.T @ w.W2)[:, None, :, None]  # (H, 1, H, 1): W2^T W2 (x) 1 1^T
-    S = (M * (T - Q @ KQ).reshape(H, 10, H, 10)).reshape(n, n)
-    S = S + _diag(lam * (jnp.diagonal(T) * jnp.repeat(jnp.diagonal(M[:, 0, :, 0]), 10) + 1))
+    # the hidden weights' normal matrix with the output layer eliminated (a Schur complement)
+    schur = (M * (T - Q @ KQ).reshape(H, 10, H, 10)).reshape(n, n)
+    schur = schur + _diag(lam * (jnp.diagonal(T) * jnp.repeat(jnp.diagonal(M[:, 0, :, 0]), 10) + 1))
     rhs = -g_hidden + ((Q @ Kg).reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
-    dh = _solve(S, rhs[:, None])[:, 0].reshape(H, 10)
+    dh = _solve(schur, rhs[:, None])[:, 0].reshape(H, 10)
     P = (KQ.reshape(H + 1, H, 10) * dh[None]).sum(-1).T  # (H, H + 1)
     d_out = -(Kg.T + w.W2 @ P)  # (3, H + 1) the output layer's step
     return MLP(dh[:, :9], dh[:, 9], d_out[:, :H], d_out[:, H])
