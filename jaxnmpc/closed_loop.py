@@ -128,7 +128,10 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     truth_paths = jnp.concatenate([jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
                                    _horizon(scenario.desired, k, Np)[None]])  # (S + 1, Np, 3)
     paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
-    h_err = jnp.max(jnp.linalg.norm(paths - truth_paths, axis=-1), axis=-1)
+    err = jnp.linalg.norm(paths - truth_paths, axis=-1)  # (S + 1, Np)
+    if nmpc.padded(state.config):  # a padded problem's horizon is its first N_p steps
+        err = jnp.where(nmpc.step_mask(state.config)[None], err, 0.0)
+    h_err = jnp.max(err, axis=-1)
     live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve

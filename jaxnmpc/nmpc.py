@@ -64,6 +64,11 @@ class NMPCConfig:
         traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
       margin_cap: [m] the largest margin e_j applied (a predictor that has just lost its object
         would otherwise push the arm away by its whole error).
+      steps_used, moves_used: () traced horizons N_p <= Np and N_c <= Nc of a problem padded
+        to the static Np and Nc, so that one compiled program serves several horizons
+        (`sweep.horizons`): the steps past N_p cost nothing and constrain nothing, the moves
+        past N_c are held at the last one and the solver leaves them alone. None (default):
+        Np and Nc themselves. docs/sweeps.md.
     """
 
     Np: int = static(5, minimum=1)
@@ -93,10 +98,23 @@ class NMPCConfig:
     tol: jax.Array = leaf(1e-4, shape=(), nonnegative=True)
     prediction_margin: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     margin_cap: jax.Array = leaf(0.05, shape=(), nonnegative=True)
+    steps_used: jax.Array = leaf(None, shape=())
+    moves_used: jax.Array = leaf(None, shape=())
 
     def __post_init__(self):
         if self.Nc > self.Np:
             raise ValueError(f"NMPCConfig.Nc: must be <= Np = {self.Np}, got {self.Nc}")
+        if (self.steps_used is None) != (self.moves_used is None):
+            raise ValueError("NMPCConfig.steps_used: give steps_used and moves_used together")
+        used = [concrete(self.steps_used), concrete(self.moves_used)]
+        if used[0] is not None and used[1] is not None:
+            if used[0].shape != () or used[1].shape != ():
+                raise ValueError("NMPCConfig.steps_used: expected scalars")
+            if not (1 <= used[1] <= used[0] <= self.Np and used[1] <= self.Nc
+                    and used[0] == np.round(used[0]) and used[1] == np.round(used[1])):
+                raise ValueError(f"NMPCConfig.steps_used: need whole numbers 1 <= moves_used "
+                                 f"<= steps_used <= Np = {self.Np} and moves_used <= Nc = "
+                                 f"{self.Nc}, got {used[0]}, {used[1]}")
         for lo, hi in (("v_min", "v_max"), ("qd_min", "qd_max"), ("dp_min", "dp_max"),
                        ("do_min", "do_max")):
             a, b = (concrete(getattr(self, n)) for n in (lo, hi))
@@ -136,8 +154,30 @@ class Prediction(NamedTuple):
     do: jax.Array  # (Np,) smooth D_o
 
 
+def padded(config: NMPCConfig) -> bool:
+    """Whether the problem is padded: traced horizons N_p, N_c inside the static Np, Nc."""
+    return config.steps_used is not None
+
+
+def step_mask(config: NMPCConfig) -> jax.Array | None:
+    """(Np,) bool, the horizon steps a padded problem uses (j < N_p); None when not padded."""
+    if not padded(config):
+        return None
+    return jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used)) < config.steps_used
+
+
+def move_mask(config: NMPCConfig) -> jax.Array | None:
+    """(Nc,) bool, the moves a padded problem decides (i < N_c); None when not padded."""
+    if not padded(config):
+        return None
+    return jnp.arange(config.Nc, dtype=jnp.result_type(config.moves_used)) < config.moves_used
+
+
 def moves(config: NMPCConfig, U: jax.Array) -> jax.Array:
     """The N_p applied voltages: (Nc, 4) -> (Np, 4), the last move held (eq. 4)."""
+    if padded(config):
+        last = jnp.asarray(config.moves_used).astype(jnp.int32) - 1
+        return U[jnp.minimum(jnp.arange(config.Np, dtype=jnp.int32), last)]
     idx = np.minimum(np.arange(config.Np), config.Nc - 1)
     return U[idx]
 
@@ -185,9 +225,20 @@ def avoid_term(config: NMPCConfig, do):
 
 
 def step_weights(config: NMPCConfig, dtype) -> jax.Array:
-    """(Np,) the tracking weight of each horizon step: Q, plus the terminal weight on the last."""
+    """(Np,) the tracking weight of each horizon step: Q, plus the terminal weight on the last
+    (0 past N_p in a padded problem)."""
+    if padded(config):
+        j = jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used))
+        last = (j == config.steps_used - 1).astype(dtype)
+        return jnp.where(step_mask(config), config.Q + config.terminal_weight * last, 0.0)
     last = (jnp.arange(config.Np) == config.Np - 1).astype(dtype)
     return config.Q + config.terminal_weight * last
+
+
+def avoid_weights(config: NMPCConfig, dtype) -> jax.Array:
+    """(Np,) the obstacle term's weight of each horizon step: R (0 past N_p when padded)."""
+    R = jnp.broadcast_to(config.R, (config.Np,)).astype(dtype)
+    return jnp.where(step_mask(config), R, 0.0) if padded(config) else R
 
 
 def voltage_scale(config: NMPCConfig) -> jax.Array:
@@ -197,14 +248,17 @@ def voltage_scale(config: NMPCConfig) -> jax.Array:
 
 def move_cost(config: NMPCConfig, U) -> jax.Array:
     dU = jnp.diff(U, axis=0) / voltage_scale(config)[None, :]
+    if padded(config):  # only between the moves decided
+        dU = jnp.where(move_mask(config)[1:, None], dU, 0.0)
     return config.move_weight * jnp.sum(dU * dU)
 
 
 def prediction_cost(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     """Eq. (5) (plus the optional move-suppression and terminal terms) of a prediction made with
     the moves U (Nc, 4); scalar."""
-    weights = step_weights(config, pred.dp.dtype)
-    return (jnp.sum(weights * track_term(config, pred.dp) + config.R * avoid_term(config, pred.do))
+    dtype = pred.dp.dtype
+    return (jnp.sum(step_weights(config, dtype) * track_term(config, pred.dp)
+                    + avoid_weights(config, dtype) * avoid_term(config, pred.do))
             + move_cost(config, U))
 
 
@@ -214,7 +268,9 @@ def constraints(config: NMPCConfig, pred: Prediction) -> jax.Array:
     qd = pred.states[:, 4:]
     vel = jnp.concatenate([qd - config.qd_max[None, :], config.qd_min[None, :] - qd], axis=1)
     clr = jnp.where(config.clearance_constraint > 0, config.d_safe - pred.do, -1.0)
-    return jnp.concatenate([vel, clr[:, None]], axis=1)
+    c = jnp.concatenate([vel, clr[:, None]], axis=1)
+    # past N_p of a padded problem: -1, never active, no slope
+    return jnp.where(step_mask(config)[:, None], c, -1.0) if padded(config) else c
 
 
 def constraint_scale(config: NMPCConfig) -> jax.Array:

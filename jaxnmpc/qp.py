@@ -98,25 +98,47 @@ def _pairs(v: _Iterate):
     return v.s * v.z, v.t * v.w, v.a * v.p, v.b * v.q
 
 
-def _mean_gap(v: _Iterate):
-    return sum(jnp.sum(c) for c in _pairs(v)) / (2 * (v.s.size + v.a.size))
+class _Keep(NamedTuple):
+    """Which components take part (a padded problem's others are frozen at their start and
+    leave no trace in the measure or the step length); None: all."""
+
+    x: jax.Array | None  # (n,) bool, the variables (and their box slacks and multipliers)
+    m: jax.Array | None  # (m,) bool, the rows of G x - t <= h (and t, s, z, w)
 
 
-def _ip_step(P: _Problem, v: _Iterate) -> _Iterate:
+def _freeze(d: _Iterate, keep: _Keep) -> _Iterate:
+    """The direction with the frozen components' entries 0."""
+    if keep.x is None:
+        return d
+    kx = lambda a: jnp.where(keep.x, a, 0.0)  # noqa: E731
+    km = lambda a: jnp.where(keep.m, a, 0.0)  # noqa: E731
+    return _Iterate(x=kx(d.x), t=km(d.t), s=km(d.s), a=kx(d.a), b=kx(d.b), z=km(d.z),
+                    w=km(d.w), p=kx(d.p), q=kx(d.q))
+
+
+def _mean_gap(v: _Iterate, keep: _Keep):
+    if keep.x is None:
+        return sum(jnp.sum(c) for c in _pairs(v)) / (2 * (v.s.size + v.a.size))
+    sz, tw, ap, bq = _pairs(v)
+    total = (jnp.sum(jnp.where(keep.m, sz + tw, 0.0)) + jnp.sum(jnp.where(keep.x, ap + bq, 0.0)))
+    return total / (2 * (jnp.sum(keep.m) + jnp.sum(keep.x))).astype(total.dtype)
+
+
+def _ip_step(P: _Problem, keep: _Keep, v: _Iterate) -> _Iterate:
     """One Mehrotra predictor-corrector iteration."""
     res = _residuals(P, v)
     E = (v.z / v.s) * (v.w / v.t) / (v.z / v.s + v.w / v.t)
     K = P.H + P.G.T @ (E[:, None] * P.G) + jnp.diag(v.p / v.a + v.q / v.b)
     chol = jax.scipy.linalg.cho_factor(K, lower=True)
     pairs = _pairs(v)
-    mu = _mean_gap(v)
-    affine = _direction(P, v, chol, res, pairs)
+    mu = _mean_gap(v, keep)
+    affine = _freeze(_direction(P, v, chol, res, pairs), keep)
     alpha = _max_step(v, affine)
     trial = jax.tree.map(lambda x, d: x + alpha * d, v, affine)
-    sigma = (_mean_gap(trial) / jnp.maximum(mu, _TINY)) ** 3
+    sigma = (_mean_gap(trial, keep) / jnp.maximum(mu, _TINY)) ** 3
     cross = (affine.s * affine.z, affine.t * affine.w, affine.a * affine.p, affine.b * affine.q)
     comp = tuple(c + dc - sigma * mu for c, dc in zip(pairs, cross, strict=True))
-    d = _direction(P, v, chol, res, comp)
+    d = _freeze(_direction(P, v, chol, res, comp), keep)
     alpha = STEP_TO_BOUNDARY * _max_step(v, d)
     new = jax.tree.map(lambda x, dx: x + alpha * dx, v, d)
     # converged to roundoff: the next factorisation would divide 0 by 0, so hold the iterate
@@ -133,7 +155,7 @@ def _start(P: _Problem) -> _Iterate:
                     z=0.5 * P.nu, w=0.5 * P.nu, p=ones_n, q=ones_n)
 
 
-def solve(H, g, G, h, lo, hi, nu, iterations: int) -> QPSolution:
+def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> QPSolution:
     """Solve the elastic box QP above.
 
     Args:
@@ -143,6 +165,11 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int) -> QPSolution:
         violation when they cannot hold.
       lo, hi: (n,) bounds, lo < hi.
       iterations: interior-point iterations (static).
+      keep_x, keep_m: (n,), (m,) bool, or None (all): the variables and rows that take part.
+        A padded problem's other variables must not couple to them (zero off-diagonal H, zero
+        columns of G) and its other rows must be zero in G; they are then frozen, and the
+        iterates of the rest are those of the problem without them (to rounding). Their x, z
+        and t are returned as 0.
 
     Returns:
       QPSolution, its multipliers z for the problem as given (rows and objective are
@@ -156,5 +183,9 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int) -> QPSolution:
                               jnp.finfo(g.dtype).tiny)
     P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,
                  nu=scale * nu * norm)
-    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, v), _start(P))
-    return QPSolution(x=v.x, z=v.z / (scale * norm), t=v.t * norm, gap=_mean_gap(v))
+    keep = _Keep(keep_x, keep_m)
+    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, v), _start(P))
+    x, z, t = v.x, v.z / (scale * norm), v.t * norm
+    if keep_x is not None:
+        x, z, t = jnp.where(keep_x, x, 0.0), jnp.where(keep_m, z, 0.0), jnp.where(keep_m, t, 0.0)
+    return QPSolution(x=x, z=z, t=t, gap=_mean_gap(v, keep))

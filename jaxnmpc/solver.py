@@ -169,8 +169,9 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
     eye = jnp.eye(3, dtype=e.dtype)[None]
     h_tip = (d1 / rho)[:, None, None] * eye + (d2 / rho**2)[:, None, None] * (
         e[:, :, None] * e[:, None, :])  # (Np, 3, 3), positive definite
-    g_do = config.R * jax.vmap(jax.grad(avoid))(pred.do)
-    h_do = config.R * jax.vmap(jax.grad(jax.grad(avoid)))(pred.do)
+    R = nmpc.avoid_weights(config, e.dtype)
+    g_do = R * jax.vmap(jax.grad(avoid))(pred.do)
+    h_do = R * jax.vmap(jax.grad(jax.grad(avoid)))(pred.do)
     return g_tip, h_tip, g_do, h_do
 
 
@@ -188,8 +189,12 @@ def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction
     """(n, n) the curvature of D_o in the joints that the GGN model omits, weighted by its
     coefficient in the Lagrangian: R avoid'(D_o) from the cost and -lam from the bound."""
     hq = clearance_hessian(config, params, pred.states, problem)
-    w = (config.R * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do)
-         - jnp.where(config.clearance_constraint > 0, lam.reshape(config.Np, -1)[:, -1], 0.0))
+    bound = config.clearance_constraint > 0
+    if nmpc.padded(config):  # past N_p the bound is off
+        bound = bound & nmpc.step_mask(config)
+    w = (nmpc.avoid_weights(config, pred.do.dtype)
+         * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do)
+         - jnp.where(bound, lam.reshape(config.Np, -1)[:, -1], 0.0))
     return jnp.einsum("kja,j,jab,ljb->kl", d_q, w, hq, d_q)
 
 
@@ -237,7 +242,7 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
     H = lin.hess + jnp.diag(damping * diag + RIDGE * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
     sol = qp.solve(H, lin.grad, lin.jac_c, -lin.c, (scales.lo.reshape(-1) - u) / scales.voltage,
                    (scales.hi.reshape(-1) - u) / scales.voltage, penalty / scales.constraint,
-                   config.qp_iterations)
+                   config.qp_iterations, *_kept(config))
     model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
     decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad
@@ -363,6 +368,8 @@ def _at_solution_jvp(primals, tangents):
     scales = _scales(data.config, U.dtype)
     u = U.reshape(-1)
     free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
+    if nmpc.padded(data.config):  # the moves past N_c are not decided: identity rows
+        free = free & _kept(data.config)[0]
     active = lam.reshape(-1) * scales.constraint > ACTIVE_MULTIPLIER
     K = kkt_matrix(H, J, free, active)
     rhs = -jnp.concatenate([jnp.where(free, dg, 0.0), jnp.where(active, dc, 0.0)])
@@ -401,9 +408,22 @@ def kkt_matrix(H, J, free, active) -> jax.Array:
     return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big))
 
 
-def _shift(x):
-    """The previous sample's moves (or multipliers), one step on, the last repeated."""
-    return jnp.concatenate([x[1:], x[-1:]], axis=0)
+def _shift(x, used=None):
+    """The previous sample's moves (or multipliers), one step on, the last repeated: the last
+    of the first `used` rows in a padded problem (() traced count; None: all rows)."""
+    if used is None:
+        return jnp.concatenate([x[1:], x[-1:]], axis=0)
+    last = jnp.asarray(used).astype(jnp.int32) - 1
+    return x[jnp.minimum(jnp.arange(1, x.shape[0] + 1, dtype=jnp.int32), last)]
+
+
+def _kept(config: NMPCConfig):
+    """(n,) and (m,) bool, the variables and constraint rows of a padded problem that take
+    part in the QP; (None, None) when not padded."""
+    if not nmpc.padded(config):
+        return None, None
+    return (jnp.repeat(nmpc.move_mask(config), 4),
+            jnp.repeat(nmpc.step_mask(config), nmpc.CONSTRAINTS))
 
 
 def _loop(config: NMPCConfig, body, ctx: _Context) -> _Context:
@@ -441,9 +461,12 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     dtype = jnp.result_type(x0)
     warm = initial_guess(config, dtype) if warm is None else warm
     scales = _scales(config, dtype)
-    U0 = jnp.clip(_shift(warm.U), scales.lo, scales.hi)
+    U0 = jnp.clip(_shift(warm.U, config.moves_used), scales.lo, scales.hi)
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
-    lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)), _shift(warm.multipliers), 0.0)
+    lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)),
+                     _shift(warm.multipliers, config.steps_used), 0.0)
+    if nmpc.padded(config):  # no multiplier past N_p
+        lam0 = jnp.where(nmpc.step_mask(config)[:, None], lam0, 0.0)
     problem = Problem(x0, desired, obstacles)
     inputs_ok = all_finite(x0, desired, obstacles.spheres.center)
     # iterate on safe stand-ins so that no NaN is ever produced, then fall back

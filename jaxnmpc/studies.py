@@ -83,15 +83,20 @@ def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, durati
 
 
 def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
-                   log: Callable[[str], None] = print) -> dict:
-    """Metrics and time per step over (N_p, N_c) pairs: one compile per pair, which both paper
-    scenes share (each padded to the longer one's steps at this duration, docs/sweeps.md)."""
+                   separate: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Metrics and time per step over (N_p, N_c) pairs: one program for every pair (padded to
+    the largest, docs/sweeps.md), or with `separate` one per pair; both paper scenes share it
+    (each padded to the longer one's steps at this duration). `ms_per_step` is the run time
+    per scenario-step of the program that ran the row: amortised over every pair in one
+    program, the pair's own with `separate`."""
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
     length = max(scene(name, duration).steps for name in ("rectangle", "moving_target"))
-    rows = sweep.horizons(s, NMPCConfig.paper(), pairs, progress=log, length=length)
+    rows = sweep.horizons(s, NMPCConfig.paper(), pairs, progress=log, separate=separate,
+                          length=length)
+    items = len(rows) if not separate else len(rows) // len(pairs)  # scenarios per program
     for r in rows:
-        r["ms_per_step"] = 1e3 * r["run_s"] / s.steps
+        r["ms_per_step"] = 1e3 * r["run_s"] / (s.steps * items)
     if _writes(log, "sweep"):
         sweep.write_table(rows, out / "sweep_horizons", {
             "scenario": scenario, "steps": s.steps, "backend": jax.default_backend(),

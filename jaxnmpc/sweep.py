@@ -173,22 +173,51 @@ def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
 
 def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
              pairs: Sequence[tuple[int, int]], points: Mapping[str, np.ndarray] | None = None,
-             progress: Callable[[str], None] | None = None, **kwargs) -> list[dict]:
-    """Sweep (N_p, N_c) pairs (one compile each, cached), each over `points` (default: the
-    config's own weights); `kwargs` go to `sweep` (`length=`: one program per pair for scenes of
-    both modes). Returns one row per pair and point, with compile and run times."""
+             progress: Callable[[str], None] | None = None, separate: bool = False,
+             **kwargs) -> list[dict]:
+    """Sweep (N_p, N_c) pairs, each over `points` (default: the config's own weights).
+
+    One compiled program serves every pair: the problem is padded to the largest N_p and N_c
+    (`NMPCConfig.steps_used`, `moves_used`, traced), and every pair and point is one item of one
+    vmapped batch, each equal to its own pair's run to rounding. Its time is the batch's, each
+    row's `run_s` the batch's run time. `separate=True` compiles a program per pair instead (its
+    own time per step; cached). `kwargs` go to `sweep` (`length=`: scenes of both modes share
+    the program). Returns one row per pair and point, with compile and run times."""
     points = points or {"Q": np.array([float(config.Q)])}
-    rows = []
-    for i, (Np, Nc) in enumerate(pairs):
-        cfg = config.replace(Np=int(Np), Nc=int(Nc))
+    n = check_grid(points)
+    for Np, Nc in pairs:
+        config.replace(Np=int(Np), Nc=int(Nc))  # each pair valid on its own: names the field
+    if separate:
+        runs = []
+        for i, (Np, Nc) in enumerate(pairs):
+            cfg = config.replace(Np=int(Np), Nc=int(Nc))
+            with cache.watch() as w:
+                trace, timing = sweep(scenario, cfg, points, **kwargs)
+            if progress:
+                progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: "
+                         f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s "
+                         f"({w.seconds:.1f} s)")
+            runs.append((trace, timing))
+    else:
+        Np_max, Nc_max = (max(int(p[k]) for p in pairs) for k in (0, 1))
+        padded = config.replace(Np=Np_max, Nc=Nc_max)
+        grid_points = {**{k: np.tile(np.asarray(v, float), len(pairs)) for k, v in points.items()},
+                       "steps_used": np.repeat([float(p[0]) for p in pairs], n),
+                       "moves_used": np.repeat([float(p[1]) for p in pairs], n)}
         with cache.watch() as w:
-            trace, timing = sweep(scenario, cfg, points, **kwargs)
+            trace, timing = sweep(scenario, padded, grid_points, **kwargs)
         if progress:
-            progress(f"[{i + 1}/{len(pairs)}] Np={Np} Nc={Nc}: {w.describe(timing.compile_s)}, "
-                     f"run {timing.run_s:.1f} s ({w.seconds:.1f} s)")
+            progress(f"{len(pairs)} pairs x {n} points in one program (Np={Np_max}, "
+                     f"Nc={Nc_max}, padded): {w.describe(timing.compile_s)}, run "
+                     f"{timing.run_s:.1f} s ({w.seconds:.1f} s)")
+        runs = [(jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], trace), timing)
+                for i in range(len(pairs))]
+    rows = []
+    for (Np, Nc), (trace, timing) in zip(pairs, runs, strict=True):
+        cfg = config.replace(Np=int(Np), Nc=int(Nc))
         for row in metric_rows(trace, cfg, scenario.mode, points, T=float(scenario.T)):
             rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
-                         "run_s": timing.run_s})
+                         "run_s": timing.run_s, "shared_program": not separate})
     return rows
 
 

@@ -90,7 +90,8 @@ def test_nmpc_field_lists_follow_the_declarations():
     assert set(nmpc.JOINT_VECTORS) == {"v_min", "v_max", "qd_min", "qd_max"}
     config = nmpc.NMPCConfig.paper()
     for name in nmpc.SCALARS:
-        assert getattr(config, name).shape == ()
+        value = getattr(config, name)
+        assert value.shape == () if value is not None else name in ("steps_used", "moves_used")
     with pytest.raises(ValueError, match=r"NMPCConfig\.Nc: must be <= Np"):
         config.replace(Nc=6)
     with pytest.raises(ValueError, match=r"NMPCConfig\.v_min: must be < v_max"):

@@ -98,6 +98,39 @@ print("RESULT" + json.dumps(dict(mc=np.asarray(mc.q).tolist(), sweep=np.asarray(
 """
 
 
+def test_one_padded_program_serves_every_horizon(sim, batched):
+    """(5, 2) and (3, 1) in one program padded to N_p = 5, N_c = 2 (`NMPCConfig.steps_used`,
+    `moves_used`): each pair's run equals its own program's (the first sweep point's run from
+    `batched`, and a single run at (3, 1)); `sweep.horizons` runs that program and gives each
+    pair its own rows; a bad pair names the field."""
+    _, (traces, _) = batched
+    point = {"Q": GRID["Q"][:1], "R": GRID["R"][:1]}
+    scene = line_scene(OFFSETS[0])
+    pairs = [(5, 2), (3, 1)]
+    padded_points = {"Q": np.repeat(point["Q"], 2), "R": np.repeat(point["R"], 2),
+                     "steps_used": np.array([5.0, 3.0]), "moves_used": np.array([2.0, 1.0])}
+    both, _ = sweep.sweep(scene, LOOP_CONFIG, padded_points, params=P, key=KEY,
+                          predictor_config=LOOP_PREDICTOR)
+    short = LOOP_CONFIG.replace(Np=3, Nc=1, Q=GRID["Q"][0], R=GRID["R"][0])
+    own = [jax.tree.map(lambda x: x[0], traces), sim(scene, short, KEY, CLEAN)]
+    for i, single in enumerate(own):
+        for field in ("q", "V", "clearance", "cost"):
+            np.testing.assert_allclose(getattr(both, field)[i], getattr(single, field),
+                                       rtol=0, atol=1e-8, err_msg=f"{pairs[i]} {field}")
+        np.testing.assert_array_equal(both.iterations[i], single.iterations)
+    rows = sweep.horizons(scene, LOOP_CONFIG, pairs, point, params=P, key=KEY,
+                          predictor_config=LOOP_PREDICTOR)
+    assert [(r["Np"], r["Nc"], r["shared_program"]) for r in rows] == [(5, 2, True),
+                                                                       (3, 1, True)]
+    assert rows[0]["compile_s"] == 0.0  # the program above
+    for row, (Np, Nc), i in zip(rows, pairs, range(2), strict=True):
+        want = sweep.metric_rows(jax.tree.map(lambda x, i=i: x[i:i + 1], both),
+                                 LOOP_CONFIG.replace(Np=Np, Nc=Nc), "path", point)[0]
+        assert row["min_clearance_m"] == want["min_clearance_m"]
+    with pytest.raises(ValueError, match="NMPCConfig.Nc: must be <= Np"):
+        sweep.horizons(scene, LOOP_CONFIG, [(2, 3)], point)
+
+
 @pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device(batched):
     """In a subprocess, since the device count is fixed when JAX starts: the batch axis split

@@ -87,6 +87,9 @@ def _add_sweep(sub) -> None:
     swp.add_argument("--Q", type=floats, default=None, help="comma-separated Q values")
     swp.add_argument("--R", type=floats, default=None, help="comma-separated R values")
     swp.add_argument("--pairs", type=pairs, default=None, help="Np:Nc,... (horizons)")
+    swp.add_argument("--separate", action="store_true",
+                     help="horizons: a program per pair (each pair's own time per step), not "
+                          "one padded program for all")
     swp.add_argument("--duration", type=duration, default=None)
     swp.add_argument("--chunk", type=positive(int), default=None, help="points per call")
     distributed_flags(swp)

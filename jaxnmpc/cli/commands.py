@@ -103,7 +103,8 @@ def cmd_sweep(args):
         studies.weights_study(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
                               log=log)
     else:
-        studies.horizons_study(args.out, args.scenario, args.pairs, args.duration, log=log)
+        studies.horizons_study(args.out, args.scenario, args.pairs, args.duration,
+                               args.separate, log=log)
 
 
 def cmd_sensitivity(args):
