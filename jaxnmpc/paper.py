@@ -208,8 +208,13 @@ def summary(results: dict) -> str:
 
 
 def settings(config) -> dict:
-    """The controller settings a metrics file records."""
-    return {name: float(getattr(config, name)) if name not in ("Np", "Nc")
+    """The controller settings a metrics file records, each number as the shortest decimal
+    that its own precision reads back (0.05 in float32 too, not 0.05000000074505806)."""
+    def number(x):
+        x = np.asarray(x)
+        return float(str(x.item() if x.dtype == np.float64 else np.float32(x)))
+
+    return {name: number(getattr(config, name)) if name not in ("Np", "Nc")
             else getattr(config, name) for name in SETTINGS}
 
 

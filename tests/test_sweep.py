@@ -98,11 +98,14 @@ print("RESULT" + json.dumps(dict(mc=np.asarray(mc.q).tolist(), sweep=np.asarray(
 """
 
 
+@pytest.mark.slow
 def test_one_padded_program_serves_every_horizon(sim, batched):
     """(5, 2) and (3, 1) in one program padded to N_p = 5, N_c = 2 (`NMPCConfig.steps_used`,
     `moves_used`): each pair's run equals its own program's (the first sweep point's run from
     `batched`, and a single run at (3, 1)); `sweep.horizons` runs that program and gives each
-    pair its own rows; a bad pair names the field."""
+    pair its own rows; a bad pair names the field. `-m slow`: two closed-loop compiles, 56 s
+    alone and 124 s in the suite's load (by default the padded solve is checked against its
+    own in tests/test_solver.py, and `sweep horizons` runs in tests/test_cli_short_runs.py)."""
     _, (traces, _) = batched
     point = {"Q": GRID["Q"][:1], "R": GRID["R"][:1]}
     scene = line_scene(OFFSETS[0])
