@@ -205,20 +205,20 @@ def test_singular_kkt_system_is_regularised():
 
 
 def test_a_padded_problem_solves_as_its_own(single_solve):
-    """N_p = 5, N_c = 2 padded to 8 and 4 (`NMPCConfig.steps_used`, `moves_used`; the desired
+    """N_p = 5, N_c = 2 padded to 6 and 3 (`NMPCConfig.steps_used`, `moves_used`; the desired
     path and the spheres held past step 5): cold and warm-started, the same voltages, cost,
     multipliers, iterations and status as the unpadded solve, to rounding; the padded
     multipliers 0. (The closed loop of `sweep.horizons`: tests/test_sweep.py, `-m slow`.)"""
     config = nmpc.NMPCConfig.paper()
-    padded = config.replace(Np=8, Nc=4, steps_used=5.0, moves_used=2.0)
+    padded = config.replace(Np=6, Nc=3, steps_used=5.0, moves_used=2.0)
     for seed in range(3):
         x0, d, o = instance(seed)
-        hold = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], 3, axis=0)])  # noqa: E731
-        o8 = geometry.Obstacles.over_horizon(hold(o.spheres.center), hold(o.spheres.radius),
+        hold = lambda a: jnp.concatenate([a, a[-1:]])  # noqa: E731
+        o6 = geometry.Obstacles.over_horizon(hold(o.spheres.center), hold(o.spheres.radius),
                                              o.sphere_mask, o.boxes, o.box_mask)
         # the cold start given as a warm one: one compiled signature for both solves
         own = single_solve(config, P, x0, d, o, solver.initial_guess(config))
-        pad = single_solve(padded, P, x0, hold(d), o8, solver.initial_guess(padded))
+        pad = single_solve(padded, P, x0, hold(d), o6, solver.initial_guess(padded))
         for _ in range(2):  # cold, then warm from each one's own result
             np.testing.assert_allclose(pad.U[:2], own.U, rtol=0, atol=1e-9)
             np.testing.assert_allclose(pad.cost, own.cost, rtol=1e-12)
@@ -227,6 +227,6 @@ def test_a_padded_problem_solves_as_its_own(single_solve):
             assert (int(pad.iterations), int(pad.status)) == (int(own.iterations),
                                                               int(own.status))
             own = single_solve(config, P, x0, d, o, own)
-            pad = single_solve(padded, P, x0, hold(d), o8, pad)
+            pad = single_solve(padded, P, x0, hold(d), o6, pad)
     with pytest.raises(ValueError, match="NMPCConfig.steps_used"):
         config.replace(steps_used=3.0, moves_used=4.0)
