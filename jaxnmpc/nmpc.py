@@ -108,8 +108,6 @@ class NMPCConfig:
             raise ValueError("NMPCConfig.steps_used: give steps_used and moves_used together")
         used = [concrete(self.steps_used), concrete(self.moves_used)]
         if used[0] is not None and used[1] is not None:
-            if used[0].shape != () or used[1].shape != ():
-                raise ValueError("NMPCConfig.steps_used: expected scalars")
             if not (1 <= used[1] <= used[0] <= self.Np and used[1] <= self.Nc
                     and used[0] == np.round(used[0]) and used[1] == np.round(used[1])):
                 raise ValueError(f"NMPCConfig.steps_used: need whole numbers 1 <= moves_used "

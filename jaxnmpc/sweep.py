@@ -58,6 +58,14 @@ def check_grid(points: Mapping[str, np.ndarray]) -> int:
     return sizes.pop()
 
 
+def _check_horizons(config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray]) -> None:
+    """Each point's traced horizons (`steps_used`, `moves_used`) valid for the padded config,
+    checked as a config of their own (the field named in the error)."""
+    given = [k for k in ("steps_used", "moves_used") if k in points]
+    for i in range(check_grid(points) if given else 0):
+        config.replace(**{k: float(points[k][i]) for k in given})
+
+
 def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
                 measurement: closed_loop.MeasurementNoise, point: Mapping[str, jax.Array]):
     """Set one grid point's values.
@@ -165,6 +173,7 @@ def monte_carlo(scenarios: Scenario, config: nmpc.NMPCConfig,
     dtype = jnp.result_type(scenarios.desired)
     if points:
         check_grid(points)
+        _check_horizons(config, points)
     batch = {"scene": scenarios, **{k: np.asarray(v, dtype) for k, v in (points or {}).items()}}
     shared = _shared(config, params, key, predictor_config, measurement, dtype)
     return map_batched(_run_oracle if oracle else _run, shared, batch, chunk=chunk,
