@@ -22,7 +22,7 @@ import numpy as np
 
 from jaxnmpc import controller, dynamics, nmpc, predictor, solver
 from jaxnmpc._validate import concrete
-from jaxnmpc.geometry import clearance
+from jaxnmpc.geometry import clearance, safe_norm
 from jaxnmpc.kinematics import forward_kinematics, manipulability
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
@@ -128,7 +128,8 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     truth_paths = jnp.concatenate([jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
                                    _horizon(scenario.desired, k, Np)[None]])  # (S + 1, Np, 3)
     paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
-    err = jnp.linalg.norm(paths - truth_paths, axis=-1)  # (S + 1, Np)
+    # safe norms: a random scene's path starts at the tip, so the first error is exactly 0
+    err = safe_norm(paths - truth_paths)  # (S + 1, Np)
     if nmpc.padded(state.config):  # a padded problem's horizon is its first N_p steps
         err = jnp.where(nmpc.step_mask(state.config)[None], err, 0.0)
     h_err = jnp.max(err, axis=-1)
@@ -140,10 +141,10 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
         t=t, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
         clearance=clearance(plant, q, scenario.obstacles(k)),
-        tracking_error=jnp.linalg.norm(tip - truth_t),
+        tracking_error=safe_norm(tip - truth_t),
         horizon_error=jnp.where(live, h_err, 0.0),
-        one_step_error=jnp.where(live & (k > 0), jnp.linalg.norm(
-            one_step - jnp.concatenate([truth_s, truth_t[None]]), axis=-1), 0.0),
+        one_step_error=jnp.where(live & (k > 0), safe_norm(
+            one_step - jnp.concatenate([truth_s, truth_t[None]])), 0.0),
         manipulability=manipulability(params, q), cost=result.cost,
         violation=result.violation, iterations=result.iterations,
         status=result.status,

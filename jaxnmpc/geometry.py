@@ -137,6 +137,12 @@ def _safe_sqrt(sq):
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
+def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """|v| along `axis`, with a zero derivative where v = 0 (jnp.linalg.norm's is NaN there, in
+    forward and reverse mode, and a reverse pass spreads it even from an unused output)."""
+    return _safe_sqrt(jnp.sum(v * v, axis=axis))
+
+
 def segment_point_distance(a: jax.Array, b: jax.Array, p: jax.Array) -> jax.Array:
     """Distance from point p to segment [a, b]; (3,), (3,), (3,) -> scalar. a == b is allowed."""
     a, b, p = _xyz(a), _xyz(b), _xyz(p)

@@ -67,4 +67,6 @@ def jacobian(params: ArmParams, q: jax.Array) -> jax.Array:
 def manipulability(params: ArmParams, q: jax.Array) -> jax.Array:
     """Yoshikawa's measure sqrt(det(J J^T)) (scalar); zero at a singular configuration."""
     j = jacobian(params, q)
-    return jnp.sqrt(jnp.maximum(jnp.linalg.det(j @ j.T), 0.0))
+    det = jnp.linalg.det(j @ j.T)
+    # zero derivative, not NaN, at a singular pose (a reverse pass would spread the NaN)
+    return jnp.where(det > 0, jnp.sqrt(jnp.where(det > 0, det, 1.0)), 0.0)

@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import kinematics
+from jaxnmpc import geometry, kinematics
 
 
 def eq1(l, q):
@@ -45,6 +45,24 @@ def test_manipulability_vanishes_when_stretched(paper_params):
     # Arm straight out: joints 2-4 all move the tip perpendicular to the arm, rank drops.
     assert float(kinematics.manipulability(paper_params, jnp.array([0.0, 0.0, 0.0, 0.0]))) < 1e-8
     assert float(kinematics.manipulability(paper_params, jnp.array([0.0, 0.3, 0.8, 0.6]))) > 1e-3
+
+
+def test_reverse_mode_is_finite_at_a_singular_pose_and_a_zero_distance(paper_params):
+    """A reverse pass spreads a NaN local derivative even from an output it does not use
+    (0 * NaN): the manipulability at a stretched arm and the norm of an exactly zero error (a
+    random scene's path starts at the tip) have zero derivatives there, not NaN."""
+    stretched = jnp.zeros(4)
+    g = jax.grad(lambda q: 0.0 * kinematics.manipulability(paper_params, q) + q[1])(stretched)
+    assert bool(jnp.all(jnp.isfinite(g))) and float(g[1]) == 1.0
+    tip = kinematics.forward_kinematics(paper_params, stretched)
+    g = jax.grad(lambda q: geometry.safe_norm(kinematics.forward_kinematics(paper_params, q)
+                                              - tip))(stretched)
+    assert bool(jnp.all(g == 0.0))
+    v = jnp.array([3.0, 4.0, 0.0])
+    assert float(geometry.safe_norm(v)) == 5.0
+    np.testing.assert_allclose(jax.grad(geometry.safe_norm)(v), v / 5.0)
+    # what jnp.linalg.norm gives there, so the test would see a regression
+    assert bool(jnp.any(jnp.isnan(jax.grad(jnp.linalg.norm)(jnp.zeros(3)))))
 
 
 def test_vmap_matches_loop(paper_params):

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 
 from jaxnmpc._pytree import leaf, pytree_dataclass, static
 from jaxnmpc._validate import concrete
+from jaxnmpc.geometry import safe_norm
 from jaxnmpc.predictor.network import MLP, OUTPUTS, decode, features, mlp, output_jacobian, target
 from jaxnmpc.predictor.recursive import rls_step
 from jaxnmpc.predictor.window import (
@@ -208,7 +209,9 @@ def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> 
     rejected measurement scores nothing (the ring and e_j stay as they were)."""
     cfg = state.config
     lead = jnp.arange(cfg.error_horizon)
-    err = jnp.linalg.norm(state.forecasts[lead, lead] - measurement[None, :], axis=-1)  # (L,)
+    # a safe norm: an exact forecast (a still object) has a zero error, whose norm's derivative
+    # is NaN and would reach a reverse pass through the margin even at prediction_margin = 0
+    err = safe_norm(state.forecasts[lead, lead] - measurement[None, :])  # (L,)
     ok = state.forecast_valid & jnp.isfinite(err)
     row = state.error_head
     errors = jnp.where(accept, state.errors.at[row].set(jnp.where(ok, err, 0.0)), state.errors)
