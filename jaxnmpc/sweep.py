@@ -194,12 +194,11 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
     the program). Returns one row per pair and point, with compile and run times."""
     points = points or {"Q": np.array([float(config.Q)])}
     n = check_grid(points)
-    for Np, Nc in pairs:
-        config.replace(Np=int(Np), Nc=int(Nc))  # each pair valid on its own: names the field
+    # each pair's own config: valid on its own (a bad pair names the field), and its metrics'
+    configs = [config.replace(Np=int(Np), Nc=int(Nc)) for Np, Nc in pairs]
     if separate:
         runs = []
-        for i, (Np, Nc) in enumerate(pairs):
-            cfg = config.replace(Np=int(Np), Nc=int(Nc))
+        for i, ((Np, Nc), cfg) in enumerate(zip(pairs, configs, strict=True)):
             with cache.watch() as w:
                 trace, timing = sweep(scenario, cfg, points, **kwargs)
             if progress:
@@ -222,8 +221,7 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
         runs = [(jax.tree.map(lambda x, i=i: x[i * n:(i + 1) * n], trace), timing)
                 for i in range(len(pairs))]
     rows = []
-    for (Np, Nc), (trace, timing) in zip(pairs, runs, strict=True):
-        cfg = config.replace(Np=int(Np), Nc=int(Nc))
+    for (Np, Nc), cfg, (trace, timing) in zip(pairs, configs, runs, strict=True):
         for row in metric_rows(trace, cfg, scenario.mode, points, T=float(scenario.T)):
             rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
                          "run_s": timing.run_s, "shared_program": not separate})
