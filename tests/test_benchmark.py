@@ -42,3 +42,58 @@ def test_bench_quick_smoke(tmp_path):
     report = (tmp_path / "REPORT.md").read_text()
     assert "CasADi + IPOPT" in report and "Predictor update" in report and "acados" in report
     assert (tmp_path / "results" / "solvers.png").stat().st_size > 0
+
+
+def test_bench_without_acados_says_so_in_one_line(tmp_path, monkeypatch):
+    """No acados environment: the acados section is one line and nothing else runs."""
+    from jaxnmpc import bench
+    from jaxnmpc.bench import acados
+
+    monkeypatch.delenv(acados.PYTHON_VARIABLE, raising=False)
+    monkeypatch.setattr(acados, "env_dir", lambda: tmp_path / "no-env")
+    lines = []
+    bench.run(tmp_path / "out", sections=("acados",), log=lines.append)
+    assert sum("acados: not installed" in line for line in lines) == 1
+    assert not any("compiled" in line for line in lines)  # no problem was even harvested
+    assert (tmp_path / "out" / "REPORT.md").exists()
+
+
+def test_acados_problems_are_the_sphere_only_ones():
+    """What the acados worker is sent: the boxes masked out, one live sphere required."""
+    from jaxnmpc.bench import acados
+    from jaxnmpc.bench.problems import random_problems
+
+    problems = random_problems(3)
+    only = acados.sphere_only(problems)
+    assert not np.any(np.asarray(only.obstacles.box_mask))
+    assert np.all(np.asarray(problems.obstacles.box_mask))
+    arrays = acados._export({"random": only})
+    assert arrays["random/x0"].shape == (3, 8) and arrays["random/spheres"].shape == (3, 5, 3)
+    np.testing.assert_array_equal(arrays["random/spheres"],
+                                  np.asarray(only.obstacles.spheres.center[:, :, 0]))
+    two = only.obstacles.replace_stacked(
+        spheres=only.obstacles.spheres.replace_stacked(
+            center=jnp.concatenate([only.obstacles.spheres.center] * 2, axis=2),
+            radius=jnp.concatenate([only.obstacles.spheres.radius] * 2, axis=-1)),
+        sphere_mask=jnp.ones((3, 2), bool))
+    with pytest.raises(ValueError, match="exactly one live sphere"):
+        acados._export({"random": acados.Problems(only.x0, only.desired, two)})
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(__import__("jaxnmpc.bench.acados", fromlist=["python"]).python() is None,
+                    reason="no acados environment (jaxnmpc bench --install-acados)")
+def test_acados_section_solves_and_is_judged(tmp_path):
+    """The acados section end to end on 3 problems per set (two C builds, minutes)."""
+    from jaxnmpc.bench import acados
+    from jaxnmpc.bench.problems import f32, random_problems
+    from jaxnmpc.nmpc import NMPCConfig
+
+    problems = random_problems(3)
+    out = acados.section(f32(NMPCConfig.paper()), {"closed_loop": problems, "random": problems},
+                         (1, 2), acados.python(), log=lambda _: None)
+    s = out["closed_loop"]["summary"]
+    assert {"acados_sqp/cold", "acados_sqp/warm", "acados_rti/warm", "jaxnmpc/warm"} <= set(s)
+    for key in ("acados_sqp/cold", "jaxnmpc/cold"):
+        assert s[key]["median_s"] > 0 and s[key]["max_violation"] < np.inf
+    assert out["peers"]["acados_sqp"]["build_s"] > 0

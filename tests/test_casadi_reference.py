@@ -131,3 +131,36 @@ def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start():
     again, stats = solver.solve(pr, sol)
     assert stats["success"], stats
     np.testing.assert_allclose(again.U, sol.U, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["paper", "extras"])
+def test_acados_stages_sum_to_the_nmpc_cost(name):
+    """The acados peer's OCP (`bench.acados_worker`): its stages' dynamics, costs and clearance,
+    rolled out over the horizon with each problem's stage parameters, are `nmpc.py`'s problem
+    at N_c = N_p on the sphere-only problem (the previous voltage a state when moves are
+    weighted; the desired point of each stage one step after it)."""
+    from jaxnmpc.bench import acados_worker
+
+    config = CONFIGS[name].replace(Nc=5)
+    st = acados_worker.stage(config, P)
+    assert st.moves == (name == "extras")
+    f = ca.Function("f", [st.x, st.u, st.p], [st.next_x, st.cost, st.terminal_cost,
+                                               st.clearance])
+    r = np.random.default_rng(3)
+    lo, hi = np.asarray(config.v_min), np.asarray(config.v_max)
+    for seed in range(3):
+        x0, d, o = random_problem(seed)
+        o = o.replace(box_mask=jnp.zeros_like(o.box_mask))
+        U = r.uniform(lo, hi, (config.Np, 4))
+        p = acados_worker.stage_parameters(config, np.asarray(d),
+                                           np.asarray(o.spheres.center[:, 0]),
+                                           float(o.spheres.radius[0, 0]))
+        x, J, do = np.concatenate([np.asarray(x0), np.zeros(st.x.shape[0] - 8)]), 0.0, []
+        for j in range(config.Np):
+            x_next, cost, _, clearance = f(x, U[j], p[j])
+            J, x = J + float(cost), np.asarray(x_next).ravel()
+            do.append(float(f(x, U[j], p[j + 1])[3]))
+        J += float(f(x, U[-1], p[-1])[2])
+        pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
+        assert abs(J - float(nmpc.prediction_cost(config, pred, jnp.asarray(U)))) <= 1e-9
+        np.testing.assert_allclose(do, np.asarray(pred.do), rtol=0, atol=1e-9)

@@ -188,18 +188,16 @@ def _soft_min(d, tau):
     return dmin - tau * ca.log(ca.sum1(ca.exp(-(d - dmin) / tau)))
 
 
-def stage(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
-    """One horizon step as an SX function: (x (8,), V (4,), desired (3,), sphere centres (3 S,),
-    radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,) row-major) ->
-    (next state (8,), D_p, smooth D_o)."""
-    f = state_derivative(params)
-    x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
+def tip_terms(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
+    """The cost's two distances at one pose, as an SX function: (q (4,), desired (3,), sphere
+    centres (3 S,), radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,)
+    row-major) -> (D_p, smooth D_o)."""
+    q, des = ca.SX.sym("q", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
     bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
     c = _scalars(config)
     radii = _np(params.radii)
-    x1 = rk4(f, x, V, c["T"], config.substeps)
-    pts = joint_positions(params, x1[:4])
+    pts = joint_positions(params, q)
     e = pts[3] - des
     eps = c["dp_smoothing"]
     d = []
@@ -212,8 +210,36 @@ def stage(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
             d.append(segment_box_distance(a, b, bc[3 * k: 3 * k + 3], bh[3 * k: 3 * k + 3], rot)
                      - radii[link])
     do = _soft_min(ca.vertcat(*d), c["clearance_temperature"])
-    return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br],
-                       [x1, ca.sqrt(ca.dot(e, e) + eps**2) - eps, do])
+    return ca.Function("tip_terms", [q, des, sph, rad, bc, bh, br],
+                       [ca.sqrt(ca.dot(e, e) + eps**2) - eps, do])
+
+
+def stage(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
+    """One horizon step as an SX function: (x (8,), V (4,), desired (3,), sphere centres (3 S,),
+    radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,) row-major) ->
+    (next state (8,), D_p, smooth D_o)."""
+    f = state_derivative(params)
+    terms = tip_terms(config, params, S, K)
+    x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
+    sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
+    bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
+    x1 = rk4(f, x, V, _scalars(config)["T"], config.substeps)
+    dp, do = terms(x1[:4], des, sph, rad, bc, bh, br)
+    return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br], [x1, dp, do])
+
+
+def normalised(config: NMPCConfig, dp, do):
+    """Eq. (5)'s tracking and avoidance terms of D_p and D_o, each normalised to [0, 1] over
+    its range."""
+    c = _scalars(config)
+    track = (ca.exp(dp) - np.exp(c["dp_min"])) / (np.exp(c["dp_max"]) - np.exp(c["dp_min"]))
+    avoid = (ca.exp(-do) - np.exp(-c["do_max"])) / (np.exp(-c["do_min"]) - np.exp(-c["do_max"]))
+    return track, avoid
+
+
+def voltage_scale(config: NMPCConfig) -> np.ndarray:
+    """(4,) half the voltage range: the unit of a move (`nmpc.voltage_scale`)."""
+    return 0.5 * (_np(config.v_max) - _np(config.v_min))
 
 
 def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> Model:
@@ -228,16 +254,13 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> M
     bc, bh, br = sym.sym("box_c", 3 * K), sym.sym("box_h", 3 * K), sym.sym("box_R", 9 * K)
     c = _scalars(config)
     qd_lo, qd_hi = _np(config.qd_min), _np(config.qd_max)
-    track_den = np.exp(c["dp_max"]) - np.exp(c["dp_min"])
-    avoid_den = np.exp(-c["do_min"]) - np.exp(-c["do_max"])
     clearance_on = c["clearance_constraint"] > 0
     x, J, g, lbg, ubg, cons = x0, 0, [], [], [], []
     for j in range(Np):
         v = U[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
         x, dp, do = step(x, v, des[3 * j: 3 * j + 3], sph[3 * j * S: 3 * (j + 1) * S], rad,
                          bc, bh, br)
-        track = (ca.exp(dp) - np.exp(c["dp_min"])) / track_den
-        avoid = (ca.exp(-do) - np.exp(-c["do_max"])) / avoid_den
+        track, avoid = normalised(config, dp, do)
         weight = c["Q"] + (c["terminal_weight"] if j == Np - 1 else 0.0)
         J += weight * track + c["R"] * avoid
         qd = x[4:]
@@ -249,7 +272,7 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> M
             g.append(do)
             lbg.append(c["d_safe"])
             ubg.append(np.inf)
-    scale = 0.5 * (_np(config.v_max) - _np(config.v_min))  # nmpc.voltage_scale
+    scale = voltage_scale(config)
     for j in range(1, Nc):
         dU = (U[4 * j: 4 * j + 4] - U[4 * j - 4: 4 * j]) / scale
         J += c["move_weight"] * ca.dot(dU, dU)

@@ -6,19 +6,20 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from jaxnmpc.bench import casadi_sqp, compare, ipopt, loop, own, report, scaling, slsqp
+from jaxnmpc.bench import acados, casadi_sqp, compare, ipopt, loop, own, report, scaling, slsqp
 from jaxnmpc.bench.machine import load, machine
 from jaxnmpc.bench.problems import f32, random_problems
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 
-SECTIONS = ("compare", "loop", "throughput", "predictor", "growth", "scaleout")
+SECTIONS = ("compare", "acados", "loop", "throughput", "predictor", "growth", "scaleout")
 PEERS = ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases", "sqp_qrqp", "sqp_c")
 # The interpreted CasADi peers take about a second per solve here (the exact Hessian of the
 # expanded model): they run on the first problems of each set only.
 SLOW = {"ipopt": 20, "sqp_qpoases": 10, "sqp_qrqp": 10}
 # quick: one batch size, few problems, the slow peers on a handful, the C build only when it is
-# cached, and the sections that only recompile at other sizes left out
+# cached, and the sections that only recompile at other sizes left out (acados's two C builds
+# take minutes: `--sections acados` runs them)
 QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 3 for k in SLOW},
              compiled_c="cached", loop_peers=(), loop_duration=60.0,
              windows=(25, 100), iterations=(2,), sections=("compare", "predictor"))
@@ -31,7 +32,7 @@ FULL = dict(problems=200, random=200, batches=(1, 256, 1024), limits=SLOW,
             loop_duration=60.0,
             loop_batches={"float32": (256,)}, windows=(25, 400), iterations=(1, 2),
             pairs=((10, 2),), devices=(1, 2),
-            sections=("compare", "loop", "throughput", "predictor", "growth"))
+            sections=("compare", "acados", "loop", "throughput", "predictor", "growth"))
 
 
 def _plan(quick, problems, batches, sections) -> dict:
@@ -68,10 +69,12 @@ def _peers(config, problems, plan, cache_dir, base, log) -> dict:
 
 
 def run(out: Path, quick: bool = False, problems: int | None = None, batches=None,
-        log: Callable[[str], None] = print, sections=None, cache_dir: Path | None = None) -> dict:
+        log: Callable[[str], None] = print, sections=None, cache_dir: Path | None = None,
+        install_acados: bool = False) -> dict:
     """Run the benchmark sections (default: all, or QUICK's) and write results/*.json and
     REPORT.md under `out`. cache_dir: where the C-compiled peer is kept (default: the
-    compilation cache's directory)."""
+    compilation cache's directory). install_acados: make acados's environment first if there
+    is none (else the acados section is skipped, with one line, where acados is missing)."""
     from jaxnmpc import cache, plotting
 
     plan = _plan(quick, problems, batches, sections)
@@ -86,19 +89,31 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
     log(f"[bench] {m['cpu']}, {m['cores']} cores, {m['backend']}, load {m['load_1min']}")
     config = f32(NMPCConfig.paper())
     res = {"machine": info}
-    if {"compare", "loop"} & set(plan["sections"]):
+    acados_python = acados.python()
+    if "acados" in plan["sections"] and acados_python is None:
+        if install_acados:
+            acados_python = acados.install(log)
+        else:
+            log(acados.missing_line())
+    if {"compare", "loop"} & set(plan["sections"]) or (
+            "acados" in plan["sections"] and acados_python is not None):
         # the closed-loop problems come from jaxnmpc's own run of the rectangle scene, driven
         # like the peers' (loop.py): its B = 1 solve is compiled once for every section
         seed = random_problems(1)
         base = own.make(config, seed, log=log)
         _, harvested = loop.run(base, config, plan["problems"] * float(config.T), log,
                                 keep_problems=True)
-        peers = _peers(config, harvested, plan, cache_dir, base, log)
+        if {"compare", "loop"} & set(plan["sections"]):
+            peers = _peers(config, harvested, plan, cache_dir, base, log)
     if "compare" in plan["sections"]:
         sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
         res["compare"] = compare.compare(config, sets, list(peers.values()), plan["limits"], log)
         res["compare"]["amortised"] = own.amortised(config, harvested, plan["batches"], log)
         write_json(results_dir / "solvers.json", res["compare"])
+    if "acados" in plan["sections"] and acados_python is not None:
+        sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
+        res["acados"] = acados.section(config, sets, plan["batches"], acados_python, log)
+        write_json(results_dir / "acados.json", res["acados"])
     if "loop" in plan["sections"]:
         res["loop"] = {peers[k].label: loop.run(peers[k], config, plan["loop_duration"], log)[0]
                        for k in plan["loop_peers"] if k in peers}

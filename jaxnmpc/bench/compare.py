@@ -44,7 +44,7 @@ def judge(config, problems: Problems, runs: dict) -> tuple[dict, dict]:
 
 def summarise(runs: dict, cost: dict, viol: dict) -> dict:
     """median / p95 time, cost gap to the best feasible answer on each problem (over the runs
-    that solved it), quality and success rates."""
+    that solved it; the gaps over the problems some run solved), quality and success rates."""
     n = max(len(c) for c in cost.values())
     best = np.full(n, np.inf)
     for k in cost:
@@ -53,7 +53,8 @@ def summarise(runs: dict, cost: dict, viol: dict) -> dict:
     out = {}
     for k, r in runs.items():
         m = len(cost[k])
-        gap = cost[k] / best[:m] - 1
+        solved = np.isfinite(best[:m])  # a problem no solver answered feasibly has no best
+        gap = np.where(solved, cost[k] / np.where(solved, best[:m], 1.0) - 1, np.nan)
         feasible = viol[k] <= FEASIBLE
         t = np.asarray(r["times"])
         # the compiled solver says nothing but errors: its success is the referee's alone
@@ -62,7 +63,8 @@ def summarise(runs: dict, cost: dict, viol: dict) -> dict:
         out[k] = {"problems": m, "median_s": float(np.median(t)),
                   "p95_s": float(np.percentile(t, 95)),
                   "within_1e-3_of_best": float(np.mean(feasible & (gap <= WITHIN))),
-                  "median_gap": float(np.median(gap)), "max_gap": float(np.max(gap)),
+                  "median_gap": float(np.nanmedian(gap)) if solved.any() else None,
+                  "max_gap": float(np.nanmax(gap)) if solved.any() else None,
                   "max_violation": float(np.max(viol[k])), "feasible": float(np.mean(feasible)),
                   "success": (float(np.mean(reported)) if reported and errors is None
                               else None), "errors": errors}

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-ACADOS = ("acados is not compared: it is not on the Python package index (only an unofficial "
-          "repackaging of an old version is), and this benchmark installs its peers from there.")
+ACADOS_MISSING = ("acados is compared in section 1b when its environment exists (`jaxnmpc bench "
+                  "--install-acados`).")
 FATROP = ("fatrop is left out: it exploits the stage structure of a multiple-shooting optimal "
           "control problem, and this NMPC is single shooting over N_c = 2 moves (8 variables, "
           "one dense stage), so it has no structure for fatrop to use.")
@@ -15,6 +15,10 @@ def _ms(s) -> str:
 
 def _mm(x) -> str:
     return "-" if x is None else f"{1e3 * x:.1f}"
+
+
+def _g(x) -> str:
+    return "-" if x is None else f"{x:.2g}"
 
 
 def _pct(x) -> str:
@@ -57,7 +61,7 @@ def _solver_table(c: dict, name: str) -> list[str]:
         peer, start = key.split("/")
         lines.append(f"| {c['peers'][peer]['label']} | {start} | {r['problems']} | "
                      f"{_ms(r['median_s'])} | {_ms(r['p95_s'])} | "
-                     f"{_pct(r['within_1e-3_of_best'])} | {r['max_gap']:.2g} | "
+                     f"{_pct(r['within_1e-3_of_best'])} | {_g(r['max_gap'])} | "
                      f"{r['max_violation']:.2g} | {_pct(r['feasible'])} | "
                      + (_pct(r["success"]) if r.get("errors") is None
                         else f"{r['errors']} errors") + " |")
@@ -96,8 +100,67 @@ def _compare(c: dict) -> list[str]:
     best = best_batched(c)
     if best:
         lines += ["", f"Best batch: B = {best[0]}, {_ms(best[1])} ms per solve."]
-    lines += ["", "![time per solve](results/solvers.png)", "", ACADOS, "", FATROP, ""]
+    lines += ["", "![time per solve](results/solvers.png)", "", FATROP, ""]
     return lines
+
+
+def acados_ratios(a: dict) -> dict:
+    """acados SQP's median time per solve over jaxnmpc's (closed-loop problems: warm; random:
+    cold), at B = 1 and batched (best B)."""
+    out = {}
+    best = best_batched(a)
+    for name, start in (("closed_loop", "warm"), ("random", "cold")):
+        if name not in a:
+            continue
+        s = a[name]["summary"]
+        t = s[f"acados_sqp/{start}"]["median_s"]
+        out[name] = {"start": start, "over_B1": t / s[f"jaxnmpc/{start}"]["median_s"],
+                     "over_batched": t / best[1] if best else None}
+    return out
+
+
+def _acados(a: dict) -> list[str]:
+    lines = ["## 1b. acados, on problems both sides express well", "",
+             f"N_c = N_p = {a['Np']} (acados does not block moves), the sphere-only versions of "
+             "section 1's problems (the box left out on both sides: its exact distance is 51 "
+             "candidates, which acados's generated C would carry at every stage). acados: "
+             "multiple shooting, acados's RK4 (ERK, 4 stages) of CasADi's Lagrangian model, the "
+             "external cost's exact Hessian (projected to positive definite) without the "
+             "dynamics' second derivatives, the voltage box as input bounds, the velocity box "
+             "and the clearance bound soft with an exact l1 penalty, full-condensing HPIPM, "
+             f"merit backtracking, KKT tolerance {a['tol']:g}, at most {a['max_iter']} SQP "
+             "iterations; RTI is one SQP iteration from the shifted previous solution. Its wall "
+             "time includes the Python interface's calls that set each problem; *acados ms* is "
+             "its own timer. Judged by the same float64 referee as section 1.", ""]
+    for name, title in (("closed_loop", "problems posed by a closed-loop rectangle run"),
+                        ("random", "random problems")):
+        if name not in a:
+            continue
+        lines += [f"### {a[name]['problems']} {title} (sphere only)", "",
+                  "| solver | start | median ms | acados ms | median iterations | within 1e-3 of "
+                  "best | median gap | feasible | solver's success |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for key, r in a[name]["summary"].items():
+            peer, start = key.split("/")
+            lines.append(f"| {a['peers'][peer]['label']} | {start} | {_ms(r['median_s'])} | "
+                         f"{_ms(r.get('acados_median_s'))} | "
+                         f"{r.get('median_iterations', '-')} | "
+                         f"{_pct(r['within_1e-3_of_best'])} | {_g(r['median_gap'])} | "
+                         f"{_pct(r['feasible'])} | {_pct(r['success'])} |")
+        lines.append("")
+    lines += ["| solver | build s |", "|---|---|"] + [
+        f"| {p['label']} | {p['build_s']:.1f} |" for p in a["peers"].values()]
+    if a.get("amortised"):
+        lines += ["", "jaxnmpc batched at N_c = N_p (vmap, amortised, cold starts): "
+                  + ", ".join(f"B = {B}: {_ms(r['per_solve_s'])} ms" for B, r in
+                              a["amortised"].items()) + "."]
+    lines += ["", "acados SQP's median time over jaxnmpc's:", "",
+              "| problems | start | / jaxnmpc B = 1 | / jaxnmpc batched (best B) |",
+              "|---|---|---|---|"]
+    for name, r in acados_ratios(a).items():
+        f = lambda x: "-" if x is None else f"{x:.3g}x"  # noqa: E731
+        lines.append(f"| {name} | {r['start']} | {f(r['over_B1'])} | {f(r['over_batched'])} |")
+    return lines + [""]
 
 
 def _loop(rows: dict) -> list[str]:
@@ -141,6 +204,10 @@ def report(res: dict) -> str:
                      if max(load) > 0.5 * m["cores"] else "."), ""]
     if "compare" in res:
         lines += _compare(res["compare"])
+    if "acados" in res:
+        lines += _acados(res["acados"])
+    elif "compare" in res:
+        lines += [ACADOS_MISSING, ""]
     if "loop" in res:
         lines += _loop(res["loop"])
     if "closed_loop" in res:

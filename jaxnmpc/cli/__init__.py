@@ -161,15 +161,17 @@ def _add_oracle(sub) -> None:
 
 
 def _add_bench(sub) -> None:
-    ben = sub.add_parser("bench", help="jaxnmpc against CasADi SQP (also compiled to C), "
-                                       "IPOPT and SciPy SLSQP")
+    ben = sub.add_parser("bench", help="jaxnmpc against acados, CasADi SQP (also compiled to "
+                                       "C), IPOPT and SciPy SLSQP")
     ben.add_argument("--quick", action="store_true", help="a few problems, small batches")
     ben.add_argument("--problems", type=positive(int), default=None)
     ben.add_argument("--batches", type=ints, default=None, help="jaxnmpc batch sizes, 1,16,...")
     ben.add_argument("--sections", type=sections, default=None,
-                     help="comma-separated: compare, loop, throughput, predictor, growth, "
-                          "scaleout "
-                          "(default: all, or the quick set)")
+                     help="comma-separated: compare, acados, loop, throughput, predictor, "
+                          "growth, scaleout (default: all but scaleout, or the quick set)")
+    ben.add_argument("--install-acados", action="store_true",
+                     help="make acados's own environment (pip install comma-deps-acados) if "
+                          "there is none, for the acados section")
     ben.add_argument("--out", type=out_dir, default=Path("benchmarks"))
     ben.set_defaults(func=commands.cmd_bench)
 

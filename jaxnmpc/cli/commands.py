@@ -158,4 +158,4 @@ def cmd_bench(args):
     from jaxnmpc import bench
 
     bench.run(args.out, quick=args.quick, problems=args.problems, batches=args.batches,
-                  sections=args.sections, log=log)
+              sections=args.sections, log=log, install_acados=args.install_acados)
