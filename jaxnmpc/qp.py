@@ -24,6 +24,10 @@ import jax.numpy as jnp
 from jaxnmpc._pytree import all_finite
 
 STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
+# duality measure of the normalised problem at which the iterate is held: float64's resolution
+# (eps 2.2e-16), below which a step changes nothing that matters and its reverse-mode
+# derivative, compiled, can be NaN (docs/sensitivity.md)
+HOLD_GAP = 1e-15
 _TINY = 1e-30
 
 
@@ -124,8 +128,13 @@ def _mean_gap(v: _Iterate, keep: _Keep):
     return total / (2 * (jnp.sum(keep.m) + jnp.sum(keep.x))).astype(total.dtype)
 
 
-def _ip_step(P: _Problem, keep: _Keep, v: _Iterate) -> _Iterate:
-    """One Mehrotra predictor-corrector iteration."""
+def _ip_step(P: _Problem, keep: _Keep, held: _Iterate) -> _Iterate:
+    """One Mehrotra predictor-corrector iteration; the iterate is held once its duality measure
+    is at HOLD_GAP."""
+    live = _mean_gap(held, keep) > HOLD_GAP
+    # a held iterate steps from a stand-in (the start), and the step is discarded: a reverse
+    # pass multiplies the discarded step's partials by a zero cotangent, so they must be finite
+    v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, _start(P))
     res = _residuals(P, v)
     E = (v.z / v.s) * (v.w / v.t) / (v.z / v.s + v.w / v.t)
     K = P.H + P.G.T @ (E[:, None] * P.G) + jnp.diag(v.p / v.a + v.q / v.b)
@@ -141,9 +150,8 @@ def _ip_step(P: _Problem, keep: _Keep, v: _Iterate) -> _Iterate:
     d = _freeze(_direction(P, v, chol, res, comp), keep)
     alpha = STEP_TO_BOUNDARY * _max_step(v, d)
     new = jax.tree.map(lambda x, dx: x + alpha * dx, v, d)
-    # converged to roundoff: the next factorisation would divide 0 by 0, so hold the iterate
-    ok = (mu > jnp.finfo(mu.dtype).tiny) & all_finite(new)
-    return jax.tree.map(lambda x, y: jnp.where(ok, y, x), v, new)
+    ok = live & all_finite(new)
+    return jax.tree.map(lambda x, y: jnp.where(ok, y, x), held, new)
 
 
 def _start(P: _Problem) -> _Iterate:

@@ -52,3 +52,31 @@ def test_matches_slsqp_and_satisfies_kkt(feasible):
         np.testing.assert_allclose((H @ x + g + G.T @ z)[inside], 0.0, atol=1e-6)
         if feasible:  # the penalty exceeds the multipliers: the hard constraints hold
             assert np.all(G @ x <= h + 1e-7)
+
+
+def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
+    """The first QP of a closed-loop solve (random scene 3 of `random_scenes(1, 8, 20.0)`, step
+    16, float64) whose duality measure falls to 2e-17 by the 12th iteration: reverse mode
+    through the iterations, compiled, was NaN there (eagerly, op by op, finite). The iterate is
+    now held at `qp.HOLD_GAP`, its discarded step taken from a finite stand-in: the compiled
+    derivative is finite and equals the op-by-op one."""
+    from pathlib import Path
+
+    import jax.numpy as jnp
+
+    data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
+    args = [jnp.asarray(data[k]) for k in ("H", "g", "G", "h", "lo", "hi", "nu")]
+
+    def x_of(*a):
+        return qp.solve(*a, iterations=12).x
+
+    ct = jnp.ones(args[0].shape[0])
+    compiled = jax.jit(lambda a: jax.vjp(x_of, *a)[1](ct))(args)
+    with jax.disable_jit():
+        eager = jax.vjp(x_of, *args)[1](ct)
+    # the two differ in rounding (fused multiply-adds), amplified by the iterations'
+    # conditioning: 5e-11 of the largest derivative measured
+    largest = max(float(np.max(np.abs(e))) for e in eager)
+    for name, c, e in zip("H g G h lo hi nu".split(), compiled, eager, strict=True):
+        assert np.all(np.isfinite(c)), name
+        np.testing.assert_allclose(c, e, rtol=1e-8, atol=1e-9 * largest, err_msg=name)
