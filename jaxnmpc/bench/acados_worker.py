@@ -6,8 +6,9 @@ OCP and solves a file of problems, timing each solve.
 
 The OCP is what an acados user writes for this plant (docs/benchmarks.md): multiple shooting
 over N = N_p = N_c stages (acados does not block moves), the state x = (q, qd) and, when moves
-are weighted, the previous voltage; the discrete dynamics are `casadi_reference`'s RK4 of the
-Lagrangian model over T; an external cost on each stage's state (eq. (5): the normalised
+are weighted, the previous voltage; the dynamics are acados's RK4 (ERK) of
+`casadi_reference`'s Lagrangian model over T (or, with the previous voltage, the same RK4 as a
+discrete map); an external cost on each stage's state (eq. (5): the normalised
 tracking and avoidance terms, from `casadi_reference.tip_terms`) with its exact Hessian but
 not the dynamics' second derivatives; the voltage box (7) as input bounds; the velocity box (8)
 and the clearance bound as soft constraints with an exact (l1) penalty, so that a problem
@@ -36,7 +37,6 @@ import numpy as np
 SOFT_L1 = 1e2
 SOFT_L2 = 1e-2  # a small quadratic term keeps the slacks' QP strictly convex
 UNBOUNDED = 1e3  # [m] upper bound of the clearance constraint
-STATUS = {0: "success", 1: "nan", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready"}
 
 
 def _load_libraries() -> None:
