@@ -80,8 +80,12 @@ def test_acados_problems_are_the_sphere_only_ones():
         acados._export({"random": acados.Problems(only.x0, only.desired, two)})
 
 
+# read at collection, before the session's fixtures point the cache directory at a temporary one
+ACADOS_PYTHON = __import__("jaxnmpc.bench.acados", fromlist=["python"]).python()
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(__import__("jaxnmpc.bench.acados", fromlist=["python"]).python() is None,
+@pytest.mark.skipif(ACADOS_PYTHON is None,
                     reason="no acados environment (jaxnmpc bench --install-acados)")
 def test_acados_section_solves_and_is_judged(tmp_path):
     """The acados section end to end on 3 problems per set (two C builds, minutes)."""
@@ -91,7 +95,7 @@ def test_acados_section_solves_and_is_judged(tmp_path):
 
     problems = random_problems(3)
     out = acados.section(f32(NMPCConfig.paper()), {"closed_loop": problems, "random": problems},
-                         (1, 2), acados.python(), log=lambda _: None)
+                         (1, 2), ACADOS_PYTHON, log=lambda _: None)
     s = out["closed_loop"]["summary"]
     assert {"acados_sqp/cold", "acados_sqp/warm", "acados_rti/warm", "jaxnmpc/warm"} <= set(s)
     for key in ("acados_sqp/cold", "jaxnmpc/cold"):
