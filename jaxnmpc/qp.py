@@ -128,13 +128,13 @@ def _mean_gap(v: _Iterate, keep: _Keep):
     return total / (2 * (jnp.sum(keep.m) + jnp.sum(keep.x))).astype(total.dtype)
 
 
-def _ip_step(P: _Problem, keep: _Keep, held: _Iterate) -> _Iterate:
+def _ip_step(P: _Problem, keep: _Keep, start: _Iterate, held: _Iterate) -> _Iterate:
     """One Mehrotra predictor-corrector iteration; the iterate is held once its duality measure
     is at HOLD_GAP."""
     live = _mean_gap(held, keep) > HOLD_GAP
     # a held iterate steps from a stand-in (the start), and the step is discarded: a reverse
     # pass multiplies the discarded step's partials by a zero cotangent, so they must be finite
-    v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, _start(P))
+    v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, start)
     res = _residuals(P, v)
     E = (v.z / v.s) * (v.w / v.t) / (v.z / v.s + v.w / v.t)
     K = P.H + P.G.T @ (E[:, None] * P.G) + jnp.diag(v.p / v.a + v.q / v.b)
@@ -192,7 +192,8 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
     P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,
                  nu=scale * nu * norm)
     keep = _Keep(keep_x, keep_m)
-    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, v), _start(P))
+    start = _start(P)
+    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, start, v), start)
     x, z, t = v.x, v.z / (scale * norm), v.t * norm
     if keep_x is not None:
         x, z, t = jnp.where(keep_x, x, 0.0), jnp.where(keep_m, z, 0.0), jnp.where(keep_m, t, 0.0)

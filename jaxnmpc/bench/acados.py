@@ -136,15 +136,13 @@ def section(config, sets: dict[str, Problems], batches, exe: str, log=print) -> 
     peers = [own.make(cfg, first, log=log), own.make(cfg, first, rti=True, log=log)]
     out = {"Nc": int(cfg.Nc), "Np": int(cfg.Np), "tol": TOL, "max_iter": MAX_ITER}
     for name, problems in sets.items():
-        records = {}
+        records, iterations, own_s = {}, {}, {}
+        these = [(r["warm"], "warm" if r["warm"] else "cold") for r in runs if r["set"] == name]
         for peer in peers:
-            for warm in ((False, True) if name == "closed_loop" else (False,)):
-                records[f"{peer.key}/{'warm' if warm else 'cold'}"] = compare.sweep(
-                    peer, problems, warm)
-        iterations, own_s = {}, {}
+            for warm, start in these:
+                records[f"{peer.key}/{start}"] = compare.sweep(peer, problems, warm)
         for v in VARIANTS:
-            for run in (r for r in runs if r["set"] == name):
-                start = "warm" if run["warm"] else "cold"
+            for _, start in these:
                 key = f"{v['key']}/{name}/{start}"
                 records[f"{v['key']}/{start}"] = _runs_of(results, key)
                 iterations[f"{v['key']}/{start}"] = float(np.median(results[f"{key}/iterations"]))
