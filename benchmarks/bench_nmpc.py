@@ -41,8 +41,8 @@ def problems(params, B, seed=0):
 
 def split(config, params, x0, desired, obstacles):
     """Per-problem time of the pieces of one solve at the zero warm start: the clearance's
-    joint Hessian (inside each linearisation), one whole linearisation, one QP, `_init` and
-    one `_iterate` (a linearisation, the acceptance test, a QP)."""
+    joint Hessian (inside each linearisation), one whole linearisation, one QP, the first
+    pass (at the warm start) and one `_iterate` (a linearisation, the acceptance test, a QP)."""
     dtype = x0.dtype
     scales = solver._scales(config, dtype)
     U = jnp.zeros((config.Nc, 4), dtype)
@@ -61,7 +61,8 @@ def split(config, params, x0, desired, obstacles):
         return solver._solve_qp(config, U, lin, scales, 0.0, scales.penalty)
 
     def init(x0, d, o):
-        return solver._init(config, params, problem(x0, d, o), scales, U, lam)
+        return solver._iterate(config, params, problem(x0, d, o), scales,
+                               solver._start(config, scales, U, lam))
 
     def iterate(x0, d, o, ctx):
         return solver._iterate(config, params, problem(x0, d, o), scales, ctx)

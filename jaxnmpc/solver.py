@@ -2,7 +2,7 @@
 forward sensitivities, an interior-point QP (`jaxnmpc.qp`) and Levenberg-Marquardt control of
 the step.
 
-`solve` is `_init`, one loop of `_iterate`, `_finish` (the shape of MuJoCo MJX's solver): one
+`solve` is `_start`, one loop of `_iterate`, `_finish` (the shape of MuJoCo MJX's solver): one
 pure function of arrays that jits, vmaps across scenarios and differentiates (by the
 implicit-function theorem at the KKT point, or through the unrolled iterations). Design and
 measured choices: docs/nmpc.md.
@@ -284,19 +284,23 @@ def _priced(ctx: _Context, scales: _Scales) -> jax.Array:
 def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
              ctx: _Context) -> _Context:
     """Try the QP's step (one linearisation at the trial point), accept or reject it on the l1
-    merit, then solve the QP at the resulting iterate."""
+    merit, then solve the QP at the resulting iterate. The first pass (`_start`'s context, a
+    zero step from the warm start) is always accepted: it is the model and QP at the warm
+    start, in the loop's one copy of the linearisation and the QP rather than a second."""
+    first = ctx.iterations < 0
     merit = _merit(ctx.lin, scales, ctx.penalty)
     trial = jnp.clip(ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape),
                      scales.lo, scales.hi)
     lin = _linearise(config, params, trial, problem, scales, ctx.step.z)
     actual = merit - _merit(lin, scales, ctx.penalty)
     noise = MERIT_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
-    accept = jnp.isfinite(actual) & (actual >= ARMIJO * ctx.step.decrease - noise)
+    accept = first | (jnp.isfinite(actual) & (actual >= ARMIJO * ctx.step.decrease - noise))
     # a decrease below the merit's resolution says nothing of the model: trust it
     ratio = jnp.where(ctx.step.decrease > noise,
                       actual / jnp.maximum(ctx.step.decrease, jnp.finfo(merit.dtype).tiny), 1.0)
-    damping = jnp.where(accept, _damped(ctx, ratio),
-                        jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN))
+    damping = jnp.where(first, ctx.damping,
+                        jnp.where(accept, _damped(ctx, ratio),
+                                  jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN)))
     penalty = _priced(ctx, scales)
     U = jnp.where(accept, trial, ctx.U)
     lin = jax.tree.map(lambda new, old: jnp.where(accept, new, old), lin, ctx.lin)
@@ -306,20 +310,20 @@ def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _S
                     status=_status(config, lin, step, scales, damping, penalty))
 
 
-def _init(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
-          U0, lam0) -> _Context:
-    """The model and the QP at the warm start (moves U0 (Nc, 4), multipliers lam0 (Np, 9))."""
-    damping = jnp.zeros((), U0.dtype)
-    lin = _linearise(config, params, U0, problem, scales, lam0.reshape(-1))
-    step = _solve_qp(config, U0, lin, scales, damping, scales.penalty)
-    return _Context(U=U0, lin=lin, step=step, damping=damping, penalty=scales.penalty,
-                    iterations=jnp.zeros((), jnp.int32),
-                    status=_status(config, lin, step, scales, damping, scales.penalty))
-
-
-def _lagrangian(config: NMPCConfig, params: ArmParams, U, problem: Problem, lam) -> jax.Array:
-    pred = _predict(config, params, U, problem)
-    return nmpc.prediction_cost(config, pred, U) + jnp.sum(lam * nmpc.constraints(config, pred))
+def _start(config: NMPCConfig, scales: _Scales, U0, lam0) -> _Context:
+    """The loop's first context: at the warm start (moves U0 (Nc, 4), multipliers lam0
+    (Np, 9)) with a zero step, no model yet (zeros, never used: `_iterate` accepts its first
+    pass) and `iterations` -1, so that the first pass is the model and QP at U0 and counts
+    no SQP step."""
+    n, m = U0.size, lam0.size
+    zero = jnp.zeros((), U0.dtype)
+    lin = _Linearisation(cost=zero, c=jnp.zeros(m, U0.dtype), grad=jnp.zeros(n, U0.dtype),
+                         hess=jnp.zeros((n, n), U0.dtype), jac_c=jnp.zeros((m, n), U0.dtype))
+    step = _Step(x=jnp.zeros(n, U0.dtype), z=lam0.reshape(-1), decrease=zero,
+                 elastic=jnp.zeros((), bool))
+    return _Context(U=U0, lin=lin, step=step, damping=zero, penalty=scales.penalty,
+                    iterations=jnp.full((), -1, jnp.int32),
+                    status=jnp.asarray(RUNNING, jnp.int32))
 
 
 class _Data(NamedTuple):
@@ -349,22 +353,23 @@ def _at_solution_jvp(primals, tangents):
     _, _, ddata = tangents
     n, m = U.size, lam.size
 
-    def c_of(data: _Data, U):
-        return nmpc.constraints(data.config, _predict(data.config, data.params, U,
-                                                      data.problem)).reshape(-1)
+    def grad_and_c(data: _Data, U):
+        """(n,) the Lagrangian's gradient in U and (m,) the constraints, from one prediction:
+        forward mode in the 8 voltages, so nothing for a reverse-mode caller to transpose but
+        a forward program (docs/cache.md: compile time)."""
+        def lagrangian(U):
+            pred = _predict(data.config, data.params, U, data.problem)
+            c = nmpc.constraints(data.config, pred).reshape(-1)
+            return nmpc.prediction_cost(data.config, pred, U) + jnp.sum(lam.reshape(-1) * c), c
 
-    def grad_L(data: _Data, U):
-        # forward mode in the 8 voltages: no reverse pass, so nothing for a reverse-mode
-        # caller to transpose but a forward program (docs/cache.md: compile time)
-        return jax.jacfwd(_lagrangian, argnums=2)(data.config, data.params, U, data.problem,
-                                                 lam).reshape(-1)
+        g, c = jax.jacfwd(lagrangian, has_aux=True)(U)
+        return g.reshape(-1), c
 
-    def grad_and_c(data: _Data):
-        return grad_L(data, U), c_of(data, U)
-
-    _, (dg, dc) = jax.jvp(grad_and_c, (data,), (ddata,))
-    H = jax.jacfwd(lambda U: grad_L(data, U))(U).reshape(n, n)
-    J = jax.jacfwd(lambda U: c_of(data, U))(U).reshape(m, n)
+    # the data's tangents, and the KKT matrix's blocks (H the exact Hessian of L, J the
+    # constraints' Jacobian) by one more forward pass: one copy of the prediction each
+    _, (dg, dc) = jax.jvp(lambda data: grad_and_c(data, U), (data,), (ddata,))
+    H, J = jax.jacfwd(lambda U: grad_and_c(data, U))(U)
+    H, J = H.reshape(n, n), J.reshape(m, n)
     scales = _scales(data.config, U.dtype)
     u = U.reshape(-1)
     free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
@@ -433,7 +438,7 @@ def _loop(config: NMPCConfig, body, ctx: _Context) -> _Context:
     if config.differentiation == "implicit":
         return jax.lax.while_loop(
             lambda c: (c.status == RUNNING) & (c.iterations < config.iterations), body, ctx)
-    return jax.lax.fori_loop(0, config.iterations, lambda _, c: jax.lax.cond(
+    return jax.lax.fori_loop(0, config.iterations + 1, lambda _, c: jax.lax.cond(
         c.status == RUNNING, body, lambda c: c, c), ctx)
 
 
@@ -480,8 +485,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
                                 else (data, U0, lam0))  # what the iterations see
     scales = _scales(seen.config, dtype)
     body = functools.partial(_iterate, seen.config, seen.params, seen.problem, scales)
-    ctx = _loop(config, body, _init(seen.config, seen.params, seen.problem, scales, seen_U0,
-                                    seen_lam0))
+    ctx = _loop(config, body, _start(seen.config, scales, seen_U0, seen_lam0))
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 
