@@ -224,36 +224,35 @@ def segment_box_distance(a: jax.Array, b: jax.Array, box: Box) -> jax.Array:
     """min over s in [0, 1] of the box's signed distance at a + s (b - a): scalar [m].
 
     Exact and loop-free: the signed distance of a box is convex and piecewise simple along a
-    segment, so its minimum is at one of 30 candidate points found in closed form
+    segment, so its minimum is at one of 51 candidate points found in closed form
     (`_box_candidates`). Negative when the segment enters the box (minus the depth of its deepest
-    point). The minimiser is held fixed for the derivative, which by Danskin's theorem is then
-    the derivative of the minimum.
+    point). The candidates are constants for the derivative; the minimiser enters it through one
+    Newton step (`_newton_refined`), so first and second derivatives are those of the minimum.
     """
-    a3, b3 = _xyz(a), _xyz(b)
+    # the segment in the box's frame once; the candidates see it as a constant
+    la = _box_local(box, _xyz(a))
+    ld = tuple(bi - ai for ai, bi in zip(la, _box_local(box, _xyz(b)), strict=True))
+    h = box.half_extents
     sg = jax.lax.stop_gradient
-    la = jnp.stack(_box_local(sg(box), sg(a3)))
-    ld = jnp.stack(_box_local(sg(box), sg(b3))) - la
-    h = sg(box.half_extents)
-    s = _box_candidates(la, ld, h)
-    x = la[:, None] + ld[:, None] * s[None, :]  # (3, C)
-    values = _local_sdf(tuple(x), h)
+    la_c, ld_c, h_c = sg(jnp.stack(la)), sg(jnp.stack(ld)), sg(h)
+    s = _box_candidates(la_c, ld_c, h_c)
+    x = la_c[:, None] + ld_c[:, None] * s[None, :]  # (3, C)
+    values = _local_sdf(tuple(x), h_c)
     # the candidate attaining the minimum, by two plain reductions (cheaper than argmin + gather)
     best = jnp.max(jnp.where(values <= jnp.min(values), s, 0.0))
-    best = _newton_refined(box, a3, b3, best)
-    return _box_sdf_local(box, tuple(ai + best * (bi - ai) for ai, bi in zip(a3, b3, strict=True)))
+    best = _newton_refined(la, ld, h, best)
+    return _local_sdf(tuple(ai + best * di for ai, di in zip(la, ld, strict=True)), h)
 
 
-def _newton_refined(box: Box, a3, b3, s0):
-    """The minimiser s0 (a constant) as a differentiable function of the segment and the box.
+def _newton_refined(la, ld, h, s0):
+    """The minimiser s0 (a constant) as a differentiable function of the segment a + s d in
+    the box's frame (la, ld: component tuples) and the half extents h.
 
     At a smooth interior minimum outside the box, one Newton step on the squared distance
     s1 = s0 - (D^2)' / (D^2)'' leaves the value at s0 but carries the minimiser's own derivative
     -f_sU / f_ss, so the second derivative of the distance is exact too (holding s fixed gives
     only the first, by Danskin's theorem). At an end or inside the box the minimiser stays put.
     """
-    la = _box_local(box, a3)
-    ld = tuple(bi - ai for ai, bi in zip(la, _box_local(box, b3), strict=True))
-    h = box.half_extents
     x = tuple(ai + s0 * di for ai, di in zip(la, ld, strict=True))
     pos = tuple(jnp.maximum(jnp.abs(x[i]) - h[i], 0.0) for i in range(3))
     slope = sum(pos[i] * jnp.sign(x[i]) * ld[i] for i in range(3))
