@@ -39,8 +39,15 @@ def test_bench_quick_smoke(tmp_path):
         assert np.isfinite(r["median_s"]) and r["median_s"] > 0
     assert s["jaxnmpc/warm"]["max_violation"] <= 1e-3
     assert set(res["amortised"]) == {"2"}
+    # the same problems without the box, the CasADi peers built for them
+    spheres = res["spheres"]
+    assert spheres["closed_loop_spheres"]["problems"] == res["closed_loop"]["problems"]
+    assert {"jaxnmpc/warm", "ipopt/warm", "sqp_qrqp/warm"} <= set(
+        spheres["closed_loop_spheres"]["summary"])
+    assert spheres["closed_loop_spheres"]["summary"]["jaxnmpc/warm"]["max_violation"] <= 1e-3
     report = (tmp_path / "REPORT.md").read_text()
     assert "CasADi + IPOPT" in report and "Predictor update" in report and "acados" in report
+    assert "without the box" in report
     assert (tmp_path / "results" / "solvers.png").stat().st_size > 0
 
 

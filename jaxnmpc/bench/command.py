@@ -54,6 +54,13 @@ def _peers(config, problems, plan, cache_dir, base, log) -> dict:
     peers = {"jaxnmpc": base,
              "jaxnmpc_rti": own.make(config, problems, rti=True, log=log),
              "slsqp": slsqp.make(config, problems, log)}
+    return peers | _casadi_peers(config, problems, plan, cache_dir, log)
+
+
+def _casadi_peers(config, problems, plan, cache_dir, log) -> dict:
+    """The CasADi peers, whose model is built for the problems' live obstacles (a sphere-only
+    set gets its own)."""
+    peers = {}
     for key, make in (("ipopt", ipopt.make), ("sqp_qpoases", casadi_sqp.make_qpoases),
                       ("sqp_qrqp", casadi_sqp.make_qrqp)):
         peers[key] = make(config, problems, log)
@@ -109,6 +116,15 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
         sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
         res["compare"] = compare.compare(config, sets, list(peers.values()), plan["limits"], log)
         res["compare"]["amortised"] = own.amortised(config, harvested, plan["batches"], log)
+        # the same problems without their box, whose exact distance CasADi's symbolics expand
+        # into most of the model (docs/benchmarks.md): jaxnmpc's programs are the same shapes
+        spheres = {f"{k}_spheres": acados.sphere_only(v) for k, v in sets.items()}
+        log("[bench] the sphere-only problems: the CasADi peers built without a box")
+        shared = [peers[k] for k in ("jaxnmpc", "jaxnmpc_rti", "slsqp")]
+        casadi = _casadi_peers(config, spheres["closed_loop_spheres"], plan, cache_dir, log)
+        res["compare"]["spheres"] = compare.compare(config, spheres,
+                                                    shared + list(casadi.values()),
+                                                    plan["limits"], log)
         write_json(results_dir / "solvers.json", res["compare"])
     if "acados" in plan["sections"] and acados_python is not None:
         sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}

@@ -74,12 +74,13 @@ def summarise(runs: dict, cost: dict, viol: dict) -> dict:
 def compare(config, sets: dict[str, Problems], peers: list[Peer], limits: dict,
             log=print) -> dict:
     """Every peer on every problem set, cold and warm ("warm" only where the set is a sequence:
-    the closed-loop problems). limits: {peer key: most problems per set} for the slow peers."""
+    the closed-loop problems, `closed_loop*`). limits: {peer key: most problems per set} for
+    the slow peers."""
     out = {}
     for name, problems in sets.items():
         runs = {}
         for peer in peers:
-            for start in ("cold", "warm") if name == "closed_loop" else ("cold",):
+            for start in ("cold", "warm") if name.startswith("closed_loop") else ("cold",):
                 key = f"{peer.key}/{start}"
                 runs[key] = sweep(peer, problems, start == "warm", limits.get(peer.key))
                 t = np.asarray(runs[key]["times"])

@@ -34,10 +34,10 @@ def best_batched(c: dict) -> tuple[str, float] | None:
     return B, rows[B]["per_solve_s"]
 
 
-def ratios(c: dict) -> list[dict]:
+def ratios(c: dict, name: str = "closed_loop") -> list[dict]:
     """Each peer's median time per solve (closed-loop problems, warm) over jaxnmpc's at B = 1
     (warm), in RTI mode, and batched (best B)."""
-    s = c["closed_loop"]["summary"]
+    s = c[name]["summary"]
     own = s["jaxnmpc/warm"]["median_s"]
     rti = s.get("jaxnmpc_rti/warm", {}).get("median_s")
     best = best_batched(c)
@@ -101,7 +101,36 @@ def _compare(c: dict) -> list[str]:
     if best:
         lines += ["", f"Best batch: B = {best[0]}, {_ms(best[1])} ms per solve."]
     lines += ["", "![time per solve](results/solvers.png)", "", FATROP, ""]
+    if "spheres" in c:
+        lines += _spheres(c)
     return lines
+
+
+def _spheres(c: dict) -> list[str]:
+    """Section 1's problems without their box, the CasADi peers built without one."""
+    s = c["spheres"] | {"amortised": c.get("amortised")}
+    lines = ["### The same problems without the box", "",
+             "The box's exact distance (51 closed-form candidates per link, each differentiated "
+             "twice) is most of the CasADi model's expression graph; left out, the problems are "
+             "ones both sides express well. jaxnmpc solves them in the same compiled programs "
+             "(the box's slot masked); the CasADi peers are built for them.", ""]
+    for name, title in (("closed_loop_spheres", "closed-loop problems"),
+                        ("random_spheres", "random problems")):
+        if name in s:
+            lines += [f"#### {s[name]['problems']} {title}, sphere only", ""]
+            lines += _solver_table(s, name) + [""]
+    lines += ["Build time of the CasADi peers without the box:", "", "| solver | build s |",
+              "|---|---|"]
+    lines += [f"| {p['label']} | {p['build_s']:.1f} |" for k, p in s["peers"].items()
+              if not k.startswith(("jaxnmpc", "slsqp"))]
+    lines += ["", "Ratios without the box (closed-loop problems, warm; batched: the box set's "
+              "best B, the same program):", "", "| peer | median ms | / jaxnmpc B = 1 | "
+              "/ jaxnmpc RTI | / jaxnmpc batched |", "|---|---|---|---|---|"]
+    f = lambda x: "-" if x is None else f"{x:.3g}x"  # noqa: E731
+    for r in ratios(s, "closed_loop_spheres"):
+        lines.append(f"| {s['peers'][r['peer']]['label']} | {_ms(r['median_s'])} | "
+                     f"{f(r['over_B1'])} | {f(r['over_rti'])} | {f(r['over_batched'])} |")
+    return lines + [""]
 
 
 def acados_ratios(a: dict) -> dict:
