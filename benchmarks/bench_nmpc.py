@@ -62,7 +62,7 @@ def split(config, params, x0, desired, obstacles):
 
     def init(x0, d, o):
         return solver._iterate(config, params, problem(x0, d, o), scales,
-                               solver._start(config, scales, U, lam))
+                               solver._start(scales, U, lam))
 
     def iterate(x0, d, o, ctx):
         return solver._iterate(config, params, problem(x0, d, o), scales, ctx)

@@ -310,7 +310,7 @@ def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _S
                     status=_status(config, lin, step, scales, damping, penalty))
 
 
-def _start(config: NMPCConfig, scales: _Scales, U0, lam0) -> _Context:
+def _start(scales: _Scales, U0, lam0) -> _Context:
     """The loop's first context: at the warm start (moves U0 (Nc, 4), multipliers lam0
     (Np, 9)) with a zero step, no model yet (zeros, never used: `_iterate` accepts its first
     pass) and `iterations` -1, so that the first pass is the model and QP at U0 and counts
@@ -485,7 +485,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
                                 else (data, U0, lam0))  # what the iterations see
     scales = _scales(seen.config, dtype)
     body = functools.partial(_iterate, seen.config, seen.params, seen.problem, scales)
-    ctx = _loop(config, body, _start(seen.config, scales, seen_U0, seen_lam0))
+    ctx = _loop(config, body, _start(scales, seen_U0, seen_lam0))
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 

@@ -116,8 +116,8 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
         sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
         res["compare"] = compare.compare(config, sets, list(peers.values()), plan["limits"], log)
         res["compare"]["amortised"] = own.amortised(config, harvested, plan["batches"], log)
-        # the same problems without their box, whose exact distance CasADi's symbolics expand
-        # into most of the model (docs/benchmarks.md): jaxnmpc's programs are the same shapes
+        # the same problems without their box, whose exact distance is half of the CasADi
+        # model's graph (docs/benchmarks.md): jaxnmpc's programs are the same shapes
         spheres = {f"{k}_spheres": acados.sphere_only(v) for k, v in sets.items()}
         log("[bench] the sphere-only problems: the CasADi peers built without a box")
         shared = [peers[k] for k in ("jaxnmpc", "jaxnmpc_rti", "slsqp")]

@@ -111,7 +111,7 @@ def _spheres(c: dict) -> list[str]:
     s = c["spheres"] | {"amortised": c.get("amortised")}
     lines = ["### The same problems without the box", "",
              "The box's exact distance (51 closed-form candidates per link, each differentiated "
-             "twice) is most of the CasADi model's expression graph; left out, the problems are "
+             "twice) is half of the CasADi model's expression graph; left out, the problems are "
              "ones both sides express well. jaxnmpc solves them in the same compiled programs "
              "(the box's slot masked); the CasADi peers are built for them.", ""]
     for name, title in (("closed_loop_spheres", "closed-loop problems"),
