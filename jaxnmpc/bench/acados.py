@@ -129,8 +129,8 @@ def section(config, sets: dict[str, Problems], batches, exe: str, log=print) -> 
     sets at N_c = N_p: per solve, iterations, quality by the referee, builds."""
     cfg = config.replace(Nc=config.Np)
     sets = {name: sphere_only(p) for name, p in sets.items()}
-    runs = [{"set": name, "count": len(p), "warm": warm} for name, p in sets.items()
-            for warm in ((False, True) if name == "closed_loop" else (False,))]
+    runs = [{"set": name, "count": len(p), "warm": start == "warm"} for name, p in sets.items()
+            for start in compare.starts(name)]
     results = solve_in_worker(exe, {"Nc": int(cfg.Nc)}, sets, runs, log=log)
     first = next(iter(sets.values()))
     peers = [own.make(cfg, first, log=log), own.make(cfg, first, rti=True, log=log)]

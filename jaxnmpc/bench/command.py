@@ -57,14 +57,16 @@ def _peers(config, problems, plan, cache_dir, base, log) -> dict:
     return peers | _casadi_peers(config, problems, plan, cache_dir, log)
 
 
-def _casadi_peers(config, problems, plan, cache_dir, log) -> dict:
+def _casadi_peers(config, problems, plan, cache_dir, log, compiled: bool = True) -> dict:
     """The CasADi peers, whose model is built for the problems' live obstacles (a sphere-only
-    set gets its own)."""
+    set gets its own); compiled: the C-compiled SQP too, as the plan says."""
     peers = {}
     for key, make in (("ipopt", ipopt.make), ("sqp_qpoases", casadi_sqp.make_qpoases),
                       ("sqp_qrqp", casadi_sqp.make_qrqp)):
         peers[key] = make(config, problems, log)
         log(f"[bench] {key}: built in {peers[key].build_s:.1f} s")
+    if not compiled:
+        return peers
     if plan["compiled_c"] == "build" or casadi_sqp.compiled_is_cached(config, problems,
                                                                       cache_dir):
         peers["sqp_c"] = casadi_sqp.make_compiled(config, problems, log, cache_dir)
@@ -112,8 +114,8 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
                                 keep_problems=True)
         if {"compare", "loop"} & set(plan["sections"]):
             peers = _peers(config, harvested, plan, cache_dir, base, log)
-    if "compare" in plan["sections"]:
         sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
+    if "compare" in plan["sections"]:
         res["compare"] = compare.compare(config, sets, list(peers.values()), plan["limits"], log)
         res["compare"]["amortised"] = own.amortised(config, harvested, plan["batches"], log)
         # the same problems without their box, whose exact distance is half of the CasADi
@@ -121,13 +123,14 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
         spheres = {f"{k}_spheres": acados.sphere_only(v) for k, v in sets.items()}
         log("[bench] the sphere-only problems: the CasADi peers built without a box")
         shared = [peers[k] for k in ("jaxnmpc", "jaxnmpc_rti", "slsqp")]
-        casadi = _casadi_peers(config, spheres["closed_loop_spheres"], plan, cache_dir, log)
+        # (the interpreted ones: a second C build would add its minutes to every full run)
+        casadi = _casadi_peers(config, spheres["closed_loop_spheres"], plan, cache_dir, log,
+                               compiled=False)
         res["compare"]["spheres"] = compare.compare(config, spheres,
                                                     shared + list(casadi.values()),
                                                     plan["limits"], log)
         write_json(results_dir / "solvers.json", res["compare"])
     if "acados" in plan["sections"] and acados_python is not None:
-        sets = {"closed_loop": harvested, "random": random_problems(plan["random"])}
         res["acados"] = acados.section(config, sets, plan["batches"], acados_python, log)
         write_json(results_dir / "acados.json", res["acados"])
     if "loop" in plan["sections"]:

@@ -71,16 +71,21 @@ def summarise(runs: dict, cost: dict, viol: dict) -> dict:
     return out
 
 
+def starts(name: str) -> tuple[str, ...]:
+    """The starts a problem set is run from: warm only where it is a sequence (the closed-loop
+    problems, `closed_loop*`)."""
+    return ("cold", "warm") if name.startswith("closed_loop") else ("cold",)
+
+
 def compare(config, sets: dict[str, Problems], peers: list[Peer], limits: dict,
             log=print) -> dict:
-    """Every peer on every problem set, cold and warm ("warm" only where the set is a sequence:
-    the closed-loop problems, `closed_loop*`). limits: {peer key: most problems per set} for
-    the slow peers."""
+    """Every peer on every problem set, from each of its `starts`. limits: {peer key: most
+    problems per set} for the slow peers."""
     out = {}
     for name, problems in sets.items():
         runs = {}
         for peer in peers:
-            for start in ("cold", "warm") if name.startswith("closed_loop") else ("cold",):
+            for start in starts(name):
                 key = f"{peer.key}/{start}"
                 runs[key] = sweep(peer, problems, start == "warm", limits.get(peer.key))
                 t = np.asarray(runs[key]["times"])
