@@ -28,6 +28,9 @@ from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
 PLANT_SUBSTEPS = 4  # docs/model.md: 4e-7 m tip error over 20 s
+# what a checkpointed step keeps for its backward pass: the implicit solves' iterates (a few
+# hundred numbers per step), everything else recomputed
+REMAT_POLICY = jax.checkpoint_policies.save_only_these_names(solver.SOLUTION)
 
 
 class MeasurementNoise(NamedTuple):
@@ -229,7 +232,8 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
       measurement: noise and faults of the obstacle and target measurements (default: exact).
       plant_substeps: RK4 substeps of the plant per sampling period (static).
       remat: recompute each step in the backward pass (`jax.checkpoint`) instead of storing its
-        intermediates, so reverse-mode memory grows with the steps by the loop state only.
+        intermediates, so reverse-mode memory grows with the steps by the loop state and the
+        implicit solves' iterates only (`REMAT_POLICY`).
       oracle: the controller sees the objects' true future positions, not its predictions
         (static; `jaxnmpc.oracle`).
     """
@@ -240,7 +244,7 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
         return _advance(scenario, params, plant, meas, None, state, k, plant_substeps, oracle)
 
     init = initial_state(scenario, config, params, key, predictor_config)
-    return jax.lax.scan(jax.checkpoint(step) if remat else step, init,
+    return jax.lax.scan(jax.checkpoint(step, policy=REMAT_POLICY) if remat else step, init,
                         jnp.arange(scenario.steps))[1]
 
 

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from jaxnmpc import nmpc, qp
 from jaxnmpc._pytree import all_finite
@@ -73,6 +74,9 @@ PENALTY_MAX = 1e4  # its cap, relative to the first price (an infeasible QP keep
 SNAP = 1e-5  # voltages this close to a bound (in half voltage ranges) are put on it
 SINGULAR_KKT = 1e-6  # Levenberg term of a singular implicit-derivative system, relative
 ACTIVE_MULTIPLIER = 1e-6  # a constraint counts as active for the derivative above this [scaled]
+# the name of an implicit solve's final iterate for `jax.checkpoint` policies: the derivative
+# treats it as a constant, so a caller that saves it never runs the iterations again backward
+SOLUTION = "nmpc_solution"
 
 
 class Problem(NamedTuple):
@@ -486,6 +490,8 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     scales = _scales(seen.config, dtype)
     body = functools.partial(_iterate, seen.config, seen.params, seen.problem, scales)
     ctx = _loop(config, body, _start(scales, seen_U0, seen_lam0))
+    if implicit:  # a constant of the derivative: a checkpointed caller saves it, never solves twice
+        ctx = jax.tree.map(lambda x: checkpoint_name(x, SOLUTION), ctx)
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 
