@@ -38,11 +38,17 @@ def check(name: str, value, *, shape=None, positive=False, nonnegative=False, fi
 
 
 def as_array(value):
-    """Lists, tuples, NumPy arrays and Python numbers become float arrays; the rest is unchanged."""
+    """Lists, tuples, NumPy arrays and Python numbers become float arrays, and a weakly typed JAX
+    array (`jnp.asarray(1.0)`) a strongly typed one of its dtype: a weak type is part of a
+    compiled program's signature, so `Q=2.0` and `Q=jnp.asarray(2.0)` would otherwise compile
+    twice. The rest (tracers among it) is unchanged."""
+    import jax
     import jax.numpy as jnp
 
     if isinstance(value, (list, tuple, float, int, np.ndarray)) and not isinstance(value, bool):
         return jnp.asarray(value, dtype=jnp.result_type(float))
+    if isinstance(value, jax.Array) and not isinstance(value, jax.core.Tracer) and value.weak_type:
+        return jnp.asarray(value, value.dtype)
     return value
 
 

@@ -111,7 +111,9 @@ def test_faulty_measurements(sim, name):
 def test_other_weights_and_scenes_of_the_same_shapes_do_not_recompile(sim):
     key = jax.random.PRNGKey(0)
     size = compiled_programs(sim)
-    sim(scenarios.rectangle(duration=LINE_DURATION), nmpc.NMPCConfig.soft_only(Q=3.0, R=0.2), key,
+    # Q a weakly typed array where the preset's is a strong one (`_validate.as_array`)
+    sim(scenarios.rectangle(duration=LINE_DURATION),
+        nmpc.NMPCConfig.soft_only(Q=jnp.asarray(3.0), R=0.2), key,
         closed_loop.MeasurementNoise(noise=0.01))
     sim(line_scene(0.2), nmpc.NMPCConfig.soft_only(d_safe=0.05, clearance_constraint=1.0), key,
         CLEAN)

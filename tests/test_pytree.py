@@ -36,6 +36,11 @@ def test_declared_kinds_split_the_tree():
     assert jax.tree.structure(k.replace(horizon=4)) != treedef
     assert jax.tree.structure(k.replace(gain=2.0)) == treedef
     assert isinstance(k.gain, jax.Array) and k.bounds.shape == (2,)
+    # a weakly typed array is made strong: its weak type would be a second program's signature
+    weak = jnp.asarray(2.0)
+    assert weak.weak_type and not k.replace(gain=weak).gain.weak_type
+    assert jax.tree.map(jax.typeof, k.replace(gain=weak)) == jax.tree.map(jax.typeof,
+                                                                          k.replace(gain=2.0))
 
 
 @pytest.mark.parametrize("change, message", [

@@ -14,7 +14,14 @@ from jaxnmpc.scenarios import random_problem as instance  # shared with the benc
 TIGHT = dict(qd_min=(-0.05, -0.05, -0.3, -0.3), qd_max=(0.05, 0.05, 0.3, 0.3))
 
 # jitted once: called eagerly, every solve would compile its SQP loop again (~10 s each)
-_solve = jax.jit(solver.solve)
+_jit_solve = jax.jit(solver.solve)
+
+
+def _solve(config, params, x0, desired, obstacles, warm=None):
+    """`solver.solve` with the warm start always given (a cold one as the `initial_guess` that
+    `solve` takes without one): one compiled program serves cold and warm solves."""
+    warm = solver.initial_guess(config, x0.dtype) if warm is None else warm
+    return _jit_solve(config, params, x0, desired, obstacles, warm)
 _predict = jax.jit(nmpc.predict)
 
 
@@ -98,9 +105,9 @@ def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_s
     res = batched_solve(config, P, *batch(problems))
     for i, p in enumerate(problems[:3]):
         np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
-    size = compiled_programs(single)
+    size = compiled_programs(_jit_solve)
     single(nmpc.NMPCConfig.soft_only(Q=2.0, R=0.3), P, *problems[0])
-    assert compiled_programs(single) == size
+    assert compiled_programs(_jit_solve) == size
 
 
 def test_non_finite_input_gives_warm_start_and_flag(single_solve):
@@ -216,9 +223,7 @@ def test_a_padded_problem_solves_as_its_own(single_solve):
         hold = lambda a: jnp.concatenate([a, a[-1:]])  # noqa: E731
         o6 = geometry.Obstacles.over_horizon(hold(o.spheres.center), hold(o.spheres.radius),
                                              o.sphere_mask, o.boxes, o.box_mask)
-        # the cold start given as a warm one: one compiled signature for both solves
-        own = single_solve(config, P, x0, d, o, solver.initial_guess(config))
-        pad = single_solve(padded, P, x0, hold(d), o6, solver.initial_guess(padded))
+        own, pad = single_solve(config, P, x0, d, o), single_solve(padded, P, x0, hold(d), o6)
         for _ in range(2):  # cold, then warm from each one's own result
             np.testing.assert_allclose(pad.U[:2], own.U, rtol=0, atol=1e-9)
             np.testing.assert_allclose(pad.cost, own.cost, rtol=1e-12)
