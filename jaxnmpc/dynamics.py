@@ -59,14 +59,15 @@ def _model(params: ArmParams) -> _Model:
     )
 
 
-def _trig(q2, q3, q4):
+def _trig(q2, q3, q4, cos=jnp.cos, sin=jnp.sin):
     """cos and sin of q3, q4, q3 + q4 and of the absolute link angles q2, q2+q3, q2+q3+q4.
 
-    Three sin/cos pairs are evaluated; the sums follow by the addition formulas.
+    Three sin/cos pairs are evaluated; the sums follow by the addition formulas. (`cos`, `sin`:
+    another library's, for the same formulas in its symbols: bench/casadi_reference.py.)
     """
-    c2, s2 = jnp.cos(q2), jnp.sin(q2)
-    c3, s3 = jnp.cos(q3), jnp.sin(q3)
-    c4, s4 = jnp.cos(q4), jnp.sin(q4)
+    c2, s2 = cos(q2), sin(q2)
+    c3, s3 = cos(q3), sin(q3)
+    c4, s4 = cos(q4), sin(q4)
     c34, s34 = c3 * c4 - s3 * s4, s3 * c4 + c3 * s4
     c23, s23 = c2 * c3 - s2 * s3, s2 * c3 + c2 * s3
     c234, s234 = c23 * c4 - s23 * s4, s23 * c4 + c23 * s4
@@ -84,8 +85,8 @@ class _Terms(NamedTuple):
     G: tuple  # G2, G3, G4 (G1 = 0)
 
 
-def _terms(model: _Model, q2, q3, q4) -> _Terms:
-    (c3, s3, c4, s4, c34, s34), (ca, cb, cc), (sa, sb, sc) = _trig(q2, q3, q4)
+def _terms(model: _Model, q2, q3, q4, cos=jnp.cos, sin=jnp.sin) -> _Terms:
+    (c3, s3, c4, s4, c34, s34), (ca, cb, cc), (sa, sb, sc) = _trig(q2, q3, q4, cos, sin)
     l2, l3, l4 = model.l
     m2, m3, m4 = model.m
     r1 = l2 * ca

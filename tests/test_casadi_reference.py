@@ -14,9 +14,11 @@ from jaxnmpc.scenarios import random_problem
 P = ArmParams.paper()
 
 
-def test_lagrangian_dynamics_match_the_closed_form():
-    """CasADi derives M, C and G from the rods' kinetic energy by AD: a second derivation."""
-    f = casadi_reference.state_derivative(P)
+@pytest.mark.parametrize("kind", list(casadi_reference.DYNAMICS))
+def test_casadi_dynamics_match_the_jax_model(kind):
+    """"lagrangian": CasADi derives M, C and G from the rods' kinetic energy by AD, a second
+    derivation; "closed_form": dynamics.py's terms on CasADi symbols, the peers' model."""
+    f = casadi_reference.DYNAMICS[kind](P)
     r = np.random.default_rng(0)
     for _ in range(5):
         x, V = r.normal(size=8) * np.r_[np.ones(4), 0.5 * np.ones(4)], r.normal(size=4) * 10

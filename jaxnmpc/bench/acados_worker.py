@@ -7,7 +7,7 @@ OCP and solves a file of problems, timing each solve.
 The OCP is what an acados user writes for this plant (docs/benchmarks.md): multiple shooting
 over N = N_p = N_c stages (acados does not block moves), the state x = (q, qd) and, when moves
 are weighted, the previous voltage; the dynamics are acados's RK4 (ERK) of
-`casadi_reference`'s Lagrangian model over T (or, with the previous voltage, the same RK4 as a
+`casadi_reference`'s closed-form model over T (or, with the previous voltage, the same RK4 as a
 discrete map); an external cost on each stage's state (eq. (5): the normalised
 tracking and avoidance terms, from `casadi_reference.tip_terms`) with its exact Hessian but
 not the dynamics' second derivatives; the voltage box (7) as input bounds; the velocity box (8)
@@ -61,7 +61,7 @@ class Stage(NamedTuple):
     x: object  # (8,) or (12,) state: q, qd and, when moves are weighted, the previous voltage
     u: object  # (4,) voltages [V]
     p: object  # (P,) the stage's parameters (`stage_parameters`)
-    rate: object  # dx/dt of (q, qd), the Lagrangian model's
+    rate: object  # dx/dt of (q, qd), the closed-form model's
     next_x: object  # the discrete dynamics: the state after T
     cost: object  # the stage's share of eq. (5)
     terminal_cost: object  # the last stage's (no move)
@@ -74,7 +74,7 @@ P = 10  # per stage: desired tip (3), sphere centre (3) and radius, the weights 
 
 def stage(config, params) -> Stage:
     """Eq. (5) on each stage's state (the stage after j moves meets desired[j - 1]), from
-    `casadi_reference`'s model: its RK4 of the Lagrangian dynamics, distances and normalisation."""
+    `casadi_reference`'s model: its RK4 of the closed-form dynamics, distances and normalisation."""
     import casadi as ca
 
     from jaxnmpc.bench import casadi_reference as ref
@@ -93,7 +93,7 @@ def stage(config, params) -> Stage:
     if moves:
         du = (u - u_prev) / ref.voltage_scale(config)
         cost = cost + w_move * ca.dot(du, du)
-    f = ref.state_derivative(params)
+    f = ref.closed_form_state_derivative(params)
     next_x = ca.vertcat(ref.rk4(f, x, u, c["T"], config.substeps), u if moves else empty)
     return Stage(ca.vertcat(x, u_prev), u, p, f(x, u), next_x, cost, terminal, do, moves)
 

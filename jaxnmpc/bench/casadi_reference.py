@@ -1,10 +1,11 @@
 """The NMPC problem of `nmpc.py` written a second time, in CasADi symbolics, for the peers of
 `jaxnmpc bench` (IPOPT, CasADi's SQP, the same compiled to C).
 
-It is what a CasADi user would write, and an independent check of the JAX model: the dynamics
-are not the closed-form terms of `dynamics.py` but the Lagrangian, derived here by CasADi's
-algorithmic differentiation from the kinetic energy of the thin rods (docs/model.md):
-M = d^2 T / d qd^2 and C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq. The geometry is
+It is what a CasADi user would write, and an independent check of the JAX model: besides the
+closed-form terms of `dynamics.py` in CasADi symbols (the peers' model, for speed), the dynamics
+are derived a second time from the Lagrangian, by CasADi's algorithmic differentiation of the
+kinetic energy of the thin rods (docs/model.md): M = d^2 T / d qd^2 and
+C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq; the tests hold the two to each other. The geometry is
 `geometry.py`'s loop-free capsule-box distance (closed-form candidates) written once more.
 Cost (5), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
 bound as constraints, with exact first and second derivatives. Needs `pip install casadi` (the
@@ -64,6 +65,37 @@ def state_derivative(p: ArmParams) -> ca.Function:
     rhs = KT * V / (Ra * r) - (Bm + KE * KT / Ra) * qd / r**2 - friction
     qdd = ca.solve(M, rhs - h)
     return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd)])
+
+
+def closed_form_state_derivative(p: ArmParams) -> ca.Function:
+    """f(x, V) -> dx/dt for x = (q, qd), from `dynamics.py`'s closed-form terms evaluated on
+    CasADi symbols: the model a CasADi expert writes for speed, 308 SX nodes against the
+    Lagrangian's 1550 (its cost Hessian over the horizon: 5x fewer nodes, docs/benchmarks.md).
+    `state_derivative` stays the independent derivation that the tests hold it to."""
+    from jaxnmpc import dynamics
+
+    q, qd, V = ca.SX.sym("q", 4), ca.SX.sym("qd", 4), ca.SX.sym("V", 4)
+    m = _np_tree(dynamics._model(p))
+    r, reflected = _np(p.gear), _np(p.J_m) / _np(p.gear) ** 2
+    t = dynamics._terms(m, q[1], q[2], q[3], cos=ca.cos, sin=ca.sin)
+    h = dynamics._bias(t, [qd[i] for i in range(4)])
+    Ra, KE, KT, Bm = _np(p.R_a), _np(p.K_E), _np(p.K_T), _np(p.B_m)
+    friction = _np(p.viscous) * qd + _np(p.coulomb) * ca.tanh(qd / float(p.coulomb_speed))
+    rhs = KT * V / (Ra * r) - (Bm + KE * KT / Ra) * qd / r**2 - friction
+    p22, p23, p24, p33, p34, p44 = t.P  # joint 1 decoupled: M(1, j) = 0 for j > 1
+    P = (p22 + reflected[1], p23, p24, p33 + reflected[2], p34, p44 + reflected[3])
+    qdd1 = (rhs[0] - h[0]) / (t.m11 + reflected[0])
+    qdd = dynamics._sym_solve(P, tuple(rhs[i] - h[i] for i in range(1, 4)))
+    return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd1, *qdd)])
+
+
+def _np_tree(tree):
+    import jax
+
+    return jax.tree.map(float, tree)
+
+
+DYNAMICS = {"closed_form": closed_form_state_derivative, "lagrangian": state_derivative}
 
 
 def rk4(f: ca.Function, x, V, dt, substeps: int):
@@ -214,11 +246,12 @@ def tip_terms(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Funct
                        [ca.sqrt(ca.dot(e, e) + eps**2) - eps, do])
 
 
-def stage(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
+def stage(config: NMPCConfig, params: ArmParams, S: int, K: int,
+          dynamics: str = "closed_form") -> ca.Function:
     """One horizon step as an SX function: (x (8,), V (4,), desired (3,), sphere centres (3 S,),
     radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,) row-major) ->
-    (next state (8,), D_p, smooth D_o)."""
-    f = state_derivative(params)
+    (next state (8,), D_p, smooth D_o). dynamics: a key of DYNAMICS."""
+    f = DYNAMICS[dynamics](params)
     terms = tip_terms(config, params, S, K)
     x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
@@ -242,12 +275,14 @@ def voltage_scale(config: NMPCConfig) -> np.ndarray:
     return 0.5 * (_np(config.v_max) - _np(config.v_min))
 
 
-def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX) -> Model:
+def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX,
+          dynamics: str = "closed_form") -> Model:
     """Cost, constraints and bounds of `nmpc.py`'s problem. sym: ca.SX inlines every step into
     one expression graph; ca.MX calls the SX `stage` function once per step, so that derivatives
-    (and generated C) are made per step and shared across the horizon."""
+    (and generated C) are made per step and shared across the horizon. dynamics: the peers'
+    closed-form ODE, or "lagrangian", the independent derivation (DYNAMICS)."""
     Np, Nc = config.Np, config.Nc
-    step = stage(config, params, S, K)
+    step = stage(config, params, S, K, dynamics)
     U = sym.sym("U", 4 * Nc)
     x0, des = sym.sym("x0", 8), sym.sym("desired", 3 * Np)
     sph, rad = sym.sym("spheres", 3 * Np * S), sym.sym("radius", S)

@@ -14,13 +14,13 @@ from jaxnmpc.output import write_json
 
 SECTIONS = ("compare", "acados", "loop", "throughput", "predictor", "growth", "scaleout")
 PEERS = ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases", "sqp_qrqp", "sqp_c")
-# The interpreted CasADi peers take about a second per solve here (the exact Hessian of the
-# expanded model): they run on the first problems of each set only.
+# The interpreted CasADi peers take 0.03-0.4 s per solve here (the exact Hessian of the
+# expanded model, docs/benchmarks.md): they run on the first problems of each set only.
 SLOW = {"ipopt": 20, "sqp_qpoases": 10, "sqp_qrqp": 10}
 # quick: one batch size, few problems, the slow peers on a handful, the C build only when it is
 # cached, and the sections that only recompile at other sizes left out (acados's two C builds
 # take minutes: `--sections acados` runs them)
-QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 3 for k in SLOW},
+QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 10 for k in SLOW},
              compiled_c="cached", loop_peers=(), loop_duration=60.0,
              windows=(25, 100), iterations=(2,), sections=("compare", "predictor"))
 # full: within 15 minutes on this shared 2-core machine, so the sizes that only recompile
@@ -118,8 +118,8 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
     if "compare" in plan["sections"]:
         res["compare"] = compare.compare(config, sets, list(peers.values()), plan["limits"], log)
         res["compare"]["amortised"] = own.amortised(config, harvested, plan["batches"], log)
-        # the same problems without their box, whose exact distance is half of the CasADi
-        # model's graph (docs/benchmarks.md): jaxnmpc's programs are the same shapes
+        # the same problems without their box, whose exact distance is five sixths of the
+        # CasADi model's Hessian (docs/benchmarks.md): jaxnmpc's programs are the same shapes
         spheres = {f"{k}_spheres": acados.sphere_only(v) for k, v in sets.items()}
         log("[bench] the sphere-only problems: the CasADi peers built without a box")
         shared = [peers[k] for k in ("jaxnmpc", "jaxnmpc_rti", "slsqp")]

@@ -111,7 +111,7 @@ def _spheres(c: dict) -> list[str]:
     s = c["spheres"] | {"amortised": c.get("amortised")}
     lines = ["### The same problems without the box", "",
              "The box's exact distance (51 closed-form candidates per link, each differentiated "
-             "twice) is half of the CasADi model's expression graph; left out, the problems are "
+             "twice) is five sixths of the CasADi model's Hessian; left out, the problems are "
              "ones both sides express well. jaxnmpc solves them in the same compiled programs "
              "(the box's slot masked); the CasADi peers are built for them.", ""]
     for name, title in (("closed_loop_spheres", "closed-loop problems"),
@@ -153,7 +153,7 @@ def _acados(a: dict) -> list[str]:
              f"N_c = N_p = {a['Np']} (acados does not block moves), the sphere-only versions of "
              "section 1's problems (the box left out on both sides: its exact distance is 51 "
              "candidates, which acados's generated C would carry at every stage). acados: "
-             "multiple shooting, acados's RK4 (ERK, 4 stages) of CasADi's Lagrangian model, the "
+             "multiple shooting, acados's RK4 (ERK, 4 stages) of the closed-form ODE, the "
              "external cost's exact Hessian (projected to positive definite) without the "
              "dynamics' second derivatives, the voltage box as input bounds, the velocity box "
              "and the clearance bound soft with an exact l1 penalty, full-condensing HPIPM, "
