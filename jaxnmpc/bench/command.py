@@ -20,7 +20,7 @@ SLOW = {"ipopt": 20, "sqp_qpoases": 10, "sqp_qrqp": 10}
 # quick: one batch size, few problems, the slow peers on a handful, the C build only when it is
 # cached, and the sections that only recompile at other sizes left out (acados's two C builds
 # take minutes: `--sections acados` runs them)
-QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 10 for k in SLOW},
+QUICK = dict(problems=20, random=10, batches=(1, 64), limits={k: 5 for k in SLOW},
              compiled_c="cached", loop_peers=(), loop_duration=60.0,
              windows=(25, 100), iterations=(2,), sections=("compare", "predictor"))
 # full: within 15 minutes on this shared 2-core machine, so the sizes that only recompile
