@@ -59,15 +59,27 @@ def _model(params: ArmParams) -> _Model:
     )
 
 
-def _trig(q2, q3, q4, cos=jnp.cos, sin=jnp.sin):
+class Math(NamedTuple):
+    """The few functions the closed-form model calls besides arithmetic: JAX's by default,
+    another library's to build the same formulas in its symbols (bench/casadi_reference.py)."""
+
+    cos: object
+    sin: object
+    tanh: object
+    stack: object  # a sequence of scalars -> a vector
+
+
+JAX_MATH = Math(jnp.cos, jnp.sin, jnp.tanh, jnp.stack)
+
+
+def _trig(q2, q3, q4, math: Math = JAX_MATH):
     """cos and sin of q3, q4, q3 + q4 and of the absolute link angles q2, q2+q3, q2+q3+q4.
 
-    Three sin/cos pairs are evaluated; the sums follow by the addition formulas. (`cos`, `sin`:
-    another library's, for the same formulas in its symbols: bench/casadi_reference.py.)
+    Three sin/cos pairs are evaluated; the sums follow by the addition formulas.
     """
-    c2, s2 = cos(q2), sin(q2)
-    c3, s3 = cos(q3), sin(q3)
-    c4, s4 = cos(q4), sin(q4)
+    c2, s2 = math.cos(q2), math.sin(q2)
+    c3, s3 = math.cos(q3), math.sin(q3)
+    c4, s4 = math.cos(q4), math.sin(q4)
     c34, s34 = c3 * c4 - s3 * s4, s3 * c4 + c3 * s4
     c23, s23 = c2 * c3 - s2 * s3, s2 * c3 + c2 * s3
     c234, s234 = c23 * c4 - s23 * s4, s23 * c4 + c23 * s4
@@ -85,8 +97,8 @@ class _Terms(NamedTuple):
     G: tuple  # G2, G3, G4 (G1 = 0)
 
 
-def _terms(model: _Model, q2, q3, q4, cos=jnp.cos, sin=jnp.sin) -> _Terms:
-    (c3, s3, c4, s4, c34, s34), (ca, cb, cc), (sa, sb, sc) = _trig(q2, q3, q4, cos, sin)
+def _terms(model: _Model, q2, q3, q4, math: Math = JAX_MATH) -> _Terms:
+    (c3, s3, c4, s4, c34, s34), (ca, cb, cc), (sa, sb, sc) = _trig(q2, q3, q4, math)
     l2, l3, l4 = model.l
     m2, m3, m4 = model.m
     r1 = l2 * ca
@@ -208,9 +220,9 @@ def bias_forces(params: ArmParams, q: jax.Array, qd: jax.Array) -> jax.Array:
     return jnp.stack(_bias(_terms_of(params, q), qd))
 
 
-def friction(params: ArmParams, qd: jax.Array) -> jax.Array:
+def friction(params: ArmParams, qd: jax.Array, math: Math = JAX_MATH) -> jax.Array:
     """Joint friction D(qd), (4,) [N m]: viscous plus tanh-smoothed Coulomb."""
-    return params.viscous * qd + params.coulomb * jnp.tanh(qd / params.coulomb_speed)
+    return params.viscous * qd + params.coulomb * math.tanh(qd / params.coulomb_speed)
 
 
 def effective_inertia(params: ArmParams, q: jax.Array) -> jax.Array:
@@ -230,20 +242,22 @@ def joint_acceleration(params: ArmParams, q, qd, V) -> jax.Array:
     return _acceleration(params, _model(params), q, qd, V)
 
 
-def _acceleration(params: ArmParams, model: _Model, q, qd, V) -> jax.Array:
+def _acceleration(params: ArmParams, model: _Model, q, qd, V, math: Math = JAX_MATH):
+    """(4,) joint accelerations (`joint_acceleration`) from the model's constants; with another
+    `math` and numeric params, the same formulas in that library's symbols."""
     r = params.gear
     reflected = params.J_m / r**2
-    t = _terms(model, q[1], q[2], q[3])
+    t = _terms(model, q[1], q[2], q[3], math)
     h = _bias(t, qd)
     rhs = (params.K_T * V / (params.R_a * r)
            - (params.B_m + params.K_E * params.K_T / params.R_a) * qd / r**2
-           - friction(params, qd))
+           - friction(params, qd, math))
     # M + J_m / r^2 keeps M's block structure: M(1, j) = 0 for j > 1.
     p22, p23, p24, p33, p34, p44 = t.P
     P = (p22 + reflected[1], p23, p24, p33 + reflected[2], p34, p44 + reflected[3])
     x1 = (rhs[0] - h[0]) / (t.m11 + reflected[0])
     x2, x3, x4 = _sym_solve(P, (rhs[1] - h[1], rhs[2] - h[2], rhs[3] - h[3]))
-    return jnp.stack([x1, x2, x3, x4])
+    return math.stack([x1, x2, x3, x4])
 
 
 def state_derivative(params: ArmParams, x: jax.Array, V: jax.Array) -> jax.Array:

@@ -22,6 +22,8 @@ def _solve(config, params, x0, desired, obstacles, warm=None):
     `solve` takes without one): one compiled program serves cold and warm solves."""
     warm = solver.initial_guess(config, x0.dtype) if warm is None else warm
     return _jit_solve(config, params, x0, desired, obstacles, warm)
+
+
 _predict = jax.jit(nmpc.predict)
 
 

@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 import casadi as ca
+import jax
 import numpy as np
 
+from jaxnmpc import dynamics
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -67,32 +69,19 @@ def state_derivative(p: ArmParams) -> ca.Function:
     return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd)])
 
 
+# the functions dynamics.py's closed form calls besides arithmetic, in CasADi's symbols
+CASADI_MATH = dynamics.Math(ca.cos, ca.sin, ca.tanh, lambda xs: ca.vertcat(*xs))
+
+
 def closed_form_state_derivative(p: ArmParams) -> ca.Function:
-    """f(x, V) -> dx/dt for x = (q, qd), from `dynamics.py`'s closed-form terms evaluated on
+    """f(x, V) -> dx/dt for x = (q, qd): `dynamics.py`'s closed-form model itself, evaluated on
     CasADi symbols: the model a CasADi expert writes for speed, 308 SX nodes against the
     Lagrangian's 1550 (its cost Hessian over the horizon: 5x fewer nodes, docs/benchmarks.md).
     `state_derivative` stays the independent derivation that the tests hold it to."""
-    from jaxnmpc import dynamics
-
     q, qd, V = ca.SX.sym("q", 4), ca.SX.sym("qd", 4), ca.SX.sym("V", 4)
-    m = _np_tree(dynamics._model(p))
-    r, reflected = _np(p.gear), _np(p.J_m) / _np(p.gear) ** 2
-    t = dynamics._terms(m, q[1], q[2], q[3], cos=ca.cos, sin=ca.sin)
-    h = dynamics._bias(t, [qd[i] for i in range(4)])
-    Ra, KE, KT, Bm = _np(p.R_a), _np(p.K_E), _np(p.K_T), _np(p.B_m)
-    friction = _np(p.viscous) * qd + _np(p.coulomb) * ca.tanh(qd / float(p.coulomb_speed))
-    rhs = KT * V / (Ra * r) - (Bm + KE * KT / Ra) * qd / r**2 - friction
-    p22, p23, p24, p33, p34, p44 = t.P  # joint 1 decoupled: M(1, j) = 0 for j > 1
-    P = (p22 + reflected[1], p23, p24, p33 + reflected[2], p34, p44 + reflected[3])
-    qdd1 = (rhs[0] - h[0]) / (t.m11 + reflected[0])
-    qdd = dynamics._sym_solve(P, tuple(rhs[i] - h[i] for i in range(1, 4)))
-    return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd1, *qdd)])
-
-
-def _np_tree(tree):
-    import jax
-
-    return jax.tree.map(float, tree)
+    numbers = jax.tree.map(np.asarray, p)  # NumPy, not JAX, beside CasADi's symbols
+    qdd = dynamics._acceleration(numbers, dynamics._model(numbers), q, qd, V, CASADI_MATH)
+    return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd)])
 
 
 DYNAMICS = {"closed_form": closed_form_state_derivative, "lagrangian": state_derivative}
