@@ -11,6 +11,7 @@ Run: python benchmarks/bench_qp.py [--problems 256]
 from __future__ import annotations
 
 import argparse
+import functools
 from typing import NamedTuple
 
 import jax
@@ -112,9 +113,9 @@ def main(argv=None):
     iterations = nmpc.NMPCConfig.paper().qp_iterations
     f64 = [jnp.asarray(qps[k]) for k in FIELDS]
     reference = jax.jit(jax.vmap(lambda *a: qp.solve(*a, REFERENCE_ITERATIONS)))(*f64).x
-    ip = lambda *a: qp.solve(*a, iterations).x  # noqa: E731
-    methods = {f"interior point, {iterations} iterations": ip}
-    methods.update({f"ADMM, {k} iterations": (lambda k: lambda *a: admm(*a, k))(k)
+    methods = {f"interior point, {iterations} iterations":
+               functools.partial(lambda *a, k: qp.solve(*a, k).x, k=iterations)}
+    methods.update({f"ADMM, {k} iterations": functools.partial(admm, iterations=k)
                     for k in ADMM_ITERATIONS})
     print(f"{2 * args.problems} QPs (n = 8, m = 45); error of the step against the "
           f"interior point at {REFERENCE_ITERATIONS} iterations, float64, half voltage ranges")
