@@ -89,12 +89,8 @@ def capture(B: int) -> dict:
     def at(x0, desired, obstacles, U, lam):
         lin = solver._linearise(config, params, U, solver.Problem(x0, desired, obstacles),
                                 scales, lam)
-        u = U.reshape(-1)
-        ridge = solver.RIDGE * jnp.max(jnp.diag(lin.hess)) * jnp.eye(u.size, dtype=dtype)
-        return dict(H=lin.hess + ridge, g=lin.grad,
-                    G=lin.jac_c, h=-lin.c, lo=(scales.lo.reshape(-1) - u) / scales.voltage,
-                    hi=(scales.hi.reshape(-1) - u) / scales.voltage,
-                    nu=jnp.broadcast_to(scales.penalty / scales.constraint, lin.c.shape))
+        return dict(zip(FIELDS, solver.qp_data(U, lin, scales, 0.0, scales.penalty),
+                        strict=True))
 
     at = jax.jit(jax.vmap(at))
     cold = at(x0, desired, obstacles, jnp.zeros_like(result.U),

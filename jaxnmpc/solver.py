@@ -181,8 +181,8 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
 
 def clearance_hessian(config: NMPCConfig, params: ArmParams, states, problem: Problem):
     """(Np, 4, 4) the Hessian of the soft clearance D_o in the joints at each predicted state
-    (states (Np, 8)), forward over forward: 80% of a linearisation's time in a batch, and still
-    the cheapest way measured (docs/nmpc.md)."""
+    (states (Np, 8)), forward over forward: half or more of a linearisation's time in a batch,
+    and still the cheapest way measured (docs/nmpc.md)."""
     return jax.vmap(lambda q, j: jax.jacfwd(jax.jacfwd(lambda q: soft_clearance(
         params, q, nmpc.obstacles_at(problem.obstacles, j), config.clearance_temperature)))(q))(
         states[:, :4], jnp.arange(config.Np))
@@ -237,16 +237,23 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
                           grad=grad, hess=0.5 * (hess + hess.T), jac_c=d_c.reshape(n, -1).T)
 
 
+def qp_data(U, lin: _Linearisation, scales: _Scales, damping, penalty) -> tuple:
+    """The arguments (H, g, G, h, lo, hi, nu) of `qp.solve` for the SQP step at U (Nc, 4):
+    the model under Levenberg `damping` and a ridge, the linearised constraints elastic at the
+    l1 `penalty`, the box (7) as bounds on the step, all in scaled voltages."""
+    u = U.reshape(-1)
+    diag = jnp.diag(lin.hess)
+    H = lin.hess + jnp.diag(damping * diag + RIDGE * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
+    return (H, lin.grad, lin.jac_c, -lin.c, (scales.lo.reshape(-1) - u) / scales.voltage,
+            (scales.hi.reshape(-1) - u) / scales.voltage, penalty / scales.constraint)
+
+
 def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, damping,
               penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
-    u = U.reshape(-1)
-    diag = jnp.diag(lin.hess)
-    H = lin.hess + jnp.diag(damping * diag + RIDGE * jnp.max(diag) + jnp.finfo(u.dtype).tiny)
-    sol = qp.solve(H, lin.grad, lin.jac_c, -lin.c, (scales.lo.reshape(-1) - u) / scales.voltage,
-                   (scales.hi.reshape(-1) - u) / scales.voltage, penalty / scales.constraint,
-                   config.qp_iterations, *_kept(config))
+    sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
+                   *_kept(config))
     model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
     decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad
