@@ -185,8 +185,11 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
     """
     # rows of G to unit length and the objective to unit size: the interior-point measure then
     # weighs every constraint alike whatever its units (rad/s, m)
-    norm = jnp.sqrt(jnp.sum(G * G, axis=1))
-    norm = jnp.where(norm > 0, norm, 1.0)
+    # a zero row (a disabled constraint reads as a constant) keeps norm 1, and by the double
+    # `where` a finite reverse-mode derivative: sqrt's at 0 is infinite, times a zero cotangent NaN
+    sq = jnp.sum(G * G, axis=1)
+    nonzero = sq > 0
+    norm = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 1.0)
     scale = 1.0 / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(jnp.diag(H))), jnp.max(jnp.abs(g))),
                               jnp.finfo(g.dtype).tiny)
     P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,

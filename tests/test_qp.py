@@ -88,3 +88,35 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
         fd = (float(value(plus)) - float(value(minus))) / (2 * h)
         np.testing.assert_allclose(float(np.sum(c * v)), fd, rtol=1e-3, atol=1e-6 * largest,
                                    err_msg=name)
+
+
+def test_reverse_mode_is_finite_with_a_zero_row():
+    """A constraint that does not depend on x (a disabled clearance bound reads -1 whatever U
+    is) gives G a zero row. Its normalisation took sqrt at 0, whose derivative is infinite:
+    reverse mode through the QP was NaN. Now finite, and equal to central differences along
+    random directions of g and of G's other rows (a perturbed zero row is normalised to unit
+    length: no difference is smooth there)."""
+    from pathlib import Path
+
+    import jax.numpy as jnp
+
+    data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
+    H, g, G, h, lo, hi, nu = (jnp.asarray(data[k]) for k in ("H", "g", "G", "h", "lo", "hi",
+                                                             "nu"))
+    G = G.at[3].set(0.0)
+    h = h.at[3].set(1.0)  # the row holds whatever x is
+
+    def value(g, G):
+        return jnp.sum(qp.solve(H, g, G, h, lo, hi, nu, iterations=12).x)
+
+    dg, dG = jax.jit(jax.grad(value, argnums=(0, 1)))(g, G)
+    assert np.all(np.isfinite(dg)) and np.all(np.isfinite(dG))
+    value = jax.jit(value)
+    rng = np.random.default_rng(1)
+    step = 1e-6
+    for d, vg, vG in ((dg, rng.normal(size=g.shape), 0.0),
+                      (dG, 0.0, rng.normal(size=G.shape) * (np.arange(G.shape[0]) != 3)[:, None])):
+        fd = (float(value(g + step * vg, G + step * vG))
+              - float(value(g - step * vg, G - step * vG))) / (2 * step)
+        exact = float(np.sum(dg * vg) + np.sum(dG * vG))
+        np.testing.assert_allclose(exact, fd, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(d))))
