@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxnmpc._pytree import all_finite
+from jaxnmpc.geometry import safe_norm
 
 STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
 # duality measure of the normalised problem at which the iterate is held: float64's resolution
@@ -185,11 +186,10 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
     """
     # rows of G to unit length and the objective to unit size: the interior-point measure then
     # weighs every constraint alike whatever its units (rad/s, m)
-    # a zero row (a disabled constraint reads as a constant) keeps norm 1, and by the double
-    # `where` a finite reverse-mode derivative: sqrt's at 0 is infinite, times a zero cotangent NaN
-    sq = jnp.sum(G * G, axis=1)
-    nonzero = sq > 0
-    norm = jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 1.0)
+    # a zero row (a disabled constraint reads as a constant) keeps norm 1; `safe_norm`, since
+    # sqrt's derivative at 0 is infinite, and a zero cotangent times it NaN in reverse mode
+    norm = safe_norm(G, axis=1)
+    norm = jnp.where(norm > 0, norm, 1.0)
     scale = 1.0 / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(jnp.diag(H))), jnp.max(jnp.abs(g))),
                               jnp.finfo(g.dtype).tiny)
     P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,

@@ -1,7 +1,10 @@
 """The elastic box QP (jaxnmpc/qp.py) against SciPy's SLSQP on the same problem, written with
 its elastic slacks as explicit variables."""
 
+from pathlib import Path
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize as so
@@ -54,6 +57,15 @@ def test_matches_slsqp_and_satisfies_kkt(feasible):
             assert np.all(G @ x <= h + 1e-7)
 
 
+QP_FIELDS = ("H", "g", "G", "h", "lo", "hi", "nu")
+
+
+def replayed_qp() -> list:
+    """The captured closed-loop QP of tests/data/qp_reverse_nan.npz, in `qp.solve`'s order."""
+    data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
+    return [jnp.asarray(data[k]) for k in QP_FIELDS]
+
+
 def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
     """The first QP of a closed-loop solve (random scene 3 of `random_scenes(1, 8, 20.0)`, step
     16, float64) whose duality measure falls to 2e-17 by the 12th iteration: reverse mode
@@ -61,13 +73,7 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
     now held at `qp.HOLD_GAP`, its discarded step taken from a finite stand-in: the compiled
     derivative is finite and equals central differences along a random direction of each
     input. (Differences, not the op-by-op derivative: the same check in a third of the time.)"""
-    from pathlib import Path
-
-    import jax.numpy as jnp
-
-    data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
-    names = ("H", "g", "G", "h", "lo", "hi", "nu")
-    args = [jnp.asarray(data[k]) for k in names]
+    args = replayed_qp()
 
     def x_of(*a):
         return qp.solve(*a, iterations=12).x
@@ -79,7 +85,7 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
     h = 1e-6
     largest = max(float(np.max(np.abs(c))) for c in compiled)
     rng = np.random.default_rng(0)
-    for i, (name, c) in enumerate(zip(names, compiled, strict=True)):
+    for i, (name, c) in enumerate(zip(QP_FIELDS, compiled, strict=True)):
         assert np.all(np.isfinite(c)), name
         v = rng.normal(size=args[i].shape)
         v = 0.5 * (v + v.T) if name == "H" else v
@@ -96,13 +102,7 @@ def test_reverse_mode_is_finite_with_a_zero_row():
     reverse mode through the QP was NaN. Now finite, and equal to central differences along
     random directions of g and of G's other rows (a perturbed zero row is normalised to unit
     length: no difference is smooth there)."""
-    from pathlib import Path
-
-    import jax.numpy as jnp
-
-    data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
-    H, g, G, h, lo, hi, nu = (jnp.asarray(data[k]) for k in ("H", "g", "G", "h", "lo", "hi",
-                                                             "nu"))
+    H, g, G, h, lo, hi, nu = replayed_qp()
     G = G.at[3].set(0.0)
     h = h.at[3].set(1.0)  # the row holds whatever x is
 
