@@ -205,17 +205,24 @@ def _names(group: str, leaf) -> list[str]:
 
 def derivative_rows(theta: dict, value: float, grad: dict) -> list[dict]:
     """Rows {parameter, value, derivative, elasticity}; elasticity = d log J / d log p (None
-    where p = 0)."""
+    where p = 0). A non-finite derivative is None (JSON's null), its elasticity too: counted
+    by `nonfinite`, never written as a number."""
     rows = []
     for group, sub in theta.items():
         paths = jax.tree_util.tree_flatten_with_path(sub)[0]
         for (path, leaf), g in zip(paths, jax.tree.leaves(grad[group]), strict=True):
             name = group + "".join(f".{k.name}" for k in path)
             for n, p, d in zip(_names(name, leaf), np.ravel(leaf), np.ravel(g), strict=True):
-                rows.append({"parameter": n, "value": float(p), "derivative": float(d),
-                             "elasticity": float(d * p / value) if p != 0 and value != 0
-                             else None})
+                d = float(d) if np.isfinite(d) else None
+                rows.append({"parameter": n, "value": float(p), "derivative": d,
+                             "elasticity": d * float(p) / value
+                             if d is not None and p != 0 and value != 0 else None})
     return rows
+
+
+def nonfinite(rows: list[dict]) -> int:
+    """How many of `derivative_rows`'s derivatives were not finite."""
+    return sum(r["derivative"] is None for r in rows)
 
 
 class Sensitivity(NamedTuple):
@@ -309,7 +316,8 @@ def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
         diffs = [r[i] for r in fd_rows]
         rows.append({**row, **{f"fd_{hi:.0e}": d for hi, d in zip(steps, diffs, strict=True)},
                      "smooth": close(diffs[0], diffs[1], s),
-                     "agrees": close(row["derivative"], diffs[int(np.argmin(steps))], s)})
+                     "agrees": row["derivative"] is not None
+                     and close(row["derivative"], diffs[int(np.argmin(steps))], s)})
     return result._replace(rows=rows)
 
 

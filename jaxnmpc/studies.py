@@ -125,6 +125,10 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
         f"{100 * stationary:.1f}% of the run's solves stationary")
+    bad = sensitivity.nonfinite(rows)
+    if bad:
+        log(f"[sensitivity] warning: {bad} of {len(rows)} derivatives are not finite "
+            f"(written as null; docs/sensitivity.md)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
@@ -136,7 +140,8 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
             "differentiation": differentiation, "dtype": str(s.desired.dtype),
-            "stationary_fraction": stationary, "gradient_s": grad_s, "forward_s": forward_s,
+            "stationary_fraction": stationary, "nonfinite_derivatives": bad,
+            "gradient_s": grad_s, "forward_s": forward_s,
             "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
             "peak_rss_GB": _peak_rss_gb(), "backend": jax.default_backend()}
     if check:

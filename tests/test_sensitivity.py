@@ -4,6 +4,8 @@ Two compiled executables (the batched objective and its gradient over a batch of
 serve every test here and tests/test_tune.py, which runs in this file's test worker.
 """
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,6 +98,19 @@ def test_gradient_matches_central_differences(gradient, group):
         assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10, (label, analytic, fd)
 
 
+def test_a_nonfinite_derivative_is_null_and_counted():
+    """A NaN or infinite derivative is written as null (and its elasticity), never as a
+    number, and counted."""
+    theta = {"Q": jnp.asarray(1.0), "R": jnp.asarray([0.05, 0.1, 0.2])}
+    grad = {"Q": jnp.asarray(jnp.nan), "R": jnp.asarray([4.0, jnp.inf, -2.0])}
+    rows = sensitivity.derivative_rows(theta, 2.0, grad)
+    assert [r["derivative"] for r in rows] == [None, 4.0, None, -2.0]
+    assert [r["elasticity"] for r in rows] == [None, pytest.approx(0.1), None,
+                                               pytest.approx(-0.2)]
+    assert sensitivity.nonfinite(rows) == 2
+    json.dumps(rows, allow_nan=False)  # strict JSON
+
+
 def test_bad_names_are_reported():
     with pytest.raises(ValueError, match="wrt"):
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("mass",))
@@ -142,5 +157,8 @@ def test_check_flags_a_gradient_that_disagrees():
     out = check_q_and_r(wrong)
     assert [r["smooth"] for r in out.rows] == [True, True]
     assert [r["agrees"] for r in out.rows] == [False, False]
+    # a derivative that was not finite (None in the rows) never agrees
+    missing = good._replace(rows=[{**good.rows[0], "derivative": None}, good.rows[1]])
+    assert [r["agrees"] for r in check_q_and_r(missing).rows] == [False, True]
     with pytest.raises(ValueError, match="steps"):
         sensitivity.check(SCENE, CONFIG, P, KEY, steps=(1e-3,))
