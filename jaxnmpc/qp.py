@@ -25,9 +25,10 @@ from jaxnmpc._pytree import all_finite
 from jaxnmpc.geometry import safe_norm
 
 STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
-# duality measure of the normalised problem at which the iterate is held: float64's resolution
-# (eps 2.2e-16), below which a step changes nothing that matters and its reverse-mode
-# derivative, compiled, can be NaN (docs/sensitivity.md)
+# duality measure of the normalised problem at which a float64 iterate is held: float64's
+# resolution (eps 2.2e-16), below which a step changes nothing that matters and its
+# reverse-mode derivative, compiled, can be NaN (docs/sensitivity.md); other precisions hold at
+# the same number of their ulps (`hold_gap`)
 HOLD_GAP = 1e-15
 _TINY = 1e-30
 
@@ -129,10 +130,15 @@ def _mean_gap(v: _Iterate, keep: _Keep):
     return total / (2 * (jnp.sum(keep.m) + jnp.sum(keep.x))).astype(total.dtype)
 
 
+def hold_gap(dtype) -> float:
+    """HOLD_GAP in float64, the same number of ulps in another precision (float32: 5.4e-7)."""
+    return HOLD_GAP * float(jnp.finfo(dtype).eps / jnp.finfo(jnp.float64).eps)
+
+
 def _ip_step(P: _Problem, keep: _Keep, start: _Iterate, held: _Iterate) -> _Iterate:
     """One Mehrotra predictor-corrector iteration; the iterate is held once its duality measure
-    is at HOLD_GAP."""
-    live = _mean_gap(held, keep) > HOLD_GAP
+    is at `hold_gap`."""
+    live = _mean_gap(held, keep) > hold_gap(held.x.dtype)
     # a held iterate steps from a stand-in (the start), and the step is discarded: a reverse
     # pass multiplies the discarded step's partials by a zero cotangent, so they must be finite
     v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, start)

@@ -96,6 +96,37 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
                                    err_msg=name)
 
 
+def test_a_float32_qp_holds_at_float32s_resolution():
+    """The same QP in float32: held at `qp.hold_gap(float32)` (the same ulps as float64's
+    hold), its compiled reverse-mode derivative is finite (held at float64's 1e-15, it ran on
+    to a measure of 2e-11 and was NaN), and its objective is above the float64 optimum by at
+    most the held iterate's total complementarity, the interior point's own bound (measured:
+    6.4e-6 against 9.5e-5)."""
+    args64 = replayed_qp()
+    args = [a.astype(jnp.float32) for a in args64]
+    assert qp.hold_gap(jnp.float64) == qp.HOLD_GAP
+    assert qp.hold_gap(jnp.float32) > 1e3 * qp.HOLD_GAP
+
+    def x_of(*a):
+        return qp.solve(*a, iterations=12).x
+
+    ct = jnp.ones(args[0].shape[0], jnp.float32)
+    sol = jax.jit(lambda a: qp.solve(*a, iterations=12))(args)
+    assert float(sol.gap) <= qp.hold_gap(jnp.float32)  # held, not run to the end
+    compiled = jax.jit(lambda a: jax.vjp(x_of, *a)[1](ct))(args)
+    for name, c in zip(QP_FIELDS, compiled, strict=True):
+        assert np.all(np.isfinite(c)), name
+    H, g, G, h, lo, hi, nu = (np.asarray(a) for a in args64)
+
+    def objective(x):
+        return 0.5 * x @ H @ x + g @ x + nu @ np.maximum(G @ x - h, 0.0)
+
+    x64 = np.asarray(qp.solve(*args64, iterations=12).x)
+    scale = 1.0 / max(np.max(np.abs(np.diag(H))), np.max(np.abs(g)))  # the solve's own
+    bound = 2 * sum(G.shape) * float(sol.gap) / scale  # every pair's complementarity
+    assert 0.0 <= objective(np.asarray(sol.x, float)) - objective(x64) <= bound
+
+
 def test_reverse_mode_is_finite_with_a_zero_row():
     """A constraint that does not depend on x (a disabled clearance bound reads -1 whatever U
     is) gives G a zero row. Its normalisation took sqrt at 0, whose derivative is infinite:
