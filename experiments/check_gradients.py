@@ -37,7 +37,8 @@ def main():
                               sensitivity.GROUPS, obstacle_params=eq9[i],
                               obstacle_phase=float(phase[i]))
         smooth = [x for x in r.rows if x["smooth"]]
-        within = sum(abs(x["derivative"] - x["fd_1e-04"]) <= 0.01 * abs(x["fd_1e-04"])
+        within = sum(x["derivative"] is not None  # None: not finite (derivative_rows)
+                     and abs(x["derivative"] - x["fd_1e-04"]) <= 0.01 * abs(x["fd_1e-04"])
                      for x in smooth)
         out.append({"scene": i, "value": r.value, "stationary": r.stationary,
                     **sensitivity.check_summary(r.rows), "within_1_percent": int(within),
