@@ -21,7 +21,6 @@ from _timing import machine, timed
 from bench_nmpc import problems
 
 from jaxnmpc import nmpc, qp, solver
-from jaxnmpc.geometry import safe_norm
 from jaxnmpc.params import ArmParams
 
 REFERENCE_ITERATIONS = 60
@@ -49,8 +48,7 @@ def admm(H, g, G, h, lo, hi, nu, iterations: int):
     d = 1.0 / jnp.sqrt(jnp.diag(H) * scale)  # x = d * y
     Hs = scale * d[:, None] * H * d[None, :]
     Gs = G * d[None, :]
-    norm = safe_norm(Gs, axis=1)
-    norm = jnp.where(norm > 0, norm, 1.0)
+    norm = qp.row_norms(Gs)
     Gs, hs, nus = Gs / norm[:, None], h / norm, scale * nu * norm
     gs, los, his = scale * d * g, lo / d, hi / d
     n = g.size

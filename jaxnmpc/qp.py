@@ -170,6 +170,14 @@ def _start(P: _Problem) -> _Iterate:
                     z=0.5 * P.nu, w=0.5 * P.nu, p=ones_n, q=ones_n)
 
 
+def row_norms(G) -> jax.Array:
+    """(m,) the lengths of G's (m, n) rows, 1 for a zero row (a disabled constraint reads as a
+    constant). By `safe_norm`: sqrt's derivative at 0 is infinite, and a zero cotangent times
+    it is NaN in reverse mode."""
+    norm = safe_norm(G, axis=1)
+    return jnp.where(norm > 0, norm, 1.0)
+
+
 def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> QPSolution:
     """Solve the elastic box QP above.
 
@@ -192,10 +200,7 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
     """
     # rows of G to unit length and the objective to unit size: the interior-point measure then
     # weighs every constraint alike whatever its units (rad/s, m)
-    # a zero row (a disabled constraint reads as a constant) keeps norm 1; `safe_norm`, since
-    # sqrt's derivative at 0 is infinite, and a zero cotangent times it NaN in reverse mode
-    norm = safe_norm(G, axis=1)
-    norm = jnp.where(norm > 0, norm, 1.0)
+    norm = row_norms(G)
     scale = 1.0 / jnp.maximum(jnp.maximum(jnp.max(jnp.abs(jnp.diag(H))), jnp.max(jnp.abs(g))),
                               jnp.finfo(g.dtype).tiny)
     P = _Problem(H=scale * H, g=scale * g, G=G / norm[:, None], h=h / norm, lo=lo, hi=hi,

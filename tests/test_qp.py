@@ -60,6 +60,11 @@ def test_matches_slsqp_and_satisfies_kkt(feasible):
 QP_FIELDS = ("H", "g", "G", "h", "lo", "hi", "nu")
 
 
+def x_of(*args):
+    """The replayed QP's minimiser at the solver's 12 iterations."""
+    return qp.solve(*args, iterations=12).x
+
+
 def replayed_qp() -> list:
     """The captured closed-loop QP of tests/data/qp_reverse_nan.npz, in `qp.solve`'s order."""
     data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
@@ -74,9 +79,6 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
     derivative is finite and equals central differences along a random direction of each
     input. (Differences, not the op-by-op derivative: the same check in a third of the time.)"""
     args = replayed_qp()
-
-    def x_of(*a):
-        return qp.solve(*a, iterations=12).x
 
     ct = jnp.ones(args[0].shape[0])
     compiled = jax.jit(lambda a: jax.vjp(x_of, *a)[1](ct))(args)
@@ -106,9 +108,6 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     args = [a.astype(jnp.float32) for a in args64]
     assert qp.hold_gap(jnp.float64) == qp.HOLD_GAP
     assert qp.hold_gap(jnp.float32) > 1e3 * qp.HOLD_GAP
-
-    def x_of(*a):
-        return qp.solve(*a, iterations=12).x
 
     ct = jnp.ones(args[0].shape[0], jnp.float32)
     sol = jax.jit(lambda a: qp.solve(*a, iterations=12))(args)
