@@ -72,7 +72,7 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
                    animate: bool = True, progress: Callable[[str], None] = log_line,
-                   plant: str = "builtin", length: int | None = None,
+                   plant: str = "builtin", length: int | None = None, figures: bool = True,
                    predictor_config: predictor.PredictorConfig | None = None) -> dict:
     """Simulate one scene, write its figures and return its metrics, in the library's float
     type (float32, or float64 under jax_enable_x64: `--precision`; docs/controller.md).
@@ -83,6 +83,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     (`closed_loop.simulate_padded`), in the program that scenes of either mode and of up to
     `length` steps share; the trace and metrics are the scene's own.
     predictor_config: the predictors' settings (default `PredictorConfig()`).
+    figures: False writes the metrics only (no figures, no animation).
     """
     params = _default_float(ArmParams.paper())
     scenario, config = _default_float(scenario), _default_float(config)
@@ -126,6 +127,8 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
     m = metrics.summary(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
     write_json(out / f"{name}_metrics.json", m)
+    if not figures:
+        return m
     progress(f"[{name}] writing figures ...")
     _figures(name, scenario, trace, config, params, out, animate, progress)
     return m

@@ -160,12 +160,14 @@ def test_simulate_flags_property(short_run, tmp_path_factory, Q, R, d_safe, nois
                                  duration, hard):
     """Any numeric flags on a short run: strict JSON, finite or null. Every duration here rounds
     to short_run's 12 steps and every flag is a traced value, so the closed loop compiled for
-    short_run serves every example (no recompilation)."""
+    short_run serves every example (no recompilation). `--no-figures`: the metrics alone (the
+    figures, 3-4 s a run, are short_run's test)."""
     out = tmp_path_factory.mktemp("simulate")
     argv = ["simulate", "--Q", repr(Q), "--R", repr(R), "--d-safe", repr(d_safe), "--noise",
-            repr(noise), "--seed", str(seed), "--duration", repr(duration), "--no-animation",
+            repr(noise), "--seed", str(seed), "--duration", repr(duration), "--no-figures",
             "--out", str(out)] + ([] if hard else ["--no-clearance-constraint"])
     assert cli.main(argv) == 0
+    assert [p.name for p in out.iterdir()] == ["rectangle_metrics.json"]
     m = strict((out / "rectangle_metrics.json").read_text())
     finite_or_null(m)
     assert m["rms_tracking_error_m"] is None and m["duration_s"] == pytest.approx(6.0)

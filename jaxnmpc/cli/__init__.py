@@ -64,6 +64,8 @@ def _add_simulate(sub) -> None:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--out", type=out_dir, default=Path("out"))
     sim.add_argument("--no-animation", action="store_true")
+    sim.add_argument("--no-figures", action="store_true",
+                     help="write the metrics only: no figures and no animation")
     sim.add_argument("--predictor", choices=("window", "rls"), default="window",
                      help=PREDICTOR_HELP)
     sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",

@@ -63,7 +63,8 @@ def cmd_simulate(args):
                               clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
     m = paper.run_experiment(args.scenario, scene, config, args.out, seed=args.seed,
                              noise=args.noise, animate=not args.no_animation, progress=log,
-                             plant=args.plant, predictor_config=predictor_config(args))
+                             plant=args.plant, predictor_config=predictor_config(args),
+                             figures=not args.no_figures)
     log("\n" + paper.summary({args.scenario: m}))
 
 
