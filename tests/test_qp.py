@@ -65,6 +65,11 @@ def x_of(*args):
     return qp.solve(*args, iterations=12).x
 
 
+# reverse mode and the value of ct . x, compiled once for the replayed QP's tests
+_vjp = jax.jit(lambda args, ct: jax.vjp(x_of, *args)[1](ct))
+_value = jax.jit(lambda args, ct: ct @ x_of(*args))
+
+
 def replayed_qp() -> list:
     """The captured closed-loop QP of tests/data/qp_reverse_nan.npz, in `qp.solve`'s order."""
     data = np.load(Path(__file__).parent / "data" / "qp_reverse_nan.npz")
@@ -81,8 +86,11 @@ def test_reverse_mode_is_finite_where_the_measure_reaches_float64s_resolution():
     args = replayed_qp()
 
     ct = jnp.ones(args[0].shape[0])
-    compiled = jax.jit(lambda a: jax.vjp(x_of, *a)[1](ct))(args)
-    value = jax.jit(lambda a: ct @ x_of(*a))
+    compiled = _vjp(args, ct)
+
+    def value(a):
+        return _value(a, ct)
+
     # h = 1e-6: the iterations' rounding (~1e-13 in x) stays below 1e-6 of each difference
     h = 1e-6
     largest = max(float(np.max(np.abs(c))) for c in compiled)
@@ -110,9 +118,9 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     assert qp.hold_gap(jnp.float32) > 1e3 * qp.HOLD_GAP
 
     ct = jnp.ones(args[0].shape[0], jnp.float32)
-    sol = jax.jit(lambda a: qp.solve(*a, iterations=12))(args)
+    sol = solve(*args)
     assert float(sol.gap) <= qp.hold_gap(jnp.float32)  # held, not run to the end
-    compiled = jax.jit(lambda a: jax.vjp(x_of, *a)[1](ct))(args)
+    compiled = _vjp(args, ct)
     for name, c in zip(QP_FIELDS, compiled, strict=True):
         assert np.all(np.isfinite(c)), name
     H, g, G, h, lo, hi, nu = (np.asarray(a) for a in args64)
@@ -120,7 +128,7 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     def objective(x):
         return 0.5 * x @ H @ x + g @ x + nu @ np.maximum(G @ x - h, 0.0)
 
-    x64 = np.asarray(qp.solve(*args64, iterations=12).x)
+    x64 = np.asarray(solve(*args64).x)
     scale = 1.0 / max(np.max(np.abs(np.diag(H))), np.max(np.abs(g)))  # the solve's own
     bound = 2 * sum(G.shape) * float(sol.gap) / scale  # every pair's complementarity
     assert 0.0 <= objective(np.asarray(sol.x, float)) - objective(x64) <= bound
@@ -132,21 +140,24 @@ def test_reverse_mode_is_finite_with_a_zero_row():
     reverse mode through the QP was NaN. Now finite, and equal to central differences along
     random directions of g and of G's other rows (a perturbed zero row is normalised to unit
     length: no difference is smooth there)."""
-    H, g, G, h, lo, hi, nu = replayed_qp()
-    G = G.at[3].set(0.0)
-    h = h.at[3].set(1.0)  # the row holds whatever x is
+    args = replayed_qp()
+    args[2] = args[2].at[3].set(0.0)  # G
+    args[3] = args[3].at[3].set(1.0)  # h: the row holds whatever x is
+    ct = jnp.ones(args[0].shape[0])  # the derivative of sum(x)
+    grads = _vjp(args, ct)
+    for name, c in zip(QP_FIELDS, grads, strict=True):
+        assert np.all(np.isfinite(c)), name
+    dg, dG = grads[1], grads[2]
 
     def value(g, G):
-        return jnp.sum(qp.solve(H, g, G, h, lo, hi, nu, iterations=12).x)
+        return float(_value([args[0], g, G, *args[3:]], ct))
 
-    dg, dG = jax.jit(jax.grad(value, argnums=(0, 1)))(g, G)
-    assert np.all(np.isfinite(dg)) and np.all(np.isfinite(dG))
-    value = jax.jit(value)
+    g, G = args[1], args[2]
     rng = np.random.default_rng(1)
     step = 1e-6
     for d, vg, vG in ((dg, rng.normal(size=g.shape), 0.0),
                       (dG, 0.0, rng.normal(size=G.shape) * (np.arange(G.shape[0]) != 3)[:, None])):
-        fd = (float(value(g + step * vg, G + step * vG))
-              - float(value(g - step * vg, G - step * vG))) / (2 * step)
+        up, down = value(g + step * vg, G + step * vG), value(g - step * vg, G - step * vG)
+        fd = (up - down) / (2 * step)
         exact = float(np.sum(dg * vg) + np.sum(dG * vG))
         np.testing.assert_allclose(exact, fd, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(d))))
