@@ -21,6 +21,14 @@ from jaxnmpc.params import ArmParams
 # Distance given to an empty (masked) obstacle slot: far beyond any workspace distance, finite so
 # that soft-min and gradients stay finite.
 FAR = 1e3
+# The box distance's Newton refinement (`_newton_refined`) applies at a smooth stationary point
+# only: where its step in the segment's parameter s is at most this (a rounding-sized step:
+# at a kink it is the slope over the curvature, of order one) ...
+NEWTON_MAX_STEP = 1e-3
+# ... and where the curvature along the segment is above this many ulps of its squared length
+# (below, the segment runs parallel to the faces it is outside of, to within ~0.01 rad in
+# float32 and ~5e-7 rad in float64)
+NEWTON_MIN_CURVATURE_ULPS = 1e3
 
 
 @pytree_dataclass
@@ -251,13 +259,22 @@ def _newton_refined(la, ld, h, s0):
     At a smooth interior minimum outside the box, one Newton step on the squared distance
     s1 = s0 - (D^2)' / (D^2)'' leaves the value at s0 but carries the minimiser's own derivative
     -f_sU / f_ss, so the second derivative of the distance is exact too (holding s fixed gives
-    only the first, by Danskin's theorem). At an end or inside the box the minimiser stays put.
+    only the first, by Danskin's theorem). At an end, inside the box, at a breakpoint (a kink:
+    the slope is not nil there) and where the segment runs almost parallel to the faces it
+    is outside of (the distance is flat along it) the minimiser stays put: a Newton step there
+    would leave the piece it is exact on. (In float32 a breakpoint's neighbouring excess rounds
+    to 0, and a step of (D^2)' / (D^2)'' = 1e-6 / 7e-11 once put a point 0.12 m from a box
+    4256 m from it, with non-finite derivatives of the clearance's Hessian;
+    docs/geometry.md.)
     """
     x = tuple(ai + s0 * di for ai, di in zip(la, ld, strict=True))
     pos = tuple(jnp.maximum(jnp.abs(x[i]) - h[i], 0.0) for i in range(3))
     slope = sum(pos[i] * jnp.sign(x[i]) * ld[i] for i in range(3))
     curvature = sum(jnp.where(pos[i] > 0, ld[i] * ld[i], 0.0) for i in range(3))
-    smooth = (s0 > 0) & (s0 < 1) & (curvature > 0)
+    eps = jnp.finfo(jnp.result_type(curvature)).eps
+    flat = curvature <= NEWTON_MIN_CURVATURE_ULPS * eps * _dot(ld, ld)
+    smooth = ((s0 > 0) & (s0 < 1) & ~flat
+              & (jnp.abs(slope) <= NEWTON_MAX_STEP * curvature))
     return jnp.where(smooth, s0 - slope / jnp.where(smooth, curvature, 1.0), s0)
 
 

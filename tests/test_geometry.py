@@ -105,6 +105,42 @@ def test_loop_free_box_distance_equals_golden_section():
     np.testing.assert_allclose(ours, ref, atol=1e-9)
 
 
+# link 4 of random scene 5 (`random_scenes(1, 8, 20.0)`) at step 24, a trial point of the
+# float32 closed loop: its minimum is a kink (the segment enters the slab |z| <= h there) along
+# which it runs within 3e-5 rad of parallel to the one face it is outside of
+KINK_A = np.array([-0.81427962, 0.00053647842, -0.38318768])
+KINK_B = np.array([-0.80190271, 0.00052832405, -0.083443075])
+KINK_BOX = (np.array([-0.8262457, 0.16615763, -0.25090694]), np.full(3, 0.05))
+
+
+def test_float32_box_distance_at_kinks_and_near_parallel_segments():
+    """float32 against the float64 golden-section reference: the random pairs of the test above,
+    500 more within 1e-5 of parallel to a face, and the captured kink, to float32's resolution;
+    and the captured pair's clearance Hessian differentiable (reverse over forward over forward,
+    what the unrolled closed-loop gradient takes). Before the refinement was confined to smooth
+    minima, the kink read 4256 m (0.116 m is right) and that derivative was NaN."""
+    r = np.random.default_rng(1)
+    B = 1500
+    a = r.uniform(-0.5, 0.5, (B, 3))
+    b = r.uniform(-0.5, 0.5, (B, 3))
+    b[:500, 1] = a[:500, 1] + r.uniform(-1e-5, 1e-5, 500)  # almost parallel to the y faces
+    a[-1], b[-1] = KINK_A, KINK_B
+    center = r.uniform(-0.3, 0.3, (B, 3))
+    half = 0.05 + r.uniform(0, 0.2, (B, 3))
+    center[-1], half[-1] = KINK_BOX
+    box = geometry.Box.stacked(jnp.asarray(center), jnp.asarray(half),
+                               jnp.broadcast_to(jnp.eye(3), (B, 3, 3)))
+    ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
+    as32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    ours = jax.jit(jax.vmap(geometry.segment_box_distance))(as32(a), as32(b),
+                                                          jax.tree.map(as32, box))
+    np.testing.assert_allclose(ours, ref, atol=2e-6)
+    one = jax.tree.map(lambda x: as32(x[-1]), box)
+    hessian = jax.jacfwd(jax.jacfwd(lambda a: geometry.segment_box_distance(a, as32(KINK_B), one)))
+    grad = jax.jit(jax.grad(lambda a: jnp.sum(jnp.sin(hessian(a)))))(as32(KINK_A))
+    assert np.all(np.isfinite(hessian(as32(KINK_A)))) and np.all(np.isfinite(grad))
+
+
 @SETTINGS
 @given(vec3, boxes)
 def test_box_distance_against_sampled_surface(p, box):
