@@ -86,11 +86,16 @@ def golden_section_box_distance(a, b, box, iterations=60):
     return jnp.minimum(f(0.5 * (lo + hi)), jnp.minimum(f(0.0), f(1.0)))
 
 
+# compiled once for both tests below (the same shapes: B pairs)
+golden = jax.jit(jax.vmap(golden_section_box_distance))
+loop_free = jax.jit(jax.vmap(geometry.segment_box_distance))
+B = 4000
+
+
 def test_loop_free_box_distance_equals_golden_section():
     """The closed-form candidates against a 60-step golden-section search on 4,000 random
     segment-box pairs: long, short, axis-parallel and penetrating ones."""
     r = np.random.default_rng(0)
-    B = 4000
     a = r.uniform(-1, 1, (B, 3))
     b = r.uniform(-1, 1, (B, 3))
     b[:500] = a[:500] + r.uniform(-0.05, 0.05, (500, 3))  # short
@@ -99,8 +104,7 @@ def test_loop_free_box_distance_equals_golden_section():
     rot[:1000] = np.eye(3)
     box = geometry.Box.stacked(jnp.asarray(r.uniform(-0.5, 0.5, (B, 3))),
                                jnp.asarray(0.05 + r.uniform(0, 0.3, (B, 3))), jnp.asarray(rot))
-    ours = jax.jit(jax.vmap(geometry.segment_box_distance))(a, b, box)
-    ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
+    ours, ref = loop_free(a, b, box), golden(a, b, box)
     assert float(jnp.mean(ours < 0)) > 0.03  # penetrating pairs are covered
     np.testing.assert_allclose(ours, ref, atol=1e-9)
 
@@ -114,13 +118,13 @@ KINK_BOX = (np.array([-0.8262457, 0.16615763, -0.25090694]), np.full(3, 0.05))
 
 
 def test_float32_box_distance_at_kinks_and_near_parallel_segments():
-    """float32 against the float64 golden-section reference: the random pairs of the test above,
-    500 more within 1e-5 of parallel to a face, and the captured kink, to float32's resolution;
+    """float32 against the float64 golden-section reference on random segments and axis-aligned
+    boxes, 500 of them within 1e-5 of parallel to a face, and the captured kink, to float32's
+    resolution;
     and the captured pair's clearance Hessian differentiable (reverse over forward over forward,
     what the unrolled closed-loop gradient takes). Before the refinement was confined to smooth
     minima, the kink read 4256 m (0.116 m is right) and that derivative was NaN."""
     r = np.random.default_rng(1)
-    B = 1500
     a = r.uniform(-0.5, 0.5, (B, 3))
     b = r.uniform(-0.5, 0.5, (B, 3))
     b[:500, 1] = a[:500, 1] + r.uniform(-1e-5, 1e-5, 500)  # almost parallel to the y faces
@@ -130,10 +134,9 @@ def test_float32_box_distance_at_kinks_and_near_parallel_segments():
     center[-1], half[-1] = KINK_BOX
     box = geometry.Box.stacked(jnp.asarray(center), jnp.asarray(half),
                                jnp.broadcast_to(jnp.eye(3), (B, 3, 3)))
-    ref = jax.jit(jax.vmap(golden_section_box_distance))(a, b, box)
     as32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    ours = jax.jit(jax.vmap(geometry.segment_box_distance))(as32(a), as32(b),
-                                                          jax.tree.map(as32, box))
+    ours = loop_free(as32(a), as32(b), jax.tree.map(as32, box))
+    ref = golden(a, b, box)
     np.testing.assert_allclose(ours, ref, atol=2e-6)
     one = jax.tree.map(lambda x: as32(x[-1]), box)
     hessian = jax.jacfwd(jax.jacfwd(lambda a: geometry.segment_box_distance(a, as32(KINK_B), one)))
