@@ -69,7 +69,9 @@ def against_slsqp(batched_solve, config, problems):
     for i, (x0, d, o) in enumerate(problems):
         ours = np.asarray(res.U[i]).ravel()
         polish = best_slsqp(config, x0, d, o, [ours])
-        best = best_slsqp(config, x0, d, o, [*STARTS, ours])
+        # the best of every start, ours among them (its run is `polish`, not repeated)
+        best = min((r for r in (best_slsqp(config, x0, d, o, STARTS), polish) if r is not None),
+                   key=lambda r: r.fun)
         qd = np.abs(np.asarray(_predict(config, P, res.U[i], x0, d, o).states[:, 4:]))
         rows.append(dict(gap=float(res.cost[i]) / best.fun - 1,
                          local_gain=float(res.cost[i]) / polish.fun - 1,
