@@ -72,8 +72,9 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
                    animate: bool = True, progress: Callable[[str], None] = log_line,
-                   plant: str = "builtin", length: int | None = None, figures: bool = True,
-                   predictor_config: predictor.PredictorConfig | None = None) -> dict:
+                   plant: str = "builtin", length: int | None = None,
+                   predictor_config: predictor.PredictorConfig | None = None,
+                   figures: bool = True) -> dict:
     """Simulate one scene, write its figures and return its metrics, in the library's float
     type (float32, or float64 under jax_enable_x64: `--precision`; docs/controller.md).
 

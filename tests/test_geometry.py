@@ -120,10 +120,10 @@ KINK_BOX = (np.array([-0.8262457, 0.16615763, -0.25090694]), np.full(3, 0.05))
 def test_float32_box_distance_at_kinks_and_near_parallel_segments():
     """float32 against the float64 golden-section reference on random segments and axis-aligned
     boxes, 500 of them within 1e-5 of parallel to a face, and the captured kink, to float32's
-    resolution;
-    and the captured pair's clearance Hessian differentiable (reverse over forward over forward,
-    what the unrolled closed-loop gradient takes). Before the refinement was confined to smooth
-    minima, the kink read 4256 m (0.116 m is right) and that derivative was NaN."""
+    resolution; and the captured pair's clearance Hessian differentiable (reverse over forward
+    over forward, what the unrolled closed-loop gradient takes). Before the refinement was
+    confined to smooth minima, the kink read 4256 m (0.116 m is right) and that derivative was
+    NaN."""
     r = np.random.default_rng(1)
     a = r.uniform(-0.5, 0.5, (B, 3))
     b = r.uniform(-0.5, 0.5, (B, 3))

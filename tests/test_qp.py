@@ -61,8 +61,8 @@ QP_FIELDS = ("H", "g", "G", "h", "lo", "hi", "nu")
 
 
 def x_of(*args):
-    """The replayed QP's minimiser at the solver's 12 iterations."""
-    return qp.solve(*args, iterations=12).x
+    """The replayed QP's minimiser at the solver's 12 iterations (`solve`)."""
+    return solve(*args).x
 
 
 # reverse mode and the value of ct . x, compiled once for the replayed QP's tests
