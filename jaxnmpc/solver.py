@@ -35,6 +35,11 @@ INFEASIBLE = 2  # a stationary point of the elastic problem at the largest penal
 FALLBACK = 3  # non-finite input or result: U is the shifted warm start
 STATUS = ("running", "converged", "infeasible", "fallback")
 
+# A batch of B solves under vmap computes max(MIN_LANES, B / LANE_SHARE) instances per SQP pass
+# (`lanes`, `_converge_batched`; measured in docs/nmpc.md)
+LANE_SHARE = 8
+MIN_LANES = 4
+
 
 class SolveResult(NamedTuple):
     U: jax.Array  # (Nc, 4) optimal voltage moves [V]
@@ -442,15 +447,69 @@ def _kept(config: NMPCConfig):
             jnp.repeat(nmpc.step_mask(config), nmpc.CONSTRAINTS))
 
 
-def _loop(config: NMPCConfig, body, ctx: _Context) -> _Context:
+def _running(config: NMPCConfig, ctx: _Context) -> jax.Array:
+    """() bool: the solve goes on (no stationary point recognised, budget left)."""
+    return (ctx.status == RUNNING) & (ctx.iterations < config.iterations)
+
+
+def _pass(data: _Data, ctx: _Context) -> _Context:
+    """One SQP iteration of one instance (`_iterate` on the data it sees)."""
+    scales = _scales(data.config, ctx.U.dtype)
+    return _iterate(data.config, data.params, data.problem, scales, ctx)
+
+
+@jax.custom_batching.custom_vmap
+def _converge(data: _Data, ctx: _Context) -> _Context:
+    """Iterate one instance until it stops (`_running`). Under `vmap` see `_converge_batched`:
+    each instance takes the same steps, but a batch no longer runs every instance to its
+    slowest one's count."""
+    return jax.lax.while_loop(functools.partial(_running, data.config), functools.partial(
+        _pass, data), ctx)
+
+
+def lanes(batch: int) -> int:
+    """How many instances one batched SQP pass computes, for a batch of `batch` solves: a
+    LANE_SHARE-th of it, at least MIN_LANES (or the whole batch if smaller)."""
+    return max(min(batch, MIN_LANES), -(-batch // LANE_SHARE))
+
+
+@_converge.def_vmap
+def _converge_batched(axis_size, in_batched, data: _Data, ctx: _Context):
+    """The batch's loop: each pass gathers up to `lanes(axis_size)` instances still running,
+    takes one SQP iteration of each, and scatters them back, until none runs.
+
+    A `while_loop` over the vmapped iteration would run every instance until the batch's
+    slowest stops (a `cond` under vmap computes both branches): on the Monte-Carlo scenes a
+    batch of 256 paid all 13 passes at every sample where its instances need 4.3 on average
+    (docs/nmpc.md). Packing the running instances into fewer lanes pays for about the passes
+    taken. The instances' own steps are unchanged: an instance's iteration depends on its own
+    data and context alone, and one never gathered is left as it is."""
+    data, ctx = jax.tree.map(
+        lambda x, batched: x if batched else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+        (data, ctx), tuple(in_batched))
+    width = lanes(axis_size)
+    running = jax.vmap(functools.partial(_running, data.config))
+    step = jax.vmap(_pass)
+
+    def body(ctx: _Context) -> _Context:
+        # the first `width` running instances; past them, an index the scatter drops
+        index = jnp.nonzero(running(ctx), size=width, fill_value=axis_size)[0]
+        take = lambda x: x[jnp.minimum(index, axis_size - 1)]  # noqa: E731
+        new = step(jax.tree.map(take, data), jax.tree.map(take, ctx))
+        return jax.tree.map(lambda x, y: x.at[index].set(y, mode="drop"), ctx, new)
+
+    out = jax.lax.while_loop(lambda c: jnp.any(running(c)), body, ctx)
+    return out, jax.tree.map(lambda _: True, out)
+
+
+def _loop(data: _Data, ctx: _Context) -> _Context:
     """Iterate until a stationary point is recognised or `config.iterations` steps are tried.
-    A `while_loop` when nothing differentiates through it (it stops at the batch's slowest
-    instance under vmap); a fixed-length loop of skipped no-ops for reverse mode."""
-    if config.differentiation == "implicit":
-        return jax.lax.while_loop(
-            lambda c: (c.status == RUNNING) & (c.iterations < config.iterations), body, ctx)
-    return jax.lax.fori_loop(0, config.iterations + 1, lambda _, c: jax.lax.cond(
-        c.status == RUNNING, body, lambda c: c, c), ctx)
+    A `while_loop` when nothing differentiates through it (`_converge`); a fixed-length loop
+    of skipped no-ops for reverse mode (under vmap it computes every pass for every instance)."""
+    if data.config.differentiation == "implicit":
+        return _converge(data, ctx)
+    return jax.lax.fori_loop(0, data.config.iterations + 1, lambda _, c: jax.lax.cond(
+        c.status == RUNNING, functools.partial(_pass, data), lambda c: c, c), ctx)
 
 
 def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
@@ -494,9 +553,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     # tangent may enter the while_loop, which reverse mode cannot pass)
     seen, seen_U0, seen_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
                                 else (data, U0, lam0))  # what the iterations see
-    scales = _scales(seen.config, dtype)
-    body = functools.partial(_iterate, seen.config, seen.params, seen.problem, scales)
-    ctx = _loop(config, body, _start(scales, seen_U0, seen_lam0))
+    ctx = _loop(seen, _start(_scales(seen.config, dtype), seen_U0, seen_lam0))
     if implicit:  # a constant of the derivative: a checkpointed caller saves it, never solves twice
         ctx = jax.tree.map(lambda x: checkpoint_name(x, SOLUTION), ctx)
     return _finish(data, ctx, U0, lam0, inputs_ok)

@@ -103,12 +103,20 @@ def test_tightened_velocity_bound_held_and_optimal(batched_solve):
 
 
 def test_vmap_equals_single_and_weights_do_not_recompile(batched_solve, single_solve):
+    """Each instance of a batch takes its own solve's steps, though a batched pass computes
+    only `solver.lanes` of the instances still running (`solver._converge_batched`)."""
+    assert solver.lanes(N_TEST) < N_TEST  # the batch is packed
     config = nmpc.NMPCConfig.soft_only()
-    problems = [instance(seed) for seed in range(N_TEST)]
+    # cold starts at the default budget mostly run to its cap; seed 13's converges after 8
+    problems = [instance(seed) for seed in (*range(N_TEST - 1), 13)]
     single = single_solve
     res = batched_solve(config, P, *batch(problems))
-    for i, p in enumerate(problems[:3]):
-        np.testing.assert_allclose(single(config, P, *p).U, res.U[i], atol=1e-9)
+    assert len(set(np.asarray(res.iterations).tolist())) > 1  # instances stop apart
+    for i, p in enumerate(problems):
+        alone = single(config, P, *p)
+        np.testing.assert_allclose(alone.U, res.U[i], atol=1e-9)
+        assert (int(alone.iterations), int(alone.status)) == (int(res.iterations[i]),
+                                                              int(res.status[i])), i
     size = compiled_programs(_jit_solve)
     single(nmpc.NMPCConfig.soft_only(Q=2.0, R=0.3), P, *problems[0])
     assert compiled_programs(_jit_solve) == size
