@@ -34,7 +34,7 @@ def make(config: nmpc.NMPCConfig, problems: Problems, rti: bool = False, log=pri
 
 def amortised(config: nmpc.NMPCConfig, problems: Problems, batches, log=print) -> dict:
     """{B: {"compile_s", "per_solve_s"}}: the vmapped solve on the problems tiled to B, cold
-    starts (every lane runs until the slowest converges, so warm starts change little)."""
+    starts (the batch packs the instances still running: `solver._converge_batched`)."""
     params = f32(ArmParams.paper())
     batched = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
     out = {}
