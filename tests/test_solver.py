@@ -37,7 +37,7 @@ def best_slsqp(config, x0, desired, obstacles, starts):
     best = None
     for u0 in starts:
         r = slsqp.minimize(FNS, config, u0, data, ftol=1e-12)
-        feasible = np.all(np.asarray(FNS.constraints(config, r.x, *data)) >= -1e-6)
+        feasible = np.all(np.asarray(FNS.values(config, r.x, *data)[1]) >= -1e-6)
         if feasible and (best is None or r.fun < best.fun):
             best = r
     return best
