@@ -8,15 +8,14 @@ from __future__ import annotations
 from jaxnmpc.bench import _casadi
 
 # Past the defaults (which fail on most of these problems: three line-search trials, and a step
-# taken even when they all fail), the settings tried: a longer, halving line search, a looser
-# dual tolerance (the cost is O(0.1-1), its gradient in V O(1e-2)), and elastic mode (a QP whose
-# linearised velocity bounds cannot all hold is relaxed instead of failing: warm-started from
-# the last problem's solution, qrqp's SQP solved 1 of 20 closed-loop problems in a median
-# 2.3 s without it, 18 of 20 in 105 ms with it; qpOASES's 20 of 20 either way).
+# taken even when they all fail), the settings tried: a longer, halving line search and a
+# looser dual tolerance (the cost is O(0.1-1), its gradient in V O(1e-2)). Elastic mode was
+# measured and not kept (docs/benchmarks.md): it mended the interpreted qrqp's warm starts, but
+# the compiled qrqp controller then drove the arm into the sphere.
 SQP = {"expand": True, "print_time": False, "error_on_fail": False, "print_header": False,
        "print_iteration": False, "print_status": False, "hessian_approximation": "exact",
        "convexify_strategy": "eigen-clip", "max_iter": 50, "max_iter_ls": 20, "beta": 0.5,
-       "tol_pr": 1e-6, "tol_du": 1e-4, "elastic_mode": True}
+       "tol_pr": 1e-6, "tol_du": 1e-4}
 QRQP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
 QPOASES = {"printLevel": "none", "error_on_fail": False}
 
