@@ -9,7 +9,8 @@ For a feasible problem and multipliers below nu this is the QP with the hard con
 weighted violation instead of failing, as the elastic mode of SQP codes does. The elastic slacks
 t are eliminated from every Newton system, so each iteration factors one n x n matrix.
 
-Written for one problem (vmap outside); every loop has a static count, so a batch stays uniform.
+Written for one problem (vmap outside); the loop has a static count, so a batch stays uniform,
+and may stop early once the iterate is held (a while loop that reverse mode cannot pass).
 Mehrotra's predictor-corrector: two solves with one Cholesky factor per iteration. Design and
 measurements: docs/nmpc.md.
 """
@@ -50,6 +51,13 @@ class _Iterate(NamedTuple):
     w: jax.Array  # (m,) multipliers of t >= 0
     p: jax.Array  # (n,) multipliers of x <= hi
     q: jax.Array  # (n,) multipliers of x >= lo
+
+
+class _Loop(NamedTuple):
+    """The carry of the early-stopping loop."""
+
+    i: jax.Array  # () iterations taken
+    v: _Iterate
 
 
 class _Problem(NamedTuple):
@@ -138,7 +146,7 @@ def hold_gap(dtype) -> float:
 def _ip_step(P: _Problem, keep: _Keep, start: _Iterate, held: _Iterate) -> _Iterate:
     """One Mehrotra predictor-corrector iteration; the iterate is held once its duality measure
     is at `hold_gap`."""
-    live = _mean_gap(held, keep) > hold_gap(held.x.dtype)
+    live = _live(held, keep)
     # a held iterate steps from a stand-in (the start), and the step is discarded: a reverse
     # pass multiplies the discarded step's partials by a zero cotangent, so they must be finite
     v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, start)
@@ -178,7 +186,13 @@ def row_norms(G) -> jax.Array:
     return jnp.where(norm > 0, norm, 1.0)
 
 
-def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> QPSolution:
+def _live(v: _Iterate, keep: _Keep) -> jax.Array:
+    """Whether an iterate still steps: its duality measure above `hold_gap`."""
+    return _mean_gap(v, keep) > hold_gap(v.x.dtype)
+
+
+def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None,
+          stop_when_held: bool = False) -> QPSolution:
     """Solve the elastic box QP above.
 
     Args:
@@ -193,6 +207,10 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
         columns of G) and its other rows must be zero in G; they are then frozen, and the
         iterates of the rest are those of the problem without them (to rounding). Their x, z
         and t are returned as 0.
+      stop_when_held: stop at the first held iterate (static). A held iterate never changes
+        again (`_ip_step`), so the solution is the fixed count's; but the loop is then a while
+        loop, which reverse mode cannot differentiate. Under vmap it runs to the batch's last
+        held instance.
 
     Returns:
       QPSolution, its multipliers z for the problem as given (rows and objective are
@@ -207,7 +225,12 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None) -> 
                  nu=scale * nu * norm)
     keep = _Keep(keep_x, keep_m)
     start = _start(P)
-    v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, start, v), start)
+    if stop_when_held:
+        v = jax.lax.while_loop(lambda c: (c.i < iterations) & _live(c.v, keep),
+                               lambda c: _Loop(c.i + 1, _ip_step(P, keep, start, c.v)),
+                               _Loop(jnp.zeros((), jnp.int32), start)).v
+    else:
+        v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, start, v), start)
     x, z, t = v.x, v.z / (scale * norm), v.t * norm
     if keep_x is not None:
         x, z, t = jnp.where(keep_x, x, 0.0), jnp.where(keep_m, z, 0.0), jnp.where(keep_m, t, 0.0)

@@ -257,8 +257,9 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
               penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
+    # the implicit derivative never passes the QP's loop, so it may stop once held
     sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
-                   *_kept(config))
+                   *_kept(config), stop_when_held=config.differentiation == "implicit")
     model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
     decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad

@@ -13,6 +13,8 @@ from jaxnmpc import qp
 
 N, M = 8, 45  # the NMPC's sizes: 2 moves x 4 voltages, 5 steps x 9 constraints
 solve = jax.jit(lambda *a: qp.solve(*a, iterations=12))
+solve_until_held = jax.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True))
+solve_11 = jax.jit(lambda *a: qp.solve(*a, iterations=11))
 
 
 def problem(rng, feasible):
@@ -132,6 +134,25 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     scale = 1.0 / max(np.max(np.abs(np.diag(H))), np.max(np.abs(g)))  # the solve's own
     bound = 2 * sum(G.shape) * float(sol.gap) / scale  # every pair's complementarity
     assert 0.0 <= objective(np.asarray(sol.x, float)) - objective(x64) <= bound
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_stopping_when_held_gives_the_fixed_counts_solution(dtype):
+    """A held iterate never changes again, so the loop that stops at the hold returns what the
+    12 fixed iterations do, to the bit: on random feasible and infeasible problems and the
+    replayed QP. Some are held within 11 iterations, so the early stop is exercised (measured:
+    float64 2 of the 9, the replayed QP among them; float32 all 9, after 6-10 iterations)."""
+    rng = np.random.default_rng(3)
+    cases = [problem(rng, feasible) for feasible in (True, False) for _ in range(4)]
+    cases.append(replayed_qp())
+    held_early = 0
+    for args in cases:
+        args = [jnp.asarray(a, dtype) for a in args]
+        fixed, early = solve(*args), solve_until_held(*args)
+        for name, a, b in zip(qp.QPSolution._fields, fixed, early, strict=True):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        held_early += float(solve_11(*args).gap) <= qp.hold_gap(dtype)
+    assert held_early >= 1
 
 
 def test_reverse_mode_is_finite_with_a_zero_row():
