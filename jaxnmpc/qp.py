@@ -1,5 +1,5 @@
 """A small dense QP with box bounds and elastic (l1-penalised) linear inequalities, solved by a
-primal-dual interior-point method in a fixed number of iterations.
+primal-dual interior-point method in at most a fixed number of iterations.
 
     minimise    1/2 x^T H x + g^T x + nu^T t
     subject to  G x - t <= h,   t >= 0,   lo <= x <= hi
@@ -9,8 +9,9 @@ For a feasible problem and multipliers below nu this is the QP with the hard con
 weighted violation instead of failing, as the elastic mode of SQP codes does. The elastic slacks
 t are eliminated from every Newton system, so each iteration factors one n x n matrix.
 
-Written for one problem (vmap outside); the loop has a static count, so a batch stays uniform,
-and may stop early once the iterate is held (a while loop that reverse mode cannot pass).
+Written for one problem (vmap outside). The loop has a static count, and may stop once the
+iterate is held (`stop_when_held`: the same solution, in a while loop that reverse mode cannot
+pass).
 Mehrotra's predictor-corrector: two solves with one Cholesky factor per iteration. Design and
 measurements: docs/nmpc.md.
 """
