@@ -14,6 +14,8 @@ from jaxnmpc import cli
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
+    """`jaxnmpc simulate` in process, as a user runs it (~50 s under load: its float32 closed
+    loop and the figures, which the tests below read)."""
     out = tmp_path_factory.mktemp("sim")
     code = cli.main(["simulate", "--scenario", "rectangle", "--duration", "6", "--no-animation",
                      "--out", str(out)])

@@ -34,6 +34,8 @@ def sim():
 
 
 def test_sphere_on_the_path_makes_the_arm_detour(sim):
+    """(~45 s under load: the first call of `helpers.simulate`, whose float64 closed loop this
+    file's other tests and test_sweep.py's, run in this file's worker, reuse.)"""
     with_sphere = line_scene()
     without = with_sphere.replace(sphere_mask=jnp.zeros(1, bool))
     key = jax.random.PRNGKey(0)

@@ -119,8 +119,9 @@ def rectangle_runs():
 
 def test_a_short_closed_loop_on_mujoco_runs():
     """The controller on the MuJoCo plant for 2 s of the rectangle: a Trace of the built-in
-    loop's shapes, finite, never fallen back. (The 20-s comparison with the built-in plant
-    below compiles two closed loops, ~90 s: `-m slow`.)"""
+    loop's shapes, finite, never fallen back. (~55 s under load: the loop's jitted sample, the
+    controller and the predictors, that the MuJoCo loop calls. The 20-s comparison with the
+    built-in plant below compiles two closed loops, ~90 s: `-m slow`.)"""
     scene = scenarios.rectangle(duration=2.0)
     key = jax.random.PRNGKey(0)
     tr = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)

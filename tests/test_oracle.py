@@ -44,6 +44,8 @@ def run(rungs):
 
 @pytest.fixture(scope="module")
 def ladder():
+    """The true-position rung on the five line scenes (~45 s under load: its batched closed
+    loop, the only program of this file's default run)."""
     return run(SHORT)
 
 
