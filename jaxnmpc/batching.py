@@ -63,7 +63,17 @@ def _local_map(fn, mesh):
     each, so one CPU device per process vmaps."""
     if len(mesh.local_devices) > 1 and mesh.devices.flat[0].platform == "cpu":
         return lambda shared, rows: jax.lax.map(lambda row: fn(shared, row), rows)
-    return jax.vmap(fn, in_axes=(None, 0))
+    batched = jax.vmap(fn, in_axes=(None, 0))
+
+    def mapped(shared, rows):
+        if batch_size(rows) > 1:
+            return batched(shared, rows)
+        # one row: unbatched, so that the program's `cond`s branch (under vmap a `cond` computes
+        # both branches, and a closed loop's converged solves would pay every skipped pass)
+        out = fn(shared, jax.tree.map(lambda x: x[0], rows))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return mapped
 
 
 def map_batched(fn: Callable, shared, batch, *, chunk: int | None = None,
