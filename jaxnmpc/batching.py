@@ -57,10 +57,10 @@ def _key(fn, shared, part, mesh):
 
 
 def _local_map(fn, mesh):
-    """vmap over a device's rows; but a loop (`lax.map`) where several CPU devices of one
-    process share its thread pool: there batched linear algebra re-enters the pool from inside a
-    device's program and can wait forever for a worker (docs/scaling.md). Processes have a pool
-    each, so one CPU device per process vmaps."""
+    """vmap over a device's rows (a single row runs unbatched); but a loop (`lax.map`) where
+    several CPU devices of one process share its thread pool: there batched linear algebra
+    re-enters the pool from inside a device's program and can wait forever for a worker
+    (docs/scaling.md). Processes have a pool each, so one CPU device per process vmaps."""
     if len(mesh.local_devices) > 1 and mesh.devices.flat[0].platform == "cpu":
         return lambda shared, rows: jax.lax.map(lambda row: fn(shared, row), rows)
     batched = jax.vmap(fn, in_axes=(None, 0))
