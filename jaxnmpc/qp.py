@@ -144,13 +144,15 @@ def hold_gap(dtype) -> float:
     return HOLD_GAP * float(jnp.finfo(dtype).eps / jnp.finfo(jnp.float64).eps)
 
 
-def _ip_step(P: _Problem, keep: _Keep, start: _Iterate, held: _Iterate) -> _Iterate:
+def _ip_step(P: _Problem, keep: _Keep, start: _Iterate, held: _Iterate,
+             guard: bool = True) -> _Iterate:
     """One Mehrotra predictor-corrector iteration; the iterate is held once its duality measure
-    is at `hold_gap`."""
-    live = _live(held, keep)
+    is at `hold_gap`. `guard` False (static): the caller's loop has stopped at the hold, so the
+    iterate is live, and the test and its stand-in are left out."""
+    live = _live(held, keep) if guard else True
     # a held iterate steps from a stand-in (the start), and the step is discarded: a reverse
     # pass multiplies the discarded step's partials by a zero cotangent, so they must be finite
-    v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, start)
+    v = jax.tree.map(lambda a, b: jnp.where(live, a, b), held, start) if guard else held
     res = _residuals(P, v)
     E = (v.z / v.s) * (v.w / v.t) / (v.z / v.s + v.w / v.t)
     K = P.H + P.G.T @ (E[:, None] * P.G) + jnp.diag(v.p / v.a + v.q / v.b)
@@ -228,7 +230,7 @@ def solve(H, g, G, h, lo, hi, nu, iterations: int, keep_x=None, keep_m=None,
     start = _start(P)
     if stop_when_held:
         v = jax.lax.while_loop(lambda c: (c.i < iterations) & _live(c.v, keep),
-                               lambda c: _Loop(c.i + 1, _ip_step(P, keep, start, c.v)),
+                               lambda c: _Loop(c.i + 1, _ip_step(P, keep, start, c.v, False)),
                                _Loop(jnp.zeros((), jnp.int32), start)).v
     else:
         v = jax.lax.fori_loop(0, iterations, lambda _, v: _ip_step(P, keep, start, v), start)
