@@ -180,6 +180,11 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
     the KKT point the solve was approaching, not of the iterate it returned.
+
+    A scene whose value or gradient comes out of the batched program non-finite is run again
+    alone (one more compiled program, the first time): the same arithmetic compiled for a
+    batch has given NaN where the scene alone is finite (docs/sensitivity.md). Whatever is
+    still not finite after that is returned as it is, for the caller to count.
     """
     from jaxnmpc.predictor import PredictorConfig
 
@@ -189,10 +194,27 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
         raise ValueError("obstacle: needed with wrt 'obstacle' (eq. (9) parameters per scene)")
     shared = (shared_theta(config, params), config, params, key,
               predictor_config or PredictorConfig())
-    (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared,
-                                            items(scenes, obstacle, phase), chunk=chunk,
+    batch = items(scenes, obstacle, phase)
+    (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared, batch, chunk=chunk,
                                             devices=devices)
-    return J, {k: grads[k] for k in wrt}, stationary
+    J, stationary, grads = np.array(J), np.array(stationary), {k: np.array(grads[k]) for k in wrt}
+    if J.size > 1:
+        one = (devices or jax.local_devices())[:1]
+        for i in np.flatnonzero(~_finite_rows(J, grads)):
+            row = jax.tree.map(lambda x, i=i: np.asarray(x)[i: i + 1], batch)
+            (Ji, gi, si), _ = map_batched(VALUE_AND_GRAD[name], shared, row, devices=one)
+            J[i], stationary[i] = Ji[0], si[0]
+            for k in wrt:
+                grads[k][i] = gi[k][0]
+    return J, grads, stationary
+
+
+def _finite_rows(J, grads: dict) -> np.ndarray:
+    """(n,) whether each scene's value and every derivative in `grads` are finite."""
+    ok = np.isfinite(J)
+    for g in grads.values():
+        ok &= np.all(np.isfinite(g.reshape(len(J), -1)), axis=1)
+    return ok
 
 
 def _names(group: str, leaf) -> list[str]:

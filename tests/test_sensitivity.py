@@ -111,6 +111,38 @@ def test_a_nonfinite_derivative_is_null_and_counted():
     json.dumps(rows, allow_nan=False)  # strict JSON
 
 
+def test_a_scene_nonfinite_in_its_batch_is_run_again_alone(monkeypatch):
+    """A scene whose batched derivative is NaN gets its own unbatched run's; one that is NaN
+    alone too stays NaN (for the caller to count). A stand-in objective (the sum of q0, NaN
+    for scene 1 inside a batch, and for scene 2 always) keeps the check cheap."""
+
+    @jax.custom_batching.custom_vmap
+    def total(q0):
+        return jnp.where(q0[0] == BAD, jnp.nan, jnp.sum(q0))
+
+    @total.def_vmap
+    def _batched(axis_size, in_batched, q0):
+        out = jnp.where(q0[:, 0] == BAD, jnp.nan, jnp.sum(q0, axis=1))
+        return out.at[1].set(jnp.nan), True  # what a batch's compilation did to one scene
+
+    def stand_in(shared, item):
+        J = total(item["q0"])
+        grads = jax.tree.map(lambda t: J * jnp.ones_like(t), {**shared[0], "q0": item["q0"]})
+        return J, grads, jnp.ones_like(J)
+
+    monkeypatch.setitem(sensitivity.VALUE_AND_GRAD, "tracking", stand_in)
+    scenes = scenarios.random_scenes(0, 4, 1.0)[0]
+    BAD = float(scenes.q0[2, 0])
+    J, grads, stationary = sensitivity.value_and_grad(scenes, CONFIG, P, KEY, "tracking",
+                                                      ("Q", "q0"))
+    expected = np.sum(np.asarray(scenes.q0), axis=1)
+    expected[2] = np.nan
+    np.testing.assert_array_equal(J, expected)
+    np.testing.assert_array_equal(grads["Q"], expected)
+    np.testing.assert_array_equal(grads["q0"], np.broadcast_to(expected[:, None], (4, 4)))
+    np.testing.assert_array_equal(stationary, np.ones(4))
+
+
 def test_bad_names_are_reported():
     with pytest.raises(ValueError, match="wrt"):
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("mass",))
