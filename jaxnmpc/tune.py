@@ -101,7 +101,8 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     Returns:
       {"history": [{step, Q, R, train, dropped_scenes, stationary, accepted}],
        "tuned": {Q, R, train, held_out}, "preset": {...}, "grid_best": {...}}. Scenes whose
-      objective or gradient is not finite are left out of the means and counted
+      objective or gradient is not finite (even run alone: `sensitivity.value_and_grad`) are
+      left out of the means and counted
       (`dropped_scenes`); `stationary` is the mean share of the training runs' solves that
       ended at a recognised stationary point (`sensitivity.value_and_grad`); a step that
       does not lower the training objective is rejected (`accepted` False) and the next one,
