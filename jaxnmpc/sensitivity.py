@@ -197,22 +197,23 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     batch = items(scenes, obstacle, phase)
     (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared, batch, chunk=chunk,
                                             devices=devices)
-    J, stationary, grads = np.array(J), np.array(stationary), {k: np.array(grads[k]) for k in wrt}
+    J, grads, stationary = jax.tree.map(np.array, (J, {k: grads[k] for k in wrt}, stationary))
     if J.size > 1:
         one = (devices or jax.local_devices())[:1]
         for i in np.flatnonzero(~_finite_rows(J, grads)):
             row = jax.tree.map(lambda x, i=i: np.asarray(x)[i: i + 1], batch)
             (Ji, gi, si), _ = map_batched(VALUE_AND_GRAD[name], shared, row, devices=one)
-            J[i], stationary[i] = Ji[0], si[0]
-            for k in wrt:
-                grads[k][i] = gi[k][0]
+            for out, alone in zip(jax.tree.leaves((J, grads, stationary)),
+                                  jax.tree.leaves((Ji, {k: gi[k] for k in wrt}, si)),
+                                  strict=True):
+                out[i] = alone[0]
     return J, grads, stationary
 
 
 def _finite_rows(J, grads: dict) -> np.ndarray:
     """(n,) whether each scene's value and every derivative in `grads` are finite."""
     ok = np.isfinite(J)
-    for g in grads.values():
+    for g in jax.tree.leaves(grads):
         ok &= np.all(np.isfinite(g.reshape(len(J), -1)), axis=1)
     return ok
 

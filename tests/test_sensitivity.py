@@ -50,6 +50,27 @@ def test_value_matches_forward_run(gradient):
     np.testing.assert_allclose(J, objective(), rtol=1e-12)
 
 
+def test_derivatives_one_ulp_from_the_preset_are_finite_and_the_same(gradient):
+    """The tuner's NaN was reproduced at R one ulp from the preset (docs/sensitivity.md): on
+    this file's program, Q and R one ulp either side of it and 1e-6 relative, every derivative
+    is finite, and dJ/dQ and dJ/dR are the preset's to 1e-9 one ulp away and to 1e-4 at 1e-6
+    (the loop is smooth there: dJ/dQ moves 6e-6 over that step, by the curvature of J)."""
+    preset = {r["parameter"]: r["derivative"] for r in gradient.rows}
+    up, down = (lambda x, d=d: np.nextafter(x, d) for d in (np.inf, -np.inf))
+    q, r = float(CONFIG.Q), float(CONFIG.R)
+    points = [(up(q), r, 1e-9), (down(q), r, 1e-9), (q, up(r), 1e-9), (q, down(r), 1e-9),
+              (q * (1 + 1e-6), r, 1e-4), (q, r * (1 - 1e-6), 1e-4)]
+    for Q, R, rtol in points:
+        config = CONFIG.replace(Q=jnp.asarray(Q, CONFIG.Q.dtype), R=jnp.asarray(R, CONFIG.R.dtype))
+        run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking",
+                                      wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                      predictor_config=PCFG)
+        assert sensitivity.nonfinite(run.rows) == 0, (Q, R)
+        here = {row["parameter"]: row["derivative"] for row in run.rows}
+        for name in ("Q", "R"):
+            assert here[name] == pytest.approx(preset[name], rel=rtol), (Q, R, name)
+
+
 PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
                 "motor": ("R_a", "K_T", "K_E", "J_m", "B_m", "gear")}
 
@@ -134,12 +155,14 @@ def test_a_scene_nonfinite_in_its_batch_is_run_again_alone(monkeypatch):
     scenes = scenarios.random_scenes(0, 4, 1.0)[0]
     BAD = float(scenes.q0[2, 0])
     J, grads, stationary = sensitivity.value_and_grad(scenes, CONFIG, P, KEY, "tracking",
-                                                      ("Q", "q0"))
+                                                      ("Q", "q0", "plant"))
     expected = np.sum(np.asarray(scenes.q0), axis=1)
     expected[2] = np.nan
     np.testing.assert_array_equal(J, expected)
     np.testing.assert_array_equal(grads["Q"], expected)
     np.testing.assert_array_equal(grads["q0"], np.broadcast_to(expected[:, None], (4, 4)))
+    np.testing.assert_array_equal(grads["plant"].masses,  # a group that is a pytree
+                                  np.broadcast_to(expected[:, None], (4, 4)))
     np.testing.assert_array_equal(stationary, np.ones(4))
 
 
