@@ -3,7 +3,6 @@ ulp of the precision, 1e-6 and 1e-3 relative), counting the non-finite derivativ
 
     python experiments/nan_family.py [--precision float32|float64]
                                      [--differentiation implicit|unrolled] [--scenes 8]
-                                     [--iterations 12]
 
 The reproducer of the tuner's NaN was scene 1 of `random_scenes(1, 8, 20.0)` at R one float32
 ulp under 0.05 (docs/sensitivity.md). One compiled gradient serves every grid point (Q and R are
@@ -26,7 +25,6 @@ def main() -> None:
     ap.add_argument("--differentiation", choices=("implicit", "unrolled"), default="implicit")
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--iterations", type=int, default=12, help="SQP budget per solve")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.precision == "float64")
     from jaxnmpc import scenarios, sensitivity
@@ -48,8 +46,7 @@ def main() -> None:
     for Q in around(1.0)[:3]:
         for R in around(0.05):
             config = NMPCConfig.paper(Q=float(Q), R=float(R),
-                                      differentiation=args.differentiation,
-                                      iterations=args.iterations).astype(dtype)
+                                      differentiation=args.differentiation).astype(dtype)
             t = time.perf_counter()
             J, grads, stationary = sensitivity.value_and_grad(
                 scenes, config, params, key, "safe_tracking", ("Q", "R"), obstacle=eq9,
