@@ -1,6 +1,7 @@
-"""Closed-loop sensitivities: derivatives of a whole run's figure of merit by `jax.grad`,
-through the plant, the predictors' online training and the NMPC solves (implicitly
-differentiated, docs/nmpc.md), with one `jax.checkpoint` per step to bound memory.
+"""Closed-loop sensitivities: derivatives of a whole run's figure of merit, through the plant,
+the predictors' online training and the NMPC solves (implicitly differentiated or through their
+iterations, docs/nmpc.md), in reverse mode (`jax.grad`, one `jax.checkpoint` per step to bound
+memory) or, for a few parameters, in forward mode (`jax.jvp`).
 
 Parameter groups (`wrt`):
   "Q", "R": the cost weights of eq. (5);
@@ -24,6 +25,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from jaxnmpc import closed_loop, nmpc
+from jaxnmpc.batching import batch_size as batch_rows
 from jaxnmpc.batching import map_batched
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
@@ -70,7 +72,7 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
 
 
 def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
-         objective, obstacle_phase=0.0, **simulate_kwargs):
+         objective, obstacle_phase=0.0, remat: bool = True, **simulate_kwargs):
     """(objective, stationary fraction: the share of the run's solves that ended at a
     recognised stationary point, where the implicit rule's derivative is that of what ran)."""
     _check_wrt(theta)
@@ -83,7 +85,7 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
         t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
         path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
-    trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=True,
+    trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=remat,
                                  **simulate_kwargs)
     return objective(trace), jnp.mean(trace.converged.astype(trace.cost.dtype))
 
@@ -108,9 +110,37 @@ def _value_and_grad(shared, item, objective):
     return J, {**g_shared, **g_local}, stationary
 
 
+def _value_and_jvp(shared, item, objective):
+    """Forward mode: the run's value and its derivatives along the item's FORWARD_WIDTH
+    tangents `item["tangent"]` (every group, each leaf with a leading axis FORWARD_WIDTH)."""
+    theta, config, params, key, pcfg = shared
+    full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
+
+    def f(theta):  # nothing to recompute in forward mode: no checkpoint
+        return _run(theta, item["scene"], config, params, key, objective, item["phase"],
+                    remat=False, predictor_config=pcfg)
+
+    (J, stationary), (dJ, _) = jax.vmap(lambda t: jax.jvp(f, (full,), (t,)),
+                                        out_axes=((None, None), 0))(item["tangent"])
+    return J, dJ, stationary
+
+
 # module-level callables: map_batched caches compiled executables by function identity
 VALUE = {n: functools.partial(_value, objective=f) for n, f in OBJECTIVES.items()}
 VALUE_AND_GRAD = {n: functools.partial(_value_and_grad, objective=f) for n, f in OBJECTIVES.items()}
+VALUE_AND_JVP = {n: functools.partial(_value_and_jvp, objective=f) for n, f in OBJECTIVES.items()}
+
+MODES = ("auto", "forward", "reverse")
+# Forward mode takes this many tangents per compiled call, whatever `wrt` holds, so one
+# executable serves every choice of groups. Each tangent costs about what the run itself does
+# (measured: 0.27 s per tangent at widths 2 and 16 on the 20-s rectangle), so a wider call
+# gains nothing; 2 is the tuner's Q and R.
+FORWARD_WIDTH = 2
+# "auto" differentiates in forward mode up to this many numbers per scene, else in reverse
+# mode: on the 20-s rectangle (float64, unrolled) reverse mode's one gradient took 2.9 s, the
+# time of about 10 tangents, and it traced and compiled in 136 s against forward mode's 49 s
+# (docs/sensitivity.md).
+FORWARD_MAX = 8
 
 
 def _objective_name(objective: str) -> str:
@@ -131,9 +161,10 @@ def items(scenes: Scenario, obstacle=None, phase=None) -> dict:
 
 
 def shared_theta(config: nmpc.NMPCConfig, params: ArmParams) -> dict:
-    """Every shared group. Derivatives are always taken with respect to all of them: reverse
-    mode costs the same for one parameter or many, and one compiled executable then serves
-    every choice of `wrt`."""
+    """Every shared group. Reverse mode always differentiates with respect to all of them (it
+    costs the same for one parameter or many), and forward mode passes a tangent for each
+    (zero outside `wrt`), so that one compiled executable per mode serves every choice of
+    `wrt`."""
     return {"Q": config.Q, "R": config.R, "plant": params, "model": params}
 
 
@@ -173,9 +204,14 @@ def _evaluate_items(batch, config, params, key, objective, predictor_config, chu
 
 def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
                    wrt: Sequence[str] = ("Q", "R"), obstacle=None, phase=None,
-                   predictor_config=None, chunk=None, devices=None):
+                   predictor_config=None, chunk=None, devices=None, mode: str = "auto"):
     """Each scene's objective, gradient and stationary fraction: ((n,), {group: (n, ...)},
     (n,)) as NumPy arrays, for the groups in `wrt` ("obstacle" needs `obstacle` and `phase`).
+
+    mode: "reverse" (one backward pass for every parameter), "forward" (one tangent per number
+    in `wrt`, FORWARD_WIDTH per compiled call: far less to compile and to hold in memory), or
+    "auto": forward mode for at most FORWARD_MAX numbers per scene, else reverse. The two are
+    the same derivative (tests/test_cli_short_runs.py checks them against each other).
 
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
@@ -190,24 +226,53 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
 
     name = _objective_name(objective)
     _check_wrt(wrt)
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
     if "obstacle" in wrt and obstacle is None:
         raise ValueError("obstacle: needed with wrt 'obstacle' (eq. (9) parameters per scene)")
-    shared = (shared_theta(config, params), config, params, key,
-              predictor_config or PredictorConfig())
+    theta = shared_theta(config, params)
+    shared = (theta, config, params, key, predictor_config or PredictorConfig())
     batch = items(scenes, obstacle, phase)
-    (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared, batch, chunk=chunk,
-                                            devices=devices)
-    J, grads, stationary = jax.tree.map(np.array, (J, {k: grads[k] for k in wrt}, stationary))
+    one = {**theta, **{k: batch[k][0] for k in LOCAL if k in batch}}  # one scene's groups
+    numbers = sum(np.size(x) for k in wrt for x in jax.tree.leaves(one[k]))
+    forward = mode == "forward" or (mode == "auto" and numbers <= FORWARD_MAX)
+
+    def derivatives(batch, devices):
+        if forward:
+            return _forward(name, shared, one, batch, wrt, chunk, devices)
+        (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared, batch,
+                                                chunk=chunk, devices=devices)
+        return jax.tree.map(np.array, (J, {k: grads[k] for k in wrt}, stationary))
+
+    J, grads, stationary = derivatives(batch, devices)
     if J.size > 1:
-        one = (devices or jax.local_devices())[:1]
+        alone = (devices or jax.local_devices())[:1]
         for i in np.flatnonzero(~_finite_rows(J, grads)):
             row = jax.tree.map(lambda x, i=i: np.asarray(x)[i: i + 1], batch)
-            (Ji, gi, si), _ = map_batched(VALUE_AND_GRAD[name], shared, row, devices=one)
-            for out, alone in zip(jax.tree.leaves((J, grads, stationary)),
-                                  jax.tree.leaves((Ji, {k: gi[k] for k in wrt}, si)),
-                                  strict=True):
-                out[i] = alone[0]
+            for out, single in zip(jax.tree.leaves((J, grads, stationary)),
+                                   jax.tree.leaves(derivatives(row, alone)), strict=True):
+                out[i] = single[0]
     return J, grads, stationary
+
+
+def _forward(name, shared, one, batch, wrt, chunk, devices):
+    """`value_and_grad` in forward mode: the `wrt` groups' numbers FORWARD_WIDTH at a time,
+    each call's tangents the unit vectors of its numbers (zero in every other group)."""
+    flat, unravel = ravel_pytree({k: one[k] for k in wrt})
+    n, size = batch_rows(batch), flat.size
+    zeros = jax.tree.map(lambda x: np.zeros((FORWARD_WIDTH, *np.shape(x)), np.asarray(x).dtype),
+                         one)
+    columns, J, stationary = [], None, None
+    for start in range(0, max(size, 1), FORWARD_WIDTH):
+        units = np.eye(FORWARD_WIDTH, size, start, dtype=flat.dtype)
+        tangent = {**zeros, **jax.vmap(unravel)(units)} if size else zeros
+        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *t.shape)), tangent)
+        (J, dJ, stationary), _ = map_batched(VALUE_AND_JVP[name], shared,
+                                             {**batch, "tangent": tiled}, chunk=chunk,
+                                             devices=devices)
+        columns.append(np.asarray(dJ)[:, :min(FORWARD_WIDTH, size - start)])
+    grads = jax.vmap(unravel)(jnp.asarray(np.concatenate(columns, axis=1)))
+    return jax.tree.map(np.array, (J, grads, stationary))
 
 
 def _finite_rows(J, grads: dict) -> np.ndarray:
@@ -264,16 +329,17 @@ def _theta(scenario: Scenario, config, params, wrt, obstacle_params) -> dict:
 def sensitivity(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
                 objective: str = "tracking",
                 wrt: Sequence[str] = ("Q", "R", "plant", "q0"), obstacle_params=None,
-                obstacle_phase=0.0, predictor_config=None) -> Sensitivity:
+                obstacle_phase=0.0, predictor_config=None, mode: str = "auto") -> Sensitivity:
     """The objective of one closed-loop run and its gradient with respect to the `wrt` groups,
-    with the run's stationary fraction (`value_and_grad`)."""
+    with the run's stationary fraction (`value_and_grad`, whose `mode` this is)."""
     _check_wrt(wrt)
     if "obstacle" in wrt and obstacle_params is None:
         raise ValueError("obstacle_params: needed with wrt 'obstacle' (e.g. scenarios.EQ9)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], scenario)
     obstacle = None if obstacle_params is None else jnp.asarray(obstacle_params)[None]
     J, grads, stationary = value_and_grad(one, config, params, key, objective, wrt, obstacle,
-                                          jnp.asarray([obstacle_phase]), predictor_config)
+                                          jnp.asarray([obstacle_phase]), predictor_config,
+                                          mode=mode)
     theta = _theta(scenario, config, params, wrt, obstacle_params)
     rows = derivative_rows(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads))
     return Sensitivity(float(J[0]), rows, float(stationary[0]))
@@ -290,7 +356,8 @@ def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
           objective: str = "tracking", wrt: Sequence[str] = ("Q", "R", "plant", "q0"),
           obstacle_params=None, obstacle_phase=0.0, predictor_config=None,
           steps: Sequence[float] = CHECK_STEPS, rtol: float = CHECK_RTOL,
-          chunk: int | None = None, result: Sensitivity | None = None) -> Sensitivity:
+          chunk: int | None = None, result: Sensitivity | None = None,
+          mode: str = "auto") -> Sensitivity:
     """`sensitivity`, each derivative beside central differences at the relative `steps`.
 
     Parameter p (scale s = |p|, or 1 where p = 0) is moved to p +- h s for each h; the
@@ -298,13 +365,14 @@ def check(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
     flags: `smooth` (the two differences agree: the loop is smooth at this scale) and `agrees`
     (the gradient agrees with the finest difference), agreement meaning within `rtol` of the
     larger or CHECK_ATOL in elasticity. A derivative to trust is smooth and agrees.
-    result: this run's `sensitivity` if already computed (with the same arguments).
+    result: this run's `sensitivity` if already computed (with the same arguments); else
+    computed here, differentiated in `mode`.
     """
     if len(steps) != 2 or min(steps) <= 0:
         raise ValueError(f"steps: expected two positive relative steps, got {tuple(steps)}")
     if result is None:
         result = sensitivity(scenario, config, params, key, objective, wrt, obstacle_params,
-                             obstacle_phase, predictor_config)
+                             obstacle_phase, predictor_config, mode)
     theta = _theta(scenario, config, params, wrt, obstacle_params)
     flat, unravel = ravel_pytree(theta)
     scale = jnp.where(flat != 0, jnp.abs(flat), 1.0)

@@ -107,12 +107,13 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
 
 def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
                       objective: str = "tracking", check: bool = False,
-                      differentiation: str = "unrolled",
+                      differentiation: str = "unrolled", mode: str = "auto",
                       log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
     beside central differences at two step sizes, flagged (`sensitivity.check`).
-    differentiation: `NMPCConfig.differentiation` of the controller."""
+    differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
+    (`sensitivity.value_and_grad`)."""
     s = scene(scenario, duration)
     config = NMPCConfig.paper(differentiation=differentiation)
     params, key = ArmParams.paper(), jax.random.PRNGKey(0)
@@ -120,7 +121,7 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
     with cache.watch() as w:
         result = sensitivity.sensitivity(s, config, params, key, objective, wrt,
-                                                 obstacle_params=scenarios.EQ9)
+                                         obstacle_params=scenarios.EQ9, mode=mode)
     J, rows, stationary = result
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
@@ -132,14 +133,14 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], s)
     kw = dict(obstacle=jnp.asarray(scenarios.EQ9, s.desired.dtype)[None], phase=jnp.zeros(1))
     t0 = time.perf_counter()
-    sensitivity.value_and_grad(one, config, params, key, objective, wrt, **kw)
+    sensitivity.value_and_grad(one, config, params, key, objective, wrt, mode=mode, **kw)
     grad_s = time.perf_counter() - t0
     sensitivity.evaluate(one, config, params, key, objective, **kw)  # compile
     t0 = time.perf_counter()
     sensitivity.evaluate(one, config, params, key, objective, **kw)
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
-            "differentiation": differentiation, "dtype": str(s.desired.dtype),
+            "differentiation": differentiation, "mode": mode, "dtype": str(s.desired.dtype),
             "stationary_fraction": stationary, "nonfinite_derivatives": bad,
             "gradient_s": grad_s, "forward_s": forward_s,
             "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
@@ -223,9 +224,10 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
 
 def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0,
                steps: int = 10, learning_rate: float = 0.15, differentiation: str = "unrolled",
-               log: Callable[[str], None] = print) -> dict:
+               mode: str = "auto", log: Callable[[str], None] = print) -> dict:
     """Adam on log Q, log R over random training scenes; held-out comparison.
-    differentiation: `NMPCConfig.differentiation` of the controller."""
+    differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
+    (`sensitivity.value_and_grad`)."""
     from jaxnmpc.tune import tune as run
 
     train = scenarios.random_scenes(1, n_train, duration)
@@ -237,9 +239,10 @@ def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 2
                                  if m.startswith("step 0:") else ""))
 
         result = run(train, held_out, NMPCConfig.paper(differentiation=differentiation),
-                     steps=steps, learning_rate=learning_rate, progress=progress)
+                     steps=steps, learning_rate=learning_rate, progress=progress, mode=mode)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
-                      "differentiation": differentiation, "dtype": str(train[0].desired.dtype),
+                      "differentiation": differentiation, "mode": mode,
+                      "dtype": str(train[0].desired.dtype),
                       "total_s": time.perf_counter() - t0, "backend": jax.default_backend(),
                       "processes": jax.process_count(),
                       "written_by_process": jax.process_index()}

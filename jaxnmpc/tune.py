@@ -85,7 +85,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
          params: ArmParams | None = None, key=None, *, objective: str = "safe_tracking",
          steps: int = 10, learning_rate: float = 0.1,
          grid: tuple[np.ndarray, np.ndarray] | None = None,
-         progress: Callable[[str], None] | None = None, **kw) -> dict:
+         progress: Callable[[str], None] | None = None, mode: str = "auto", **kw) -> dict:
     """A grid search, then Adam on (log Q, log R) of the mean training objective from the
     better of the grid's best point and the config's weights.
 
@@ -96,6 +96,8 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         ratios Q / R from 1/8 to 8 times the config's when the loop depends on the ratio alone,
         else 4 x 4 log-spaced values. Its best point on the training batch is reported with
         its held-out objective, and Adam starts there if it beats the config's weights.
+      mode: how the gradient is taken (`sensitivity.value_and_grad`; "auto": forward mode, two
+        tangents).
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:
@@ -123,7 +125,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
         J, g, stationary = sensitivity.value_and_grad(
             train[0], cfg, params, key, objective, ("Q", "R"), obstacle=train[1],
-            phase=train[2], **kw)
+            phase=train[2], mode=mode, **kw)
         # chain rule to log space: dJ/dlog w = w dJ/dw
         J, grad, dropped = _finite_mean(J, {"Q": Q * np.asarray(g["Q"]),
                                             "R": R * np.asarray(g["R"])})

@@ -92,6 +92,31 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
         assert (tmp_path / "monte_carlo_tracking.png").stat().st_size > 0
 
 
+def test_forward_and_reverse_mode_are_the_same_derivative(quick_solver):
+    """`sensitivity.value_and_grad`'s two modes on a 3-step rectangle run through every group
+    (105 numbers): forward mode's tangents, FORWARD_WIDTH per call, against reverse mode's one
+    backward pass through the checkpointed loop, the plant and the predictors' training. The
+    stand-in solve keeps both programs small; the solve's own derivatives in either mode are
+    tests/test_solver.py's and tests/test_solver_unrolled.py's."""
+    import jax
+    import numpy as np
+
+    from jaxnmpc import scenarios, sensitivity
+    from jaxnmpc.params import ArmParams
+
+    scenes = jax.tree.map(lambda x: x[None], scenarios.rectangle(duration=1.5))
+    kw = dict(obstacle=np.asarray(scenarios.EQ9)[None], phase=np.zeros(1))
+    (J_f, forward, _), (J_r, reverse, _) = (
+        sensitivity.value_and_grad(scenes, NMPCConfig.paper(), ArmParams.paper(),
+                                   jax.random.PRNGKey(0), "safe_tracking", sensitivity.GROUPS,
+                                   mode=mode, **kw) for mode in ("forward", "reverse"))
+    forward, reverse = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])
+                        for g in (forward, reverse))
+    assert forward.size == 105 and np.count_nonzero(reverse) > 30
+    np.testing.assert_allclose(J_f, J_r, rtol=1e-14)
+    np.testing.assert_allclose(forward, reverse, rtol=1e-9, atol=1e-12 * np.max(abs(reverse)))
+
+
 @pytest.mark.parametrize("steps", ["1", "42"])  # the shortest; the first with k >= 41
 def test_predictor_at_its_shortest(steps, tmp_path, capsys):
     run_cli(["predictor", "--steps", steps], tmp_path)

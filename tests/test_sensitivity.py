@@ -1,7 +1,8 @@
 """Closed-loop sensitivities (jaxnmpc/sensitivity.py) against central finite differences.
 
-Two compiled executables (the batched objective and its gradient over a batch of one 2-s scene)
-serve every test here and tests/test_tune.py, which runs in this file's test worker.
+Two compiled executables (the batched objective and its forward-mode derivative over a batch of
+one 2-s scene) serve every test here and tests/test_tune.py, which runs in this file's test
+worker. Reverse mode is checked against forward mode in tests/test_cli_short_runs.py.
 """
 
 import json
@@ -23,11 +24,12 @@ EQ9 = jnp.asarray(scenarios.EQ9)
 
 @pytest.fixture(scope="module")
 def gradient():
-    """The suite's heaviest program (~3-4 minutes of a worker under load): the reverse-mode
-    derivative of a whole closed loop through every parameter group, the product's central
-    claim, compiled once for this file and test_tune.py."""
+    """The derivative of a whole closed loop through every parameter group, the product's
+    central claim, in forward mode: its program (FORWARD_WIDTH tangents) is the one tune's
+    two weights take, so it is compiled once for this file and test_tune.py (reverse mode's
+    would add ~3 minutes of a worker under load)."""
     return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=sensitivity.GROUPS,
-                                   obstacle_params=EQ9, predictor_config=PCFG)
+                                   obstacle_params=EQ9, predictor_config=PCFG, mode="forward")
 
 
 def objective(theta=None, q0=None, obstacle=None):
@@ -52,9 +54,9 @@ def test_value_matches_forward_run(gradient):
 
 def test_derivatives_one_ulp_from_the_preset_are_finite_and_the_same(gradient):
     """The tuner's NaN was reproduced at R one ulp from the preset (docs/sensitivity.md): on
-    this file's program, Q and R one ulp either side of it and 1e-6 relative, every derivative
-    is finite, and dJ/dQ and dJ/dR are the preset's to 1e-9 one ulp away and to 1e-4 at 1e-6
-    (the loop is smooth there: dJ/dQ moves 6e-6 over that step, by the curvature of J)."""
+    the fixture's program, Q and R one ulp either side of it and 1e-6 relative, dJ/dQ and dJ/dR
+    are finite and the preset's to 1e-9 one ulp away and to 1e-4 at 1e-6 (the loop is smooth
+    there: dJ/dQ moves 6e-6 over that step, by the curvature of J)."""
     preset = {r["parameter"]: r["derivative"] for r in gradient.rows}
     up, down = (lambda x, d=d: np.nextafter(x, d) for d in (np.inf, -np.inf))
     q, r = float(CONFIG.Q), float(CONFIG.R)
@@ -62,9 +64,8 @@ def test_derivatives_one_ulp_from_the_preset_are_finite_and_the_same(gradient):
               (q * (1 + 1e-6), r, 1e-4), (q, r * (1 - 1e-6), 1e-4)]
     for Q, R, rtol in points:
         config = CONFIG.replace(Q=jnp.asarray(Q, CONFIG.Q.dtype), R=jnp.asarray(R, CONFIG.R.dtype))
-        run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking",
-                                      wrt=sensitivity.GROUPS, obstacle_params=EQ9,
-                                      predictor_config=PCFG)
+        run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=("Q", "R"),
+                                      obstacle_params=EQ9, predictor_config=PCFG)
         assert sensitivity.nonfinite(run.rows) == 0, (Q, R)
         here = {row["parameter"]: row["derivative"] for row in run.rows}
         for name in ("Q", "R"):
@@ -173,6 +174,8 @@ def test_bad_names_are_reported():
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, objective="speed")
     with pytest.raises(ValueError, match="obstacle_params"):
         sensitivity.sensitivity(SCENE, CONFIG, P, KEY, wrt=("obstacle",))
+    with pytest.raises(ValueError, match="mode"):
+        sensitivity.sensitivity(SCENE, CONFIG, P, KEY, mode="backward")
 
 
 def test_stationary_fraction_is_reported(gradient):

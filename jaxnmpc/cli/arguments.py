@@ -159,3 +159,8 @@ def derivative_flags(parser) -> None:
                              "derivative of what ran, also where a solve stopped short) or by "
                              "the implicit-function theorem at its KKT point (cheaper; right "
                              "where the solves end stationary; docs/sensitivity.md)")
+    parser.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
+                        help="forward mode (a tangent per parameter: less to compile and to "
+                             "hold in memory) or reverse mode (one backward pass: faster to "
+                             "run for many parameters); auto (the default): forward for a few "
+                             "numbers, as tune's two weights (docs/sensitivity.md)")

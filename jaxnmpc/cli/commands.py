@@ -112,7 +112,7 @@ def cmd_sensitivity(args):
     from jaxnmpc import studies
 
     studies.sensitivity_study(args.out, args.scenario, args.duration, args.objective, args.check,
-                              args.differentiation, log=log)
+                              args.differentiation, args.mode, log=log)
 
 
 def cmd_monte_carlo(args):
@@ -128,7 +128,7 @@ def cmd_tune(args):
 
     join_distributed(args)
     studies.tune_study(args.out, args.train, args.held_out, args.duration, args.steps,
-                       args.learning_rate, args.differentiation, log=log)
+                       args.learning_rate, args.differentiation, args.mode, log=log)
 
 
 def cmd_oracle(args):
