@@ -63,12 +63,14 @@ def written(out) -> dict:
 
 
 # The rectangle's simulate (real solver, 12 steps) is in test_cli.py. sensitivity takes the
-# tuning objective so that tune, on one scene, reuses its two compiled programs.
+# tuning objective and tune's forward mode, so that tune, on one scene, reuses its two compiled
+# programs (reverse mode: test_forward_and_reverse_mode_are_the_same_derivative).
 SHORTEST = {
     "sweep-weights": ["sweep", "weights", "--Q", "0.5,2", "--R", "0.05", "--duration", "0.5"],
     "sweep-horizons": ["sweep", "horizons", "--pairs", "3:2", "--duration", "0.5"],
     "monte-carlo": ["monte-carlo", "--scenes", "2", "--duration", "0.5", "--predictor", "rls"],
-    "sensitivity": ["sensitivity", "--objective", "safe_tracking", "--duration", "0.5"],
+    "sensitivity": ["sensitivity", "--objective", "safe_tracking", "--mode", "forward",
+                    "--duration", "0.5"],
     "tune": ["tune", "--train", "1", "--held-out", "1", "--steps", "1", "--duration", "0.5"],
 }
 
