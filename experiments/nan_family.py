@@ -3,6 +3,7 @@ ulp of the precision, 1e-6 and 1e-3 relative), counting the non-finite derivativ
 
     python experiments/nan_family.py [--precision float32|float64]
                                      [--differentiation implicit|unrolled] [--scenes 8]
+                                     [--mode auto|forward|reverse]
 
 The reproducer of the tuner's NaN was scene 1 of `random_scenes(1, 8, 20.0)` at R one float32
 ulp under 0.05 (docs/sensitivity.md). One compiled gradient serves every grid point (Q and R are
@@ -23,6 +24,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--precision", choices=("float32", "float64"), default="float32")
     ap.add_argument("--differentiation", choices=("implicit", "unrolled"), default="implicit")
+    ap.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto")
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--duration", type=float, default=20.0)
     args = ap.parse_args()
@@ -50,7 +52,7 @@ def main() -> None:
             t = time.perf_counter()
             J, grads, stationary = sensitivity.value_and_grad(
                 scenes, config, params, key, "safe_tracking", ("Q", "R"), obstacle=eq9,
-                phase=phase)
+                phase=phase, mode=args.mode)
             g = np.stack([np.asarray(grads["Q"]), np.asarray(grads["R"])], axis=1)  # (n, 2)
             row = dict(Q=float(Q), R=float(R), seconds=round(time.perf_counter() - t, 2),
                        nonfinite=int(np.sum(~np.isfinite(g))), values=int(g.size),
@@ -65,6 +67,7 @@ def main() -> None:
     dQ = np.array([r["dQ"] for r in rows])
     dR = np.array([r["dR"] for r in rows])
     print(json.dumps(dict(precision=args.precision, differentiation=args.differentiation,
+                          mode=args.mode,
                           points=len(rows), scenes=args.scenes, nonfinite=bad, derivatives=total,
                           first_point_with_compile_s=rows[0]["seconds"],
                           wall_s=round(time.perf_counter() - t0, 1),
