@@ -111,8 +111,8 @@ def _value_and_grad(shared, item, objective):
 
 
 def _value_and_jvp(shared, item, objective):
-    """Forward mode: the run's value and its derivatives along the item's FORWARD_WIDTH
-    tangents `item["tangent"]` (every group, each leaf with a leading axis FORWARD_WIDTH)."""
+    """Forward mode: the run's value and its derivative along the item's tangent
+    `item["tangent"]` (every group's shape)."""
     theta, config, params, key, pcfg = shared
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
 
@@ -120,8 +120,7 @@ def _value_and_jvp(shared, item, objective):
         return _run(theta, item["scene"], config, params, key, objective, item["phase"],
                     remat=False, predictor_config=pcfg)
 
-    (J, stationary), (dJ, _) = jax.vmap(lambda t: jax.jvp(f, (full,), (t,)),
-                                        out_axes=((None, None), 0))(item["tangent"])
+    (J, stationary), (dJ, _) = jax.jvp(f, (full,), (item["tangent"],))
     return J, dJ, stationary
 
 
@@ -131,16 +130,11 @@ VALUE_AND_GRAD = {n: functools.partial(_value_and_grad, objective=f) for n, f in
 VALUE_AND_JVP = {n: functools.partial(_value_and_jvp, objective=f) for n, f in OBJECTIVES.items()}
 
 MODES = ("auto", "forward", "reverse")
-# Forward mode takes this many tangents per compiled call, whatever `wrt` holds, so one
-# executable serves every choice of groups. Each tangent costs about what the run itself does
-# (measured: 0.27 s per tangent at widths 2 and 16 on the 20-s rectangle), so a wider call
-# gains nothing; 2 is the tuner's Q and R.
-FORWARD_WIDTH = 2
-# "auto" differentiates in forward mode up to this many numbers per scene, else in reverse
-# mode: on the 20-s rectangle (float64, unrolled) reverse mode's one gradient took 2.9 s, the
-# time of about 10 tangents, and it traced and compiled in 136 s against forward mode's 49 s
-# (docs/sensitivity.md).
-FORWARD_MAX = 8
+# "auto" differentiates in forward mode (one tangent per number and per compiled call) up to
+# this many numbers per scene, else in reverse mode: on the 20-s rectangle (float64, unrolled)
+# a tangent's call took 0.64-0.82 s and reverse mode's one gradient 2.9 s, and the tangent's
+# program traced and compiled in 28 s against reverse mode's 136 s (docs/sensitivity.md).
+FORWARD_MAX = 4
 
 
 def _objective_name(objective: str) -> str:
@@ -162,7 +156,7 @@ def items(scenes: Scenario, obstacle=None, phase=None) -> dict:
 
 def shared_theta(config: nmpc.NMPCConfig, params: ArmParams) -> dict:
     """Every shared group. Reverse mode always differentiates with respect to all of them (it
-    costs the same for one parameter or many), and forward mode passes a tangent for each
+    costs the same for one parameter or many), and forward mode's tangent has every group
     (zero outside `wrt`), so that one compiled executable per mode serves every choice of
     `wrt`."""
     return {"Q": config.Q, "R": config.R, "plant": params, "model": params}
@@ -208,8 +202,8 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     """Each scene's objective, gradient and stationary fraction: ((n,), {group: (n, ...)},
     (n,)) as NumPy arrays, for the groups in `wrt` ("obstacle" needs `obstacle` and `phase`).
 
-    mode: "reverse" (one backward pass for every parameter), "forward" (one tangent per number
-    in `wrt`, FORWARD_WIDTH per compiled call: far less to compile and to hold in memory), or
+    mode: "reverse" (one backward pass for every parameter), "forward" (one compiled call per
+    number in `wrt`, each with its tangent: far less to compile and to hold in memory), or
     "auto": forward mode for at most FORWARD_MAX numbers per scene, else reverse. The two are
     the same derivative (tests/test_cli_short_runs.py checks them against each other).
 
@@ -256,22 +250,20 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
 
 
 def _forward(name, shared, one, batch, wrt, chunk, devices):
-    """`value_and_grad` in forward mode: the `wrt` groups' numbers FORWARD_WIDTH at a time,
-    each call's tangents the unit vectors of its numbers (zero in every other group)."""
+    """`value_and_grad` in forward mode: one call per number of the `wrt` groups, its tangent
+    that number's unit vector (zero in every other group)."""
     flat, unravel = ravel_pytree({k: one[k] for k in wrt})
-    n, size = batch_rows(batch), flat.size
-    zeros = jax.tree.map(lambda x: np.zeros((FORWARD_WIDTH, *np.shape(x)), np.asarray(x).dtype),
-                         one)
+    n = batch_rows(batch)
+    zeros = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), one)
     columns, J, stationary = [], None, None
-    for start in range(0, max(size, 1), FORWARD_WIDTH):
-        units = np.eye(FORWARD_WIDTH, size, start, dtype=flat.dtype)
-        tangent = {**zeros, **jax.vmap(unravel)(units)} if size else zeros
-        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *t.shape)), tangent)
+    for i in range(max(flat.size, 1)):  # no number: one call for the value
+        tangent = {**zeros, **unravel(jnp.zeros_like(flat).at[i].set(1))} if flat.size else zeros
+        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), tangent)
         (J, dJ, stationary), _ = map_batched(VALUE_AND_JVP[name], shared,
                                              {**batch, "tangent": tiled}, chunk=chunk,
                                              devices=devices)
-        columns.append(np.asarray(dJ)[:, :min(FORWARD_WIDTH, size - start)])
-    grads = jax.vmap(unravel)(jnp.asarray(np.concatenate(columns, axis=1)))
+        columns.append(np.asarray(dJ))
+    grads = jax.vmap(unravel)(jnp.asarray(np.stack(columns[:flat.size], axis=1)))
     return jax.tree.map(np.array, (J, grads, stationary))
 
 

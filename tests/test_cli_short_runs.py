@@ -96,7 +96,7 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
 
 def test_forward_and_reverse_mode_are_the_same_derivative(quick_solver):
     """`sensitivity.value_and_grad`'s two modes on a 3-step rectangle run through every group
-    (105 numbers): forward mode's tangents, FORWARD_WIDTH per call, against reverse mode's one
+    (105 numbers): forward mode's tangents, one per call, against reverse mode's one
     backward pass through the checkpointed loop, the plant and the predictors' training. The
     stand-in solve keeps both programs small; the solve's own derivatives in either mode are
     tests/test_solver.py's and tests/test_solver_unrolled.py's."""

@@ -25,9 +25,9 @@ EQ9 = jnp.asarray(scenarios.EQ9)
 @pytest.fixture(scope="module")
 def gradient():
     """The derivative of a whole closed loop through every parameter group, the product's
-    central claim, in forward mode: its program (FORWARD_WIDTH tangents) is the one tune's
-    two weights take, so it is compiled once for this file and test_tune.py (reverse mode's
-    would add ~3 minutes of a worker under load)."""
+    central claim, in forward mode: its program (one tangent) is the one tune's two
+    weights take, so it is compiled once for this file and test_tune.py (reverse mode's
+    took 198 s of a loaded worker, forward mode's 133 s with two tangents vmapped)."""
     return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=sensitivity.GROUPS,
                                    obstacle_params=EQ9, predictor_config=PCFG, mode="forward")
 
