@@ -25,8 +25,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from jaxnmpc import closed_loop, nmpc
-from jaxnmpc.batching import batch_size as batch_rows
-from jaxnmpc.batching import map_batched
+from jaxnmpc.batching import batch_size, map_batched
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
 
@@ -253,7 +252,7 @@ def _forward(name, shared, one, batch, wrt, chunk, devices):
     """`value_and_grad` in forward mode: one call per number of the `wrt` groups, its tangent
     that number's unit vector (zero in every other group)."""
     flat, unravel = ravel_pytree({k: one[k] for k in wrt})
-    n = batch_rows(batch)
+    n = batch_size(batch)
     zeros = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), one)
     columns, J, stationary = [], None, None
     for i in range(max(flat.size, 1)):  # no number: one call for the value
@@ -263,7 +262,7 @@ def _forward(name, shared, one, batch, wrt, chunk, devices):
                                              {**batch, "tangent": tiled}, chunk=chunk,
                                              devices=devices)
         columns.append(np.asarray(dJ))
-    grads = jax.vmap(unravel)(jnp.asarray(np.stack(columns[:flat.size], axis=1)))
+    grads = jax.vmap(unravel)(jnp.asarray(np.stack(columns, axis=1))) if flat.size else {}
     return jax.tree.map(np.array, (J, grads, stationary))
 
 
