@@ -82,6 +82,10 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
         assert parse([command, "--differentiation", "implicit"]).differentiation == "implicit"
         with pytest.raises(SystemExit):
             parse([command, "--differentiation", "reverse"])
+        assert parse([command]).mode == "auto"  # sensitivity.value_and_grad's choice
+        assert parse([command, "--mode", "forward"]).mode == "forward"
+        with pytest.raises(SystemExit):
+            parse([command, "--mode", "backward"])
     assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
 
 
