@@ -254,10 +254,10 @@ def _forward(name, shared, one, batch, wrt, chunk, devices):
     flat, unravel = ravel_pytree({k: one[k] for k in wrt})
     n = batch_size(batch)
     zeros = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), one)
-    columns, J, stationary = [], None, None
-    for i in range(max(flat.size, 1)):  # no number: one call for the value
-        tangent = {**zeros, **unravel(jnp.zeros_like(flat).at[i].set(1))} if flat.size else zeros
-        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), tangent)
+    units = [unravel(u) for u in np.eye(flat.size, dtype=flat.dtype)] or [{}]  # {}: the value
+    columns = []
+    for unit in units:
+        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), {**zeros, **unit})
         (J, dJ, stationary), _ = map_batched(VALUE_AND_JVP[name], shared,
                                              {**batch, "tangent": tiled}, chunk=chunk,
                                              devices=devices)

@@ -96,8 +96,8 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         ratios Q / R from 1/8 to 8 times the config's when the loop depends on the ratio alone,
         else 4 x 4 log-spaced values. Its best point on the training batch is reported with
         its held-out objective, and Adam starts there if it beats the config's weights.
-      mode: how the gradient is taken (`sensitivity.value_and_grad`; "auto": forward mode, two
-        tangents).
+      mode: how the gradient is taken (`sensitivity.value_and_grad`; "auto": forward mode, one
+        call for Q and one for R).
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:

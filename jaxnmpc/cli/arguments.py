@@ -12,6 +12,7 @@ import numpy as np
 
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD
+from jaxnmpc.sensitivity import MODES
 
 # The defaults of NMPCConfig.paper(), read without building arrays (jax must not start before a
 # multi-process run has initialised it).
@@ -159,7 +160,7 @@ def derivative_flags(parser) -> None:
                              "derivative of what ran, also where a solve stopped short) or by "
                              "the implicit-function theorem at its KKT point (cheaper; right "
                              "where the solves end stationary; docs/sensitivity.md)")
-    parser.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
+    parser.add_argument("--mode", choices=MODES, default="auto",
                         help="forward mode (a tangent per parameter: less to compile and to "
                              "hold in memory) or reverse mode (one backward pass: faster to "
                              "run for many parameters); auto (the default): forward for a few "
