@@ -23,7 +23,8 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
-SETTINGS = ("Np", "Nc", "T", "Q", "R", "clearance_constraint", "d_safe")
+SETTINGS = ("Np", "Nc", "iterations", "T", "Q", "R", "clearance_constraint", "d_safe")
+COUNTS = ("Np", "Nc", "iterations")  # the settings that are ints
 
 
 def log_line(msg: str) -> None:
@@ -218,7 +219,7 @@ def settings(config) -> dict:
         x = np.asarray(x)
         return float(str(x.item() if x.dtype == np.float64 else np.float32(x)))
 
-    return {name: number(getattr(config, name)) if name not in ("Np", "Nc")
+    return {name: number(getattr(config, name)) if name not in COUNTS
             else getattr(config, name) for name in SETTINGS}
 
 
@@ -227,11 +228,12 @@ def settings(config) -> dict:
 def run_paper(out: Path, Np: int = 5, Nc: int = 2, seed: int = 0,
               duration_rectangle: float = 90.0, duration_target: float = 60.0,
               predictor_steps: int = 200, animate: bool = True,
+              iterations: int = NMPCConfig.iterations,
               log: Callable[[str], None] = log_line) -> dict:
     """Both scenes at `NMPCConfig.paper()` in one compiled closed loop, then the predictor
     study: figures, `metrics.json` and the printed summary."""
     t0 = time.perf_counter()
-    config = NMPCConfig.paper(Np=Np, Nc=Nc)
+    config = NMPCConfig.paper(Np=Np, Nc=Nc, iterations=iterations)
     scenes = {"rectangle": scenarios.rectangle(duration=duration_rectangle),
               "moving_target": scenarios.moving_target(duration=duration_target)}
     length = max(s.steps for s in scenes.values())

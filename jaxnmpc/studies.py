@@ -21,6 +21,8 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
+ITERATIONS = NMPCConfig.iterations  # the preset's SQP budget per solve (--iterations)
+
 
 def scene(name: str, duration: float | None = None):
     if name == "rectangle":
@@ -52,8 +54,10 @@ def _peak_rss_gb() -> float:
 
 
 def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
-                  chunk=None, log: Callable[[str], None] = print) -> dict:
+                  chunk=None, iterations: int = ITERATIONS,
+                  log: Callable[[str], None] = print) -> dict:
     """A Q x R sweep (default 8 x 8 log-spaced) of a paper scene: table, heatmaps, Pareto."""
+    config = NMPCConfig.paper(iterations=iterations)
     Q = np.geomspace(0.25, 8.0, 8) if Q is None else np.asarray(Q, float)
     R = np.geomspace(0.01, 0.32, 8) if R is None else np.asarray(R, float)
     s = scene(scenario, duration)
@@ -61,9 +65,9 @@ def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, durati
     log(f"[sweep] {len(Q)} x {len(R)} = {len(Q) * len(R)} points of '{scenario}' "
         f"({s.steps} steps each) ...")
     with cache.watch() as w:
-        traces, timing = sweep.sweep(s, NMPCConfig.paper(), points, chunk=chunk)
-    rows = sweep.metric_rows(traces, NMPCConfig.paper(), s.mode, points, T=float(s.T))
-    meta = _meta(timing, scenario=scenario, steps=s.steps,
+        traces, timing = sweep.sweep(s, config, points, chunk=chunk)
+    rows = sweep.metric_rows(traces, config, s.mode, points, T=float(s.T))
+    meta = _meta(timing, scenario=scenario, steps=s.steps, iterations=iterations,
                  scenario_steps_per_s=timing.batch * s.steps / timing.run_s)
     if _writes(log, "sweep"):
         sweep.write_table(rows, out / "sweep_weights", meta)
@@ -83,7 +87,8 @@ def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, durati
 
 
 def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
-                   separate: bool = False, log: Callable[[str], None] = print) -> dict:
+                   separate: bool = False, iterations: int = ITERATIONS,
+                   log: Callable[[str], None] = print) -> dict:
     """Metrics and time per step over (N_p, N_c) pairs: one program for every pair (padded to
     the largest, docs/sweeps.md), or with `separate` one per pair; both paper scenes share it
     (each padded to the longer one's steps at this duration). `ms_per_step` is the run time
@@ -92,8 +97,8 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
     pairs = pairs or [(3, 2), (5, 2), (10, 2), (5, 1), (5, 4)]
     s = scene(scenario, duration)
     length = max(scene(name, duration).steps for name in ("rectangle", "moving_target"))
-    rows = sweep.horizons(s, NMPCConfig.paper(), pairs, progress=log, separate=separate,
-                          length=length)
+    rows = sweep.horizons(s, NMPCConfig.paper(iterations=iterations), pairs, progress=log,
+                          separate=separate, length=length)
     items = len(rows) if not separate else len(rows) // len(pairs)  # scenarios per program
     for r in rows:
         r["ms_per_step"] = 1e3 * r["run_s"] / (s.steps * items)
@@ -108,14 +113,14 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
 def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
                       objective: str = "tracking", check: bool = False,
                       differentiation: str = "unrolled", mode: str = "auto",
-                      log: Callable[[str], None] = print) -> dict:
+                      iterations: int = ITERATIONS, log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
     beside central differences at two step sizes, flagged (`sensitivity.check`).
     differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
     (`sensitivity.value_and_grad`)."""
     s = scene(scenario, duration)
-    config = NMPCConfig.paper(differentiation=differentiation)
+    config = NMPCConfig.paper(differentiation=differentiation, iterations=iterations)
     params, key = ArmParams.paper(), jax.random.PRNGKey(0)
     wrt = sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
@@ -140,7 +145,8 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     sensitivity.evaluate(one, config, params, key, objective, **kw)
     forward_s = time.perf_counter() - t0
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
-            "differentiation": differentiation, "mode": mode, "dtype": str(s.desired.dtype),
+            "differentiation": differentiation, "mode": mode, "iterations": iterations,
+            "dtype": str(s.desired.dtype),
             "stationary_fraction": stationary, "nonfinite_derivatives": bad,
             "gradient_s": grad_s, "forward_s": forward_s,
             "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
@@ -186,22 +192,26 @@ def _spread(values) -> dict:
 
 
 def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
-                      predictor_config=None, log: Callable[[str], None] = print) -> dict:
+                      predictor_config=None, iterations: int = ITERATIONS,
+                      log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution.
     predictor_config: the predictors' settings (default `PredictorConfig()`)."""
     t0 = time.perf_counter()
     scenes, _, _ = scenarios.random_scenes(seed, n, duration)
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
+    config = NMPCConfig.paper(iterations=iterations)
     with cache.watch() as w:
-        traces, timing = sweep.monte_carlo(scenes, NMPCConfig.paper(), chunk=chunk,
+        traces, timing = sweep.monte_carlo(scenes, config, chunk=chunk,
                                            predictor_config=predictor_config)
-    rows = sweep.metric_rows(traces, NMPCConfig.paper(), "path", transient=MC_TRANSIENT,
+    rows = sweep.metric_rows(traces, config, "path", transient=MC_TRANSIENT,
                              T=float(scenes.T[0]))
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
+                 iterations=iterations,
                  collision_rate=float(collided.mean()), transient_s=MC_TRANSIENT,
+                 converged_fraction=float(np.mean([r["converged_fraction"] for r in rows])),
                  rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * scenes.steps / timing.run_s)
     spread = meta["rms_tracking_m"]
@@ -217,6 +227,8 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
                               [_mm(r["min_clearance_m"]) for r in rows],
                               "minimum true clearance [mm]", f"{n} random scenes")
     log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; {tracking}; "
+        f"{100 * meta['converged_fraction']:.2f}% of the solves converged "
+        f"(--iterations {iterations}); "
         f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s, total "
         f"{meta['total_s']:.1f} s")
     return {"rows": rows, "meta": meta}
@@ -224,7 +236,8 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
 
 def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0,
                steps: int = 10, learning_rate: float = 0.15, differentiation: str = "unrolled",
-               mode: str = "auto", log: Callable[[str], None] = print) -> dict:
+               mode: str = "auto", iterations: int = ITERATIONS,
+               log: Callable[[str], None] = print) -> dict:
     """Adam on log Q, log R over random training scenes; held-out comparison.
     differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
     (`sensitivity.value_and_grad`)."""
@@ -238,10 +251,11 @@ def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 2
             log(f"[tune] {m}" + (f" (gradient {w.describe()}, first step)"
                                  if m.startswith("step 0:") else ""))
 
-        result = run(train, held_out, NMPCConfig.paper(differentiation=differentiation),
+        result = run(train, held_out,
+                     NMPCConfig.paper(differentiation=differentiation, iterations=iterations),
                      steps=steps, learning_rate=learning_rate, progress=progress, mode=mode)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
-                      "differentiation": differentiation, "mode": mode,
+                      "differentiation": differentiation, "mode": mode, "iterations": iterations,
                       "dtype": str(train[0].desired.dtype),
                       "total_s": time.perf_counter() - t0, "backend": jax.default_backend(),
                       "processes": jax.process_count(),

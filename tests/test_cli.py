@@ -135,6 +135,47 @@ def test_closed_loop_commands_run_in_the_precision_asked_and_put_it_back(monkeyp
     assert seen == [jnp.float32, jnp.float64]
 
 
+BUDGETED = (["paper"], ["simulate"], ["sweep", "weights"], ["sweep", "horizons"],
+            ["sensitivity"], ["monte-carlo"], ["tune"])
+
+
+class _Reached(Exception):
+    """Raised by a stand-in for the work, once it has seen the controller's settings."""
+
+
+def test_every_closed_loop_command_takes_the_sqp_budget(monkeypatch, tmp_path):
+    """--iterations (default the preset's) is refused below 1, naming the flag, and is the
+    budget of the solves the command runs."""
+    import jaxnmpc.tune
+    from jaxnmpc import cache, nmpc, paper, sensitivity, sweep
+
+    parse = cli.build_parser().parse_args
+    for command in BUDGETED:
+        assert parse(command).iterations == nmpc.NMPCConfig.iterations
+        assert parse(command + ["--iterations", "80"]).iterations == 80
+    r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "monte-carlo", "--iterations", "0"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--iterations" in r.stderr and "Traceback" not in r.stderr
+    seen = []
+
+    def reached(*args, **kwargs):
+        seen.append(next(a for a in (*args, *kwargs.values())
+                         if isinstance(a, nmpc.NMPCConfig)).iterations)
+        raise _Reached
+
+    for target, name in ((paper, "run_experiment"), (sweep, "sweep"), (sweep, "horizons"),
+                         (sensitivity, "sensitivity"), (sweep, "monte_carlo"),
+                         (jaxnmpc.tune, "tune")):
+        monkeypatch.setattr(target, name, reached)
+    try:
+        for command in BUDGETED:
+            with pytest.raises(_Reached):
+                cli.main(command + ["--iterations", "33", "--out", str(tmp_path)])
+    finally:
+        cache.enable_compilation_cache()  # the session's: the unrolled commands turn it off
+    assert seen == [33] * len(BUDGETED)
+
+
 def test_importing_the_cli_starts_no_backend():
     """A multi-process run must initialise JAX's distributed runtime before any backend starts:
     importing the CLI (and the modules it imports) makes no array."""

@@ -26,6 +26,7 @@ from jaxnmpc.cli.arguments import (
     duration,
     floats,
     ints,
+    iterations_flag,
     nonneg_float,
     nonneg_int,
     out_dir,
@@ -46,6 +47,7 @@ def _add_paper(sub) -> None:
     paper.add_argument("--duration-target", type=duration, default=60.0)
     paper.add_argument("--predictor-steps", type=positive(int), default=200)
     paper.add_argument("--no-animation", action="store_true")
+    iterations_flag(paper)
     precision_flag(paper, "float32")
     paper.set_defaults(func=commands.cmd_paper)
 
@@ -71,6 +73,7 @@ def _add_simulate(sub) -> None:
     sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
                      help="what integrates the arm: the built-in RK4 plant, or MuJoCo (needs the "
                           "mujoco extra)")
+    iterations_flag(sim)
     precision_flag(sim, "float32")
     sim.set_defaults(func=commands.cmd_simulate)
 
@@ -96,6 +99,7 @@ def _add_sweep(sub) -> None:
     swp.add_argument("--chunk", type=positive(int), default=None, help="points per call")
     distributed_flags(swp)
     swp.add_argument("--out", type=out_dir, default=Path("out"))
+    iterations_flag(swp)
     precision_flag(swp, "float32")
     swp.set_defaults(func=commands.cmd_sweep)
 
@@ -125,6 +129,7 @@ def _add_monte_carlo(sub) -> None:
                     help=PREDICTOR_HELP)
     distributed_flags(mc)
     mc.add_argument("--out", type=out_dir, default=Path("out"))
+    iterations_flag(mc)
     precision_flag(mc, "float32")
     mc.set_defaults(func=commands.cmd_monte_carlo)
 

@@ -152,7 +152,19 @@ def precision_flag(parser, default: str) -> None:
                              f"docs/controller.md)")
 
 
+def iterations_flag(parser) -> None:
+    """--iterations: the SQP budget of each solve (`NMPCConfig.iterations`). A solve stops at
+    its own stationary point whatever the budget; a larger one lets the slow solves get there
+    (docs/nmpc.md, "What a larger budget buys")."""
+    default = PAPER_DEFAULTS["iterations"]
+    parser.add_argument("--iterations", type=positive(int), default=default,
+                        help=f"SQP iterations of each solve at most (default {default}; in "
+                             f"float32, 80 makes 99%% or more of the steps stationary; "
+                             f"docs/nmpc.md)")
+
+
 def derivative_flags(parser) -> None:
+    iterations_flag(parser)
     precision_flag(parser, "float64")
     parser.add_argument("--differentiation", choices=("unrolled", "implicit"),
                         default="unrolled",

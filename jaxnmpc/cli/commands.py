@@ -44,7 +44,7 @@ def cmd_paper(args):
     paper.run_paper(args.out, Np=args.Np, Nc=args.Nc, seed=args.seed,
                     duration_rectangle=args.duration_rectangle,
                     duration_target=args.duration_target, predictor_steps=args.predictor_steps,
-                    animate=not args.no_animation, log=log)
+                    animate=not args.no_animation, iterations=args.iterations, log=log)
 
 
 def cmd_simulate(args):
@@ -60,7 +60,8 @@ def cmd_simulate(args):
     scene = (scenarios.rectangle(duration=args.duration) if args.scenario == "rectangle"
              else scenarios.moving_target(duration=args.duration))
     config = NMPCConfig.paper(Np=args.Np, Nc=args.Nc, Q=args.Q, R=args.R, d_safe=args.d_safe,
-                              clearance_constraint=0.0 if args.no_clearance_constraint else 1.0)
+                              clearance_constraint=0.0 if args.no_clearance_constraint else 1.0,
+                              iterations=args.iterations)
     m = paper.run_experiment(args.scenario, scene, config, args.out, seed=args.seed,
                              noise=args.noise, animate=not args.no_animation, progress=log,
                              plant=args.plant, predictor_config=predictor_config(args),
@@ -102,17 +103,18 @@ def cmd_sweep(args):
     join_distributed(args)
     if args.kind == "weights":
         studies.weights_study(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
-                              log=log)
+                              iterations=args.iterations, log=log)
     else:
         studies.horizons_study(args.out, args.scenario, args.pairs, args.duration,
-                               args.separate, log=log)
+                               args.separate, iterations=args.iterations, log=log)
 
 
 def cmd_sensitivity(args):
     from jaxnmpc import studies
 
     studies.sensitivity_study(args.out, args.scenario, args.duration, args.objective, args.check,
-                              args.differentiation, args.mode, log=log)
+                              args.differentiation, args.mode, iterations=args.iterations,
+                              log=log)
 
 
 def cmd_monte_carlo(args):
@@ -120,7 +122,8 @@ def cmd_monte_carlo(args):
 
     join_distributed(args)
     studies.monte_carlo_study(args.out, args.scenes, args.duration, args.seed, args.chunk,
-                              predictor_config=predictor_config(args), log=log)
+                              predictor_config=predictor_config(args),
+                              iterations=args.iterations, log=log)
 
 
 def cmd_tune(args):
@@ -128,7 +131,8 @@ def cmd_tune(args):
 
     join_distributed(args)
     studies.tune_study(args.out, args.train, args.held_out, args.duration, args.steps,
-                       args.learning_rate, args.differentiation, args.mode, log=log)
+                       args.learning_rate, args.differentiation, args.mode,
+                       iterations=args.iterations, log=log)
 
 
 def cmd_oracle(args):
