@@ -50,14 +50,15 @@ def main() -> None:
             config = NMPCConfig.paper(Q=float(Q), R=float(R),
                                       differentiation=args.differentiation).astype(dtype)
             t = time.perf_counter()
-            J, grads, stationary = sensitivity.value_and_grad(
+            J, grads, diagnostics = sensitivity.value_and_grad(
                 scenes, config, params, key, "safe_tracking", ("Q", "R"), obstacle=eq9,
                 phase=phase, mode=args.mode)
             g = np.stack([np.asarray(grads["Q"]), np.asarray(grads["R"])], axis=1)  # (n, 2)
             row = dict(Q=float(Q), R=float(R), seconds=round(time.perf_counter() - t, 2),
                        nonfinite=int(np.sum(~np.isfinite(g))), values=int(g.size),
                        nonfinite_J=int(np.sum(~np.isfinite(J))),
-                       stationary=float(np.mean(stationary)),
+                       stationary=float(np.mean(diagnostics.stationary)),
+                       regularised=int(np.sum(diagnostics.regularised)),
                        dQ=np.asarray(grads["Q"]).round(4).tolist(),
                        dR=np.asarray(grads["R"]).round(4).tolist())
             rows.append(row)

@@ -66,6 +66,8 @@ class Trace(NamedTuple):
     violation: jax.Array  # (K,) max predicted constraint violation
     iterations: jax.Array  # (K,) inner iterations used
     status: jax.Array  # (K,) int32 the solve's status (`solver.STATUS`)
+    regularised: jax.Array  # (K,) bool the solve's implicit derivative was regularised
+    # (a singular KKT matrix; only where it is taken: `solver.SolveResult.regularised`)
     skipped: jax.Array  # (K, S + 1) cumulative missing measurements per object
     rejected: jax.Array  # (K, S + 1) cumulative outliers rejected per object
 
@@ -150,7 +152,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
             one_step - jnp.concatenate([truth_s, truth_t[None]])), 0.0),
         manipulability=manipulability(params, q), cost=result.cost,
         violation=result.violation, iterations=result.iterations,
-        status=result.status,
+        status=result.status, regularised=result.regularised,
         skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
         rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
 

@@ -70,10 +70,19 @@ def closed_loop_objective(theta: dict, scenario: Scenario, config: nmpc.NMPCConf
                 **simulate_kwargs)[0]
 
 
+class Diagnostics(NamedTuple):
+    """What a run's derivative rests on, per scene ((n,) each from `value_and_grad`)."""
+
+    stationary: jax.Array  # share of the run's solves at a recognised stationary point
+    regularised: jax.Array  # how many of its solves' implicit derivatives were regularised
+
+
 def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key,
          objective, obstacle_phase=0.0, remat: bool = True, **simulate_kwargs):
-    """(objective, stationary fraction: the share of the run's solves that ended at a
-    recognised stationary point, where the implicit rule's derivative is that of what ran)."""
+    """(objective, Diagnostics): the stationary fraction is the share of the run's solves that
+    ended at a recognised stationary point, where the implicit rule's derivative is that of
+    what ran; `regularised` counts the solves whose implicit derivative met a singular KKT
+    matrix (a finite derivative of a nearby well-posed problem, `solver.kkt_matrix`)."""
     _check_wrt(theta)
     config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
     model = theta.get("model", params)
@@ -86,7 +95,9 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
     trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=remat,
                                  **simulate_kwargs)
-    return objective(trace), jnp.mean(trace.converged.astype(trace.cost.dtype))
+    return objective(trace), Diagnostics(
+        stationary=jnp.mean(trace.converged.astype(trace.cost.dtype)),
+        regularised=jnp.sum(trace.regularised.astype(jnp.int32)))
 
 
 def _value(shared, item, objective):
@@ -104,9 +115,9 @@ def _value_and_grad(shared, item, objective):
         return _run({**theta, **local}, item["scene"], config, params, key, objective,
                     item["phase"], predictor_config=pcfg)
 
-    (J, stationary), (g_shared, g_local) = jax.value_and_grad(
+    (J, diagnostics), (g_shared, g_local) = jax.value_and_grad(
         f, argnums=(0, 1), has_aux=True)(theta, local)
-    return J, {**g_shared, **g_local}, stationary
+    return J, {**g_shared, **g_local}, diagnostics
 
 
 def _value_and_jvp(shared, item, objective):
@@ -119,8 +130,8 @@ def _value_and_jvp(shared, item, objective):
         return _run(theta, item["scene"], config, params, key, objective, item["phase"],
                     remat=False, predictor_config=pcfg)
 
-    (J, stationary), (dJ, _) = jax.jvp(f, (full,), (item["tangent"],))
-    return J, dJ, stationary
+    (J, diagnostics), (dJ, _) = jax.jvp(f, (full,), (item["tangent"],))
+    return J, dJ, diagnostics
 
 
 # module-level callables: map_batched caches compiled executables by function identity
@@ -198,8 +209,9 @@ def _evaluate_items(batch, config, params, key, objective, predictor_config, chu
 def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
                    wrt: Sequence[str] = ("Q", "R"), obstacle=None, phase=None,
                    predictor_config=None, chunk=None, devices=None, mode: str = "auto"):
-    """Each scene's objective, gradient and stationary fraction: ((n,), {group: (n, ...)},
-    (n,)) as NumPy arrays, for the groups in `wrt` ("obstacle" needs `obstacle` and `phase`).
+    """Each scene's objective, gradient and diagnostics: ((n,), {group: (n, ...)},
+    Diagnostics of (n,) each) as NumPy arrays, for the groups in `wrt` ("obstacle" needs
+    `obstacle` and `phase`).
 
     mode: "reverse" (one backward pass for every parameter), "forward" (one compiled call per
     number in `wrt`, each with its tangent: far less to compile and to hold in memory), or
@@ -208,7 +220,9 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
 
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
-    the KKT point the solve was approaching, not of the iterate it returned.
+    the KKT point the solve was approaching, not of the iterate it returned. `regularised`
+    counts the solves whose implicit derivative met a singular KKT matrix (0 with "unrolled"
+    derivatives, which have no KKT system).
 
     A scene whose value or gradient comes out of the batched program non-finite is run again
     alone (one more compiled program, the first time): the same arithmetic compiled for a
@@ -233,19 +247,19 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     def derivatives(batch, devices):
         if forward:
             return _forward(name, shared, one, batch, wrt, chunk, devices)
-        (J, grads, stationary), _ = map_batched(VALUE_AND_GRAD[name], shared, batch,
-                                                chunk=chunk, devices=devices)
-        return jax.tree.map(np.array, (J, {k: grads[k] for k in wrt}, stationary))
+        (J, grads, diagnostics), _ = map_batched(VALUE_AND_GRAD[name], shared, batch,
+                                                 chunk=chunk, devices=devices)
+        return jax.tree.map(np.array, (J, {k: grads[k] for k in wrt}, diagnostics))
 
-    J, grads, stationary = derivatives(batch, devices)
+    J, grads, diagnostics = derivatives(batch, devices)
     if J.size > 1:
         alone = (devices or jax.local_devices())[:1]
         for i in np.flatnonzero(~_finite_rows(J, grads)):
             row = jax.tree.map(lambda x, i=i: np.asarray(x)[i: i + 1], batch)
-            for out, single in zip(jax.tree.leaves((J, grads, stationary)),
+            for out, single in zip(jax.tree.leaves((J, grads, diagnostics)),
                                    jax.tree.leaves(derivatives(row, alone)), strict=True):
                 out[i] = single[0]
-    return J, grads, stationary
+    return J, grads, diagnostics
 
 
 def _forward(name, shared, one, batch, wrt, chunk, devices):
@@ -258,12 +272,13 @@ def _forward(name, shared, one, batch, wrt, chunk, devices):
     columns = []
     for unit in units:
         tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), {**zeros, **unit})
-        (J, dJ, stationary), _ = map_batched(VALUE_AND_JVP[name], shared,
-                                             {**batch, "tangent": tiled}, chunk=chunk,
-                                             devices=devices)
+        # the diagnostics are the primal run's: the same for every tangent
+        (J, dJ, diagnostics), _ = map_batched(VALUE_AND_JVP[name], shared,
+                                              {**batch, "tangent": tiled}, chunk=chunk,
+                                              devices=devices)
         columns.append(np.asarray(dJ))
     grads = jax.vmap(unravel)(jnp.asarray(np.stack(columns, axis=1))) if flat.size else {}
-    return jax.tree.map(np.array, (J, grads, stationary))
+    return jax.tree.map(np.array, (J, grads, diagnostics))
 
 
 def _finite_rows(J, grads: dict) -> np.ndarray:
@@ -308,6 +323,7 @@ class Sensitivity(NamedTuple):
     value: float  # the objective J of the run
     rows: list[dict]  # one per scalar parameter: {parameter, value, derivative, elasticity}
     stationary: float  # share of the run's solves at a recognised stationary point
+    regularised: int  # solves whose implicit derivative was regularised (`Diagnostics`)
 
 
 def _theta(scenario: Scenario, config, params, wrt, obstacle_params) -> dict:
@@ -322,18 +338,19 @@ def sensitivity(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, 
                 wrt: Sequence[str] = ("Q", "R", "plant", "q0"), obstacle_params=None,
                 obstacle_phase=0.0, predictor_config=None, mode: str = "auto") -> Sensitivity:
     """The objective of one closed-loop run and its gradient with respect to the `wrt` groups,
-    with the run's stationary fraction (`value_and_grad`, whose `mode` this is)."""
+    with the run's diagnostics (`value_and_grad`, whose `mode` this is)."""
     _check_wrt(wrt)
     if "obstacle" in wrt and obstacle_params is None:
         raise ValueError("obstacle_params: needed with wrt 'obstacle' (e.g. scenarios.EQ9)")
     one = jax.tree.map(lambda x: jnp.asarray(x)[None], scenario)
     obstacle = None if obstacle_params is None else jnp.asarray(obstacle_params)[None]
-    J, grads, stationary = value_and_grad(one, config, params, key, objective, wrt, obstacle,
-                                          jnp.asarray([obstacle_phase]), predictor_config,
-                                          mode=mode)
+    J, grads, diagnostics = value_and_grad(one, config, params, key, objective, wrt, obstacle,
+                                           jnp.asarray([obstacle_phase]), predictor_config,
+                                           mode=mode)
     theta = _theta(scenario, config, params, wrt, obstacle_params)
     rows = derivative_rows(theta, float(J[0]), jax.tree.map(lambda g: g[0], grads))
-    return Sensitivity(float(J[0]), rows, float(stationary[0]))
+    return Sensitivity(float(J[0]), rows, float(diagnostics.stationary[0]),
+                       int(diagnostics.regularised[0]))
 
 
 CHECK_STEPS = (1e-3, 1e-4)  # relative steps of `check`'s central differences

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.ad_checkpoint import checkpoint_name
 
 from jaxnmpc import nmpc, qp
@@ -49,6 +50,10 @@ class SolveResult(NamedTuple):
     step_norm: jax.Array  # () max |SQP step| at U, in half voltage ranges
     iterations: jax.Array  # () int32 SQP steps tried (each one linearisation and one QP)
     status: jax.Array  # () int32, one of RUNNING, CONVERGED, INFEASIBLE, FALLBACK
+    # () bool: the implicit derivative's KKT matrix at U was singular, so the derivative taken
+    # is that of a regularised system (`kkt_matrix`). Set only where an implicit derivative is
+    # taken (jvp, grad): False in a run that is not differentiated, and with "unrolled"
+    regularised: jax.Array
 
     @property
     def converged(self) -> jax.Array:
@@ -353,7 +358,9 @@ class _Data(NamedTuple):
 
 @jax.custom_jvp
 def _at_solution(U, lam, data: _Data):
-    """The identity on a KKT point U; its derivative is the implicit-function theorem's.
+    """(U, regularised): the identity on a KKT point U; its derivative is the implicit-function
+    theorem's. `regularised` () bool is False here and, where the derivative is taken, whether
+    its KKT matrix was singular and regularised (`kkt_matrix`).
 
     At the returned U the gradient of the Lagrangian L = cost + lam . c vanishes on the voltages
     strictly inside the box (7), those at a bound stay there, and the strongly active velocity
@@ -361,7 +368,7 @@ def _at_solution(U, lam, data: _Data):
     KKT system [H_ff J_Af^T; J_Af 0] [dU_f; dlam_A] = -[d(grad_f L); dc_A], with H the exact
     Hessian of L in U (docs/nmpc.md).
     """
-    return U
+    return U, jnp.zeros((), bool)
 
 
 @_at_solution.defjvp
@@ -393,15 +400,16 @@ def _at_solution_jvp(primals, tangents):
     if nmpc.padded(data.config):  # the moves past N_c are not decided: identity rows
         free = free & _kept(data.config)[0]
     active = lam.reshape(-1) * scales.constraint > ACTIVE_MULTIPLIER
-    K = kkt_matrix(H, J, free, active)
+    K, regularised = kkt_matrix(H, J, free, active)
     rhs = -jnp.concatenate([jnp.where(free, dg, 0.0), jnp.where(active, dc, 0.0)])
     dU = jnp.linalg.solve(K, rhs)[:n]
-    return U, dU.reshape(U.shape)
+    return (U, regularised), (dU.reshape(U.shape), np.zeros((), jax.dtypes.float0))
 
 
-def kkt_matrix(H, J, free, active) -> jax.Array:
+def kkt_matrix(H, J, free, active) -> tuple[jax.Array, jax.Array]:
     """(n + m, n + m) the implicit derivative's KKT matrix on the free voltages and the active
-    constraints (identity rows elsewhere), regularised where it is singular.
+    constraints (identity rows elsewhere), regularised where it is singular; and () bool
+    whether it was.
 
     At a strict local minimum with independent active constraints the matrix is nonsingular;
     at a degenerate point (dependent active rows, an indefinite reduced Hessian, a solve the
@@ -427,7 +435,7 @@ def kkt_matrix(H, J, free, active) -> jax.Array:
     K = assemble(0.0)
     probe = jnp.linalg.solve(K, jnp.ones(K.shape[0], K.dtype))
     well_posed = all_finite(probe) & (jnp.max(jnp.abs(probe)) * tiny < 1.0)
-    return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big))
+    return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big)), ~well_posed
 
 
 def _shift(x, used=None):
@@ -566,8 +574,9 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
     config = data.config
     U = _snap_to_box(config, ctx.U)
     lam = ctx.step.z.reshape(config.Np, nmpc.CONSTRAINTS)
+    regularised = jnp.zeros((), bool)
     if config.differentiation == "implicit":
-        U = _at_solution(U, lam, data)
+        U, regularised = _at_solution(U, lam, data)
     pred = _predict(config, data.params, U, data.problem)
     cost = nmpc.prediction_cost(config, pred, U)
     violation = jnp.max(jnp.maximum(nmpc.constraints(config, pred), 0.0))
@@ -576,7 +585,8 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
         U=jnp.where(ok, U, U0), cost=jnp.where(ok, cost, jnp.inf),
         violation=jnp.where(ok, violation, jnp.inf),
         multipliers=jnp.where(ok, lam, lam0), step_norm=jnp.max(jnp.abs(ctx.step.x)),
-        iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK))
+        iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK),
+        regularised=regularised)
 
 
 def _snap_to_box(config: NMPCConfig, U):
@@ -595,4 +605,5 @@ def initial_guess(config: NMPCConfig, dtype=None) -> SolveResult:
     return SolveResult(
         U=jnp.zeros((config.Nc, 4), dtype), cost=z, violation=z,
         multipliers=jnp.zeros((config.Np, nmpc.CONSTRAINTS), dtype), step_norm=z,
-        iterations=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32))
+        iterations=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
+        regularised=jnp.zeros((), bool))

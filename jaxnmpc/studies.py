@@ -127,10 +127,11 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     with cache.watch() as w:
         result = sensitivity.sensitivity(s, config, params, key, objective, wrt,
                                          obstacle_params=scenarios.EQ9, mode=mode)
-    J, rows, stationary = result
+    J, rows, stationary, regularised = result
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
-        f"{100 * stationary:.1f}% of the run's solves stationary")
+        f"{100 * stationary:.1f}% of the run's solves stationary, {regularised} of their "
+        f"implicit derivatives regularised (a singular KKT matrix)")
     bad = sensitivity.nonfinite(rows)
     if bad:
         log(f"[sensitivity] warning: {bad} of {len(rows)} derivatives are not finite "
@@ -147,7 +148,8 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     meta = {"scenario": scenario, "steps": s.steps, "objective": objective, "value": J,
             "differentiation": differentiation, "mode": mode, "iterations": iterations,
             "dtype": str(s.desired.dtype),
-            "stationary_fraction": stationary, "nonfinite_derivatives": bad,
+            "stationary_fraction": stationary, "regularised_derivatives": regularised,
+            "nonfinite_derivatives": bad,
             "gradient_s": grad_s, "forward_s": forward_s,
             "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
             "peak_rss_GB": _peak_rss_gb(), "backend": jax.default_backend()}

@@ -67,7 +67,8 @@ def _describe(h: dict) -> str:
     train = "non-finite" if h["train"] is None else f"{h['train']:.4g}"
     return (f"step {h['step']}: Q={h['Q']:.3g} R={h['R']:.3g} train objective {train}"
             f", {100 * h['stationary']:.1f}% of solves stationary"
-            f"{'' if h['accepted'] else ' (rejected)'}"
+            + (f", {h['regularised']} derivative(s) regularised" if h["regularised"] else "")
+            + ("" if h["accepted"] else " (rejected)")
             + (f", {h['dropped_scenes']} scene(s) dropped" if h["dropped_scenes"] else ""))
 
 
@@ -101,12 +102,13 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
       kw: `chunk`, `devices`, `predictor_config` for the batched runs.
 
     Returns:
-      {"history": [{step, Q, R, train, dropped_scenes, stationary, accepted}],
+      {"history": [{step, Q, R, train, dropped_scenes, stationary, regularised, accepted}],
        "tuned": {Q, R, train, held_out}, "preset": {...}, "grid_best": {...}}. Scenes whose
       objective or gradient is not finite (even run alone: `sensitivity.value_and_grad`) are
       left out of the means and counted
       (`dropped_scenes`); `stationary` is the mean share of the training runs' solves that
-      ended at a recognised stationary point (`sensitivity.value_and_grad`); a step that
+      ended at a recognised stationary point and `regularised` the number of their solves
+      whose implicit derivative was regularised (`sensitivity.Diagnostics`); a step that
       does not lower the training objective is rejected (`accepted` False) and the next one,
       from the best point, is half as long. Without move or terminal weights the loop
       depends on Q / R alone, so the gradient's component along log Q + log R (round-off) is
@@ -123,7 +125,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     def evaluate(log_w):
         Q, R = np.exp(np.asarray(log_w, np.float64))
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
-        J, g, stationary = sensitivity.value_and_grad(
+        J, g, diagnostics = sensitivity.value_and_grad(
             train[0], cfg, params, key, objective, ("Q", "R"), obstacle=train[1],
             phase=train[2], mode=mode, **kw)
         # chain rule to log space: dJ/dlog w = w dJ/dw
@@ -132,14 +134,15 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         if grad is not None and homogeneous:
             grad = grad - np.mean(grad)  # the scale direction's derivative is round-off
         grad = None if grad is None else jnp.asarray(grad, dtype)
-        return (Q, R), J, grad, dropped, float(np.mean(stationary))
+        runs = {"stationary": float(np.mean(diagnostics.stationary)),
+                "regularised": int(np.sum(diagnostics.regularised))}
+        return (Q, R), J, grad, dropped, runs
 
     history = []
 
-    def record(step, Q, R, J, dropped, stationary, accepted):
+    def record(step, Q, R, J, dropped, runs, accepted):
         history.append({"step": step, "Q": float(Q), "R": float(R), "train": J,
-                        "dropped_scenes": dropped, "stationary": stationary,
-                        "accepted": accepted})
+                        "dropped_scenes": dropped, **runs, "accepted": accepted})
         if progress:
             progress(_describe(history[-1]))
 
@@ -155,9 +158,9 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     start = (q, r) if score is not None and (preset is None or score < preset) else (
         config.Q, config.R)
     log_w = jnp.log(jnp.asarray(start, dtype))
-    (Q, R), J, grad, dropped, stationary = evaluate(log_w)
+    (Q, R), J, grad, dropped, runs = evaluate(log_w)
     best = _Point(log_w, J, grad, opt.init(log_w))
-    record(0, Q, R, J, dropped, stationary, J is not None)
+    record(0, Q, R, J, dropped, runs, J is not None)
     shrink = 1.0
     for step in range(1, steps + 1):
         if best.grad is None:  # no scene gave a finite gradient: nothing to step on
@@ -167,11 +170,11 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         with jax.numpy_dtype_promotion("standard"):
             updates, opt_state = opt.update(best.grad, best.opt_state)
             candidate = best.log_w + shrink * updates
-        (Q, R), J, grad, dropped, stationary = evaluate(candidate)
+        (Q, R), J, grad, dropped, runs = evaluate(candidate)
         # a step that does not lower the training objective is rejected and the next one from
         # the best point is half as long: the landscape is piecewise (docs/sensitivity.md)
         accepted = J is not None and (best.train is None or J < best.train)
-        record(step, Q, R, J, dropped, stationary, accepted)
+        record(step, Q, R, J, dropped, runs, accepted)
         if accepted:
             best, shrink = _Point(candidate, J, grad, opt_state), 1.0
         else:

@@ -50,25 +50,22 @@ def stack(items):
 W = jnp.asarray(np.random.default_rng(7).normal(size=(2, 4)))
 
 
-def _optimum(config, Q, x0, d, o):
-    """(optimal cost, W . U*): the second tests the solution's own derivative, which the
-    optimal cost's hides wherever no constraint is active (envelope theorem)."""
-    res = solver.solve(config.replace(Q=Q), P, x0, d, o)
-    return jnp.stack([res.cost, jnp.sum(W * res.U)])
-
-
 def _with_value(config, Q, x0, d, o):
-    value = _optimum(config, Q, x0, d, o)
-    return value, value
+    """(optimal cost, W . U*), and as aux the same with the solve's `regularised` flag: the
+    second value tests the solution's own derivative, which the optimal cost's hides wherever
+    no constraint is active (envelope theorem)."""
+    res = solver.solve(config.replace(Q=Q), P, x0, d, o)
+    value = jnp.stack([res.cost, jnp.sum(W * res.U)])
+    return value, (value, res.regularised)
 
 
 # one program for every gradient test of one config structure: the derivative and, as its aux,
 # the value that the finite differences call (a second program would compile the solve again)
-_jacobian_and_value = jax.jit(jax.jacfwd(_with_value, argnums=(1, 2), has_aux=True))
+jacobian_and_value = jax.jit(jax.jacfwd(_with_value, argnums=(1, 2), has_aux=True))
 
 
 def _value(config, Q, x0, d, o):
-    return _jacobian_and_value(config, Q, x0, d, o)[1]
+    return jacobian_and_value(config, Q, x0, d, o)[1][0]
 
 
 def gradient_check(config, x0, d, o, rtol, eps=1e-5):
@@ -76,7 +73,7 @@ def gradient_check(config, x0, d, o, rtol, eps=1e-5):
     solve leaves ~1e-8 V (free problems) to ~1e-6 V (active bounds) of noise in U: eps is
     chosen large enough that the differences do not see it."""
     Q = jnp.asarray(1.0)
-    (dQ, dx), _ = _jacobian_and_value(config, Q, x0, d, o)
+    (dQ, dx), _ = jacobian_and_value(config, Q, x0, d, o)
     fd = (_value(config, Q + eps, x0, d, o) - _value(config, Q - eps, x0, d, o)) / (2 * eps)
     np.testing.assert_allclose(dQ, fd, rtol=rtol, atol=1e-7)
     for i in (0, 2, 5):
@@ -140,6 +137,7 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
         horizon_error=h, one_step_error=h, manipulability=r.uniform(0.01, 0.1, K),
         cost=r.uniform(size=K), violation=r.uniform(0, 1e-4, K),
         iterations=np.full(K, 3), status=np.full(K, solver.CONVERGED, np.int32),
+        regularised=np.zeros(K, bool),
         skipped=np.zeros((K, S + 1), int), rejected=np.zeros((K, S + 1), int))
     return closed_loop.Trace(**fields)
 

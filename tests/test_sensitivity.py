@@ -15,7 +15,7 @@ from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
 from helpers import P
 
-from jaxnmpc import scenarios, sensitivity
+from jaxnmpc import nmpc, scenarios, sensitivity
 
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)
@@ -48,7 +48,7 @@ def directional_fd(move, h=1e-4):
 
 
 def test_value_matches_forward_run(gradient):
-    J, _, _ = gradient
+    J = gradient.value
     np.testing.assert_allclose(J, objective(), rtol=1e-12)
 
 
@@ -80,7 +80,7 @@ PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
 def test_gradient_matches_central_differences(gradient, group):
     """Per group, relative perturbations p (1 + h s) along random signs s: the derivative
     sum_i dJ/dp_i p_i s_i against the central difference, to 1e-3 relative."""
-    J, rows, _ = gradient
+    rows = gradient.rows
     rng = np.random.default_rng(len(group))
     base = sensitivity.shared_theta(CONFIG, P)
     if group in ("plant", "model"):
@@ -150,13 +150,13 @@ def test_a_scene_nonfinite_in_its_batch_is_run_again_alone(monkeypatch):
     def stand_in(shared, item):
         J = total(item["q0"])
         grads = jax.tree.map(lambda t: J * jnp.ones_like(t), {**shared[0], "q0": item["q0"]})
-        return J, grads, jnp.ones_like(J)
+        return J, grads, sensitivity.Diagnostics(jnp.ones_like(J), jnp.zeros((), jnp.int32))
 
     monkeypatch.setitem(sensitivity.VALUE_AND_GRAD, "tracking", stand_in)
     scenes = scenarios.random_scenes(0, 4, 1.0)[0]
     BAD = float(scenes.q0[2, 0])
-    J, grads, stationary = sensitivity.value_and_grad(scenes, CONFIG, P, KEY, "tracking",
-                                                      ("Q", "q0", "plant"))
+    J, grads, diagnostics = sensitivity.value_and_grad(scenes, CONFIG, P, KEY, "tracking",
+                                                       ("Q", "q0", "plant"))
     expected = np.sum(np.asarray(scenes.q0), axis=1)
     expected[2] = np.nan
     np.testing.assert_array_equal(J, expected)
@@ -164,7 +164,8 @@ def test_a_scene_nonfinite_in_its_batch_is_run_again_alone(monkeypatch):
     np.testing.assert_array_equal(grads["q0"], np.broadcast_to(expected[:, None], (4, 4)))
     np.testing.assert_array_equal(grads["plant"].masses,  # a group that is a pytree
                                   np.broadcast_to(expected[:, None], (4, 4)))
-    np.testing.assert_array_equal(stationary, np.ones(4))
+    np.testing.assert_array_equal(diagnostics.stationary, np.ones(4))
+    np.testing.assert_array_equal(diagnostics.regularised, np.zeros(4))
 
 
 def test_bad_names_are_reported():
@@ -180,8 +181,10 @@ def test_bad_names_are_reported():
 
 def test_stationary_fraction_is_reported(gradient):
     """DERIVATIVE_CONFIG's solves run to tol = 1e-14 within 60 iterations: most of them end
-    at a recognised stationary point, and the share is a fraction."""
+    at a recognised stationary point, and the share is a fraction; none of their implicit
+    derivatives met a singular KKT system (a singular one is counted: tests/test_solver.py)."""
     assert 0.5 < gradient.stationary <= 1.0
+    assert gradient.regularised == 0
 
 
 def check_q_and_r(result=None):
@@ -220,3 +223,33 @@ def test_check_flags_a_gradient_that_disagrees():
     assert [r["agrees"] for r in check_q_and_r(missing).rows] == [False, True]
     with pytest.raises(ValueError, match="steps"):
         sensitivity.check(SCENE, CONFIG, P, KEY, steps=(1e-3,))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_no_derivative_near_the_preset_is_nan_on_random_scenes(precision):
+    """The tuner's NaN family, reduced (experiments/nan_family.py runs it whole: 8 scenes x 21
+    points): the first two of its scenes (`random_scenes(1, 8, 20.0)`; scene 1 gave NaN at R
+    one float32 ulp under the preset) at Q and R one ulp either side of the preset and 1e-3
+    relative, in both precisions and at the tuner's defaults (unrolled, forward mode): every
+    value and derivative finite. (~3 minutes per precision: the 20-s loop's derivative.)"""
+    x64 = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", precision == "float64")
+    try:
+        dtype = np.dtype(precision)
+        scenes, eq9, phase = jax.tree.map(lambda x: x[:2], scenarios.random_scenes(1, 8, 20.0))
+        config = nmpc.NMPCConfig.paper(differentiation="unrolled").astype(dtype)
+        q, r = dtype.type(config.Q), dtype.type(config.R)
+        up, down = (lambda x, d=d: np.nextafter(x, dtype.type(d)) for d in (np.inf, -np.inf))
+        points = [(q, r), (up(q), r), (down(q), r), (q, up(r)), (q, down(r)),
+                  (q, r * dtype.type(1 + 1e-3)), (q, r * dtype.type(1 - 1e-3))]
+        for Q, R in points:
+            J, grads, diagnostics = sensitivity.value_and_grad(
+                scenes, config.replace(Q=jnp.asarray(Q), R=jnp.asarray(R)),
+                P.astype(dtype), KEY, "safe_tracking", ("Q", "R"), obstacle=eq9, phase=phase,
+                mode="forward")
+            assert np.all(np.isfinite(J)), (Q, R)
+            assert all(np.all(np.isfinite(grads[k])) for k in ("Q", "R")), (Q, R, grads)
+            assert np.all(diagnostics.regularised == 0), (Q, R)  # unrolled: no KKT system
+    finally:
+        jax.config.update("jax_enable_x64", x64)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import P, compiled_programs, gradient_check, stack
+from helpers import P, compiled_programs, gradient_check, jacobian_and_value, stack
 
 from jaxnmpc import geometry, nmpc, solver
 from jaxnmpc.bench import slsqp
@@ -166,6 +166,22 @@ def test_implicit_gradient_through_solve_matches_finite_differences():
     gradient_check(nmpc.NMPCConfig.soft_only(**CONVERGED), *instance(1), rtol=1e-4)
 
 
+def test_a_regularised_implicit_derivative_is_counted():
+    """With no cost at all (Q = R = 0) the solution stays at the warm start's 0 V, every
+    voltage free and the Lagrangian's Hessian zero: the implicit derivative regularises its
+    KKT matrix, says so (`SolveResult.regularised`) and stays finite. At the soft-only preset
+    it does not, and a solve that is not differentiated never says so. (The program of the
+    test above: Q and R are traced.)"""
+    config = nmpc.NMPCConfig.soft_only(**CONVERGED)
+    x0, d, o = instance(1)
+    for Q, R, expected in ((0.0, 0.0, True), (1.0, config.R, False)):
+        (dQ, dx), (_, regularised) = jacobian_and_value(config.replace(R=R), jnp.asarray(Q),
+                                                        x0, d, o)
+        assert bool(regularised) == expected, (Q, R)
+        assert bool(jnp.all(jnp.isfinite(dQ))) and bool(jnp.all(jnp.isfinite(dx))), (Q, R)
+    assert not bool(_solve(config.replace(Q=0.0, R=0.0), P, x0, d, o).regularised)
+
+
 def test_implicit_gradient_with_active_velocity_bound():
     config = nmpc.NMPCConfig.soft_only(**ACTIVE, **TIGHT)
     x0, d, o = instance(5, True)
@@ -212,15 +228,17 @@ def test_singular_kkt_system_is_regularised():
     J[0, :] = J[1, :] = np.arange(1.0, n + 1)  # two active constraints, the same row
     active = np.zeros(m, bool)
     active[:2] = True
-    K = solver.kkt_matrix(jnp.zeros((n, n)), jnp.asarray(J), jnp.ones(n, bool),
-                          jnp.asarray(active))
+    K, regularised = solver.kkt_matrix(jnp.zeros((n, n)), jnp.asarray(J), jnp.ones(n, bool),
+                                       jnp.asarray(active))
+    assert bool(regularised)
     rhs = jnp.ones(n + m)
     assert bool(jnp.all(jnp.isfinite(jnp.linalg.solve(K, rhs))))
     assert bool(jnp.all(jnp.isfinite(jnp.linalg.solve(K.T, rhs))))
     # a well-posed system (one of the two rows active, H positive definite) is left as it is
     one = jnp.asarray(np.arange(m) == 0)
-    K = solver.kkt_matrix(jnp.eye(n), jnp.asarray(J), jnp.ones(n, bool), one)
+    K, regularised = solver.kkt_matrix(jnp.eye(n), jnp.asarray(J), jnp.ones(n, bool), one)
     np.testing.assert_array_equal(K[:n, :n], np.eye(n))
+    assert not bool(regularised)
 
 
 def test_a_padded_problem_solves_as_its_own(single_solve):
