@@ -586,7 +586,7 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
         violation=jnp.where(ok, violation, jnp.inf),
         multipliers=jnp.where(ok, lam, lam0), step_norm=jnp.max(jnp.abs(ctx.step.x)),
         iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK),
-        regularised=regularised)
+        regularised=ok & regularised)  # a fallback's derivative is the warm start's
 
 
 def _snap_to_box(config: NMPCConfig, U):

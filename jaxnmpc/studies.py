@@ -21,8 +21,6 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
-ITERATIONS = NMPCConfig.iterations  # the preset's SQP budget per solve (--iterations)
-
 
 def scene(name: str, duration: float | None = None):
     if name == "rectangle":
@@ -54,7 +52,7 @@ def _peak_rss_gb() -> float:
 
 
 def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
-                  chunk=None, iterations: int = ITERATIONS,
+                  chunk=None, iterations: int = NMPCConfig.iterations,
                   log: Callable[[str], None] = print) -> dict:
     """A Q x R sweep (default 8 x 8 log-spaced) of a paper scene: table, heatmaps, Pareto."""
     config = NMPCConfig.paper(iterations=iterations)
@@ -87,7 +85,7 @@ def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, durati
 
 
 def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=None,
-                   separate: bool = False, iterations: int = ITERATIONS,
+                   separate: bool = False, iterations: int = NMPCConfig.iterations,
                    log: Callable[[str], None] = print) -> dict:
     """Metrics and time per step over (N_p, N_c) pairs: one program for every pair (padded to
     the largest, docs/sweeps.md), or with `separate` one per pair; both paper scenes share it
@@ -104,7 +102,8 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
         r["ms_per_step"] = 1e3 * r["run_s"] / (s.steps * items)
     if _writes(log, "sweep"):
         sweep.write_table(rows, out / "sweep_horizons", {
-            "scenario": scenario, "steps": s.steps, "backend": jax.default_backend(),
+            "scenario": scenario, "steps": s.steps, "iterations": iterations,
+            "backend": jax.default_backend(),
             "processes": jax.process_count(), "written_by_process": jax.process_index()})
         plotting.horizons(out / "sweep_horizons.png", rows, f"{scenario}: horizons")
     return {"rows": rows}
@@ -113,7 +112,8 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
 def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
                       objective: str = "tracking", check: bool = False,
                       differentiation: str = "unrolled", mode: str = "auto",
-                      iterations: int = ITERATIONS, log: Callable[[str], None] = print) -> dict:
+                      iterations: int = NMPCConfig.iterations,
+                      log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
     beside central differences at two step sizes, flagged (`sensitivity.check`).
@@ -130,8 +130,9 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     J, rows, stationary, regularised = result
     first = w.seconds
     log(f"[sensitivity] gradient {w.describe()} (first call, run included); "
-        f"{100 * stationary:.1f}% of the run's solves stationary, {regularised} of their "
-        f"implicit derivatives regularised (a singular KKT matrix)")
+        f"{100 * stationary:.1f}% of the run's solves stationary"
+        + (f"; {regularised} solves' implicit derivatives regularised (a singular KKT matrix)"
+           if differentiation == "implicit" else ""))
     bad = sensitivity.nonfinite(rows)
     if bad:
         log(f"[sensitivity] warning: {bad} of {len(rows)} derivatives are not finite "
@@ -194,7 +195,7 @@ def _spread(values) -> dict:
 
 
 def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
-                      predictor_config=None, iterations: int = ITERATIONS,
+                      predictor_config=None, iterations: int = NMPCConfig.iterations,
                       log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution.
     predictor_config: the predictors' settings (default `PredictorConfig()`)."""
@@ -238,7 +239,7 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
 
 def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0,
                steps: int = 10, learning_rate: float = 0.15, differentiation: str = "unrolled",
-               mode: str = "auto", iterations: int = ITERATIONS,
+               mode: str = "auto", iterations: int = NMPCConfig.iterations,
                log: Callable[[str], None] = print) -> dict:
     """Adam on log Q, log R over random training scenes; held-out comparison.
     differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
@@ -277,13 +278,14 @@ PAPER_TRANSIENT = 10.0  # [s] the paper scenes' tracking figures start here (`ja
 
 def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
                  rectangle_s: float = 90.0, target_s: float = 60.0, rungs=None, chunk=None,
+                 iterations: int = NMPCConfig.iterations,
                  log: Callable[[str], None] = print) -> dict:
     """The oracle ladder (`oracle`) on both paper scenes (one program per rung for the
     two) and on n random scenes: a table per (scene, rung), a summary per scene set, the tip
     paths of the rungs over each other for each paper scene."""
     rungs = oracle.RUNGS if rungs is None else rungs
     t0 = time.perf_counter()
-    config = NMPCConfig.paper()
+    config = NMPCConfig.paper(iterations=iterations)  # the converged rung's budget is larger
     papers = {"rectangle": scenarios.rectangle(duration=rectangle_s),
               "moving_target": scenarios.moving_target(duration=target_s)}
     length = max(s.steps for s in papers.values())
@@ -307,6 +309,7 @@ def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
         rows += mine
         summaries["random"] = oracle.summary(mine)
     meta = {"rungs": [r._asdict() for r in rungs], "random_scenes": n, "duration_s": duration,
+            "iterations": iterations,
             "seed": seed, "rectangle_s": rectangle_s, "moving_target_s": target_s,
             "summary": summaries, "total_s": time.perf_counter() - t0,
             "backend": jax.default_backend(), "processes": jax.process_count(),

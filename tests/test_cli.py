@@ -136,7 +136,7 @@ def test_closed_loop_commands_run_in_the_precision_asked_and_put_it_back(monkeyp
 
 
 BUDGETED = (["paper"], ["simulate"], ["sweep", "weights"], ["sweep", "horizons"],
-            ["sensitivity"], ["monte-carlo"], ["tune"])
+            ["sensitivity"], ["monte-carlo"], ["tune"], ["oracle"])
 
 
 class _Reached(Exception):
@@ -147,7 +147,7 @@ def test_every_closed_loop_command_takes_the_sqp_budget(monkeypatch, tmp_path):
     """--iterations (default the preset's) is refused below 1, naming the flag, and is the
     budget of the solves the command runs."""
     import jaxnmpc.tune
-    from jaxnmpc import cache, nmpc, paper, sensitivity, sweep
+    from jaxnmpc import cache, nmpc, oracle, paper, sensitivity, sweep
 
     parse = cli.build_parser().parse_args
     for command in BUDGETED:
@@ -165,7 +165,7 @@ def test_every_closed_loop_command_takes_the_sqp_budget(monkeypatch, tmp_path):
 
     for target, name in ((paper, "run_experiment"), (sweep, "sweep"), (sweep, "horizons"),
                          (sensitivity, "sensitivity"), (sweep, "monte_carlo"),
-                         (jaxnmpc.tune, "tune")):
+                         (jaxnmpc.tune, "tune"), (oracle, "run")):
         monkeypatch.setattr(target, name, reached)
     try:
         for command in BUDGETED:

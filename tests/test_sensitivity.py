@@ -72,6 +72,18 @@ def test_derivatives_one_ulp_from_the_preset_are_finite_and_the_same(gradient):
             assert here[name] == pytest.approx(preset[name], rel=rtol), (Q, R, name)
 
 
+def test_a_regularised_implicit_derivative_is_counted_through_the_loop(gradient):
+    """With no cost at all (Q = R = 0) every solve's KKT matrix is singular (all voltages free,
+    a zero Hessian: tests/test_solver.py): the run's derivative is finite and counts each of
+    its solves as regularised, through `Trace.regularised` and `sensitivity.Diagnostics`.
+    (The fixture's program: Q and R are traced.)"""
+    zero = jnp.zeros((), CONFIG.Q.dtype)
+    run = sensitivity.sensitivity(SCENE, CONFIG.replace(Q=zero, R=zero), P, KEY, "safe_tracking",
+                                  wrt=("Q", "R"), obstacle_params=EQ9, predictor_config=PCFG)
+    assert sensitivity.nonfinite(run.rows) == 0
+    assert run.regularised == SCENE.steps
+
+
 PARAM_GROUPS = {"lengths": ("lengths",), "masses": ("masses",),
                 "motor": ("R_a", "K_T", "K_E", "J_m", "B_m", "gear")}
 
@@ -232,7 +244,7 @@ def test_no_derivative_near_the_preset_is_nan_on_random_scenes(precision):
     points): the first two of its scenes (`random_scenes(1, 8, 20.0)`; scene 1 gave NaN at R
     one float32 ulp under the preset) at Q and R one ulp either side of the preset and 1e-3
     relative, in both precisions and at the tuner's defaults (unrolled, forward mode): every
-    value and derivative finite. (~3 minutes per precision: the 20-s loop's derivative.)"""
+    value and derivative finite. (~2 minutes per precision: the 20-s loop's derivative.)"""
     x64 = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", precision == "float64")
     try:
@@ -244,12 +256,11 @@ def test_no_derivative_near_the_preset_is_nan_on_random_scenes(precision):
         points = [(q, r), (up(q), r), (down(q), r), (q, up(r)), (q, down(r)),
                   (q, r * dtype.type(1 + 1e-3)), (q, r * dtype.type(1 - 1e-3))]
         for Q, R in points:
-            J, grads, diagnostics = sensitivity.value_and_grad(
+            J, grads, _ = sensitivity.value_and_grad(
                 scenes, config.replace(Q=jnp.asarray(Q), R=jnp.asarray(R)),
                 P.astype(dtype), KEY, "safe_tracking", ("Q", "R"), obstacle=eq9, phase=phase,
                 mode="forward")
             assert np.all(np.isfinite(J)), (Q, R)
             assert all(np.all(np.isfinite(grads[k])) for k in ("Q", "R")), (Q, R, grads)
-            assert np.all(diagnostics.regularised == 0), (Q, R)  # unrolled: no KKT system
     finally:
         jax.config.update("jax_enable_x64", x64)

@@ -163,6 +163,7 @@ def _add_oracle(sub) -> None:
     orc.add_argument("--chunk", type=positive(int), default=None)
     distributed_flags(orc)
     orc.add_argument("--out", type=out_dir, default=Path("out"))
+    iterations_flag(orc)
     precision_flag(orc, "float32")
     orc.set_defaults(func=commands.cmd_oracle)
 

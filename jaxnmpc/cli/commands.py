@@ -145,7 +145,8 @@ def cmd_oracle(args):
         return 2
     join_distributed(args)
     studies.oracle_study(args.out, args.scenes, args.duration, args.seed, args.duration_rectangle,
-                         args.duration_target, rungs, args.chunk, log=log)
+                         args.duration_target, rungs, args.chunk, iterations=args.iterations,
+                         log=log)
     return 0
 
 
