@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from _timing import machine
 
-from jaxnmpc import cache, closed_loop, scenarios
+from jaxnmpc import cache, closed_loop, compiler, scenarios
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -49,7 +49,7 @@ def main() -> None:
     for name, (fn, scene, _) in runs.items():
         t0 = time.perf_counter()
         with cache.watch() as w:
-            compiled[name] = jax.jit(fn).lower(scene, config, params, key, **meas).compile()
+            compiled[name] = compiler.jit(fn).lower(scene, config, params, key, **meas).compile()
         print(f"{name}: {w.describe(time.perf_counter() - t0)} (tracing included)", flush=True)
     wall, cpu = ({name: [] for name in runs} for _ in range(2))
     for _ in range(args.repeats):

@@ -23,7 +23,16 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine
 
-from jaxnmpc import closed_loop, controller, dynamics, metrics, predictor, scenarios, solver
+from jaxnmpc import (
+    closed_loop,
+    compiler,
+    controller,
+    dynamics,
+    metrics,
+    predictor,
+    scenarios,
+    solver,
+)
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -56,8 +65,8 @@ def step_against_parts(calls: int, warm_samples: int = 40):
                           dtype=jnp.float32)
     x = jnp.concatenate([scene.q0, scene.qd0])
     t0 = time.perf_counter()
-    step = jax.jit(controller.step)
-    plant = jax.jit(lambda x, V: dynamics.discrete_step(params, x, V, scene.T, 4))
+    step = compiler.jit(controller.step)
+    plant = compiler.jit(lambda x, V: dynamics.discrete_step(params, x, V, scene.T, 4))
     for k in range(warm_samples):  # the built-in plant, by hand, to reach a trained state
         z = controller.Measurements(spheres=scene.sphere_centers[k])
         ctl, V, _ = step(ctl, x, z, world, scene.desired[k + 1: k + 1 + Np])
@@ -68,11 +77,11 @@ def step_against_parts(calls: int, warm_samples: int = 40):
     z = controller.Measurements(spheres=scene.sphere_centers[k])
     desired = scene.desired[k + 1: k + 1 + Np]
     # the parts on the same inputs: the updates, then the solve on what they predict
-    updates = jax.jit(jax.vmap(predictor.update))
+    updates = compiler.jit(jax.vmap(predictor.update))
     perceived = controller.perceive(ctl, z, tracked=False)
     _, target_path, obstacles = controller.horizon_obstacles(perceived, x, world, desired)
     t0 = time.perf_counter()
-    solve = jax.jit(solver.solve)
+    solve = compiler.jit(solver.solve)
     jax.block_until_ready(solve(config, params, x, target_path, obstacles, ctl.solve))
     print(f"[solver.solve] compile {time.perf_counter() - t0:.1f} s")
     t = interleaved({"step": lambda: step(ctl, x, z, world, desired),
@@ -95,7 +104,7 @@ def plants(duration: float):
     scene = f32(scenarios.rectangle(duration=duration))
     key = jax.random.PRNGKey(0)
     t0 = time.perf_counter()
-    sim = jax.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
+    sim = compiler.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
     c_builtin = time.perf_counter() - t0
     t0 = time.perf_counter()
     ref = jax.tree.map(np.asarray, jax.block_until_ready(sim(scene, config, params, key)))

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import dynamics
+from jaxnmpc import compiler, dynamics
 from jaxnmpc.params import ArmParams
 
 
@@ -24,7 +24,7 @@ def main():
     for B in (1, 4096):
         x = jnp.asarray(rng.normal(size=(B, 8)) * 0.3, jnp.float32)
         V = jnp.asarray(rng.uniform(-24, 24, (B, 4)), jnp.float32)
-        f = jax.jit(jax.vmap(lambda x, v: dynamics.discrete_step(p, x, v, 0.5), (0, 0)))
+        f = compiler.jit(jax.vmap(lambda x, v: dynamics.discrete_step(p, x, v, 0.5), (0, 0)))
         c, t, _ = timed(f, x, V, number=50 if B == 1 else 10, repeats=5)
         print(f"discrete_step B={B:5d} float32: compile {c:.2f} s, "
               f"{t * 1e6:9.2f} us/call, {t / B * 1e6:7.3f} us per scenario-step")
@@ -33,7 +33,7 @@ def main():
         return jnp.sum(dynamics.rollout(p, jnp.zeros(8, jnp.float32), U, 0.5) ** 2)
 
     t0 = time.perf_counter()
-    jax.jit(jax.value_and_grad(loss)).lower(jnp.ones((5, 4), jnp.float32)).compile()
+    compiler.jit(jax.value_and_grad(loss)).lower(jnp.ones((5, 4), jnp.float32)).compile()
     print(f"value_and_grad of a 5-step rollout: trace + compile {time.perf_counter() - t0:.2f} s")
 
     print("\nRK4 substeps per T = 0.5 s (float64 reference: 256 substeps), 20 s of random voltages")
@@ -41,7 +41,7 @@ def main():
     p64 = ArmParams.paper()
     x0 = jnp.array([0.1, 0.5, -0.6, 0.4, 0.1, -0.1, 1.0, -1.5])
     Vs = jnp.asarray(rng.uniform(-24, 24, (40, 4)))
-    ref = jax.jit(lambda x, U: dynamics.rollout(p64, x, U, 0.5, 256))(x0, Vs)
+    ref = compiler.jit(lambda x, U: dynamics.rollout(p64, x, U, 0.5, 256))(x0, Vs)
     print(f"{'substeps':>8} {'max |dq| [rad]':>15} {'tip error [m]':>14} {'us/step B=4096':>15}")
     from jaxnmpc.kinematics import forward_kinematics
 
@@ -49,10 +49,10 @@ def main():
     xs32 = jnp.zeros((4096, 8), jnp.float32)
     V32 = jnp.ones((4096, 4), jnp.float32)
     for n in (1, 2, 4, 8):
-        out = jax.jit(lambda x, U, n=n: dynamics.rollout(p64, x, U, 0.5, n))(x0, Vs)
+        out = compiler.jit(lambda x, U, n=n: dynamics.rollout(p64, x, U, 0.5, n))(x0, Vs)
         dq = float(jnp.max(jnp.abs(out[:, :4] - ref[:, :4])))
         dtip = float(jnp.max(jnp.linalg.norm(tip(out) - tip(ref), axis=1)))
-        f = jax.jit(jax.vmap(lambda x, v, n=n: dynamics.discrete_step(p, x, v, 0.5, n)))
+        f = compiler.jit(jax.vmap(lambda x, v, n=n: dynamics.discrete_step(p, x, v, 0.5, n)))
         _, t, _ = timed(f, xs32, V32, repeats=5, number=10)
         print(f"{n:8d} {dq:15.2e} {dtip:14.2e} {t / 4096 * 1e6:15.3f}")
 

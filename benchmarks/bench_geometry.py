@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import geometry
+from jaxnmpc import compiler, geometry
 from jaxnmpc.params import ArmParams
 
 
@@ -29,8 +29,8 @@ def main():
     qs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (B, 4)), jnp.float32)
     for n_boxes in (0, 1, 4):
         obs = scene(n_boxes)
-        f = jax.jit(jax.vmap(lambda q, obs=obs: geometry.clearance(p, q, obs)))
-        g = jax.jit(jax.vmap(jax.grad(
+        f = compiler.jit(jax.vmap(lambda q, obs=obs: geometry.clearance(p, q, obs)))
+        g = compiler.jit(jax.vmap(jax.grad(
             lambda q, obs=obs: geometry.soft_clearance(p, q, obs, 0.005))))
         cf, tf, _ = timed(f, qs, repeats=5, number=10)
         cg, tg, _ = timed(g, qs, repeats=5, number=10)

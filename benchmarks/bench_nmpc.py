@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import geometry, nmpc, solver
+from jaxnmpc import compiler, geometry, nmpc, solver
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -75,7 +75,7 @@ def split(config, params, x0, desired, obstacles):
               "init": (init, (x0, desired, obstacles)),
               "iterate": (iterate, (x0, desired, obstacles, ctx))}
     for name, (f, args) in pieces.items():
-        _, t, _ = timed(jax.jit(jax.vmap(f)), *args, repeats=5, number=5 if B == 1 else 1)
+        _, t, _ = timed(compiler.jit(jax.vmap(f)), *args, repeats=5, number=5 if B == 1 else 1)
         print(f"  B={B:5d} {name:18s} {t / B * 1e3:8.4f} ms per problem")
 
 
@@ -87,7 +87,7 @@ def main(argv=None):
     print(machine())
     params = ArmParams.paper().astype(jnp.float32)
     config = nmpc.NMPCConfig.paper().astype(jnp.float32)
-    solve = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
+    solve = compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
     for B in map(int, args.batches.split(",")):
         x0, desired, obstacles = problems(params, B)
         t0 = time.perf_counter()

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine, timed
 
-from jaxnmpc import predictor
+from jaxnmpc import compiler, predictor
 
 SCAN = 50  # updates per call in the scanned variant
 
@@ -37,7 +37,7 @@ def warm_state(cfg, n_objects: int):
         return jax.lax.fori_loop(0, fill_to, lambda k, s: predictor.update(s, path[k]), s)
 
     keys = jax.random.split(jax.random.PRNGKey(0), n_objects)
-    return jax.jit(jax.vmap(fill))(keys), path[fill_to:]
+    return compiler.jit(jax.vmap(fill))(keys), path[fill_to:]
 
 
 def _scanned(states, meas):
@@ -58,11 +58,11 @@ def measure(cfg: predictor.PredictorConfig, batches=(1, 256)):
     for B in batches:
         states, path = warm_state(cfg, B)
         meas = jnp.broadcast_to(path[0] + 0.001, (B, 3))
-        f = jax.jit(jax.vmap(predictor.update))
+        f = compiler.jit(jax.vmap(predictor.update))
         number = 20 if B == 1 else 3
         c, t, _ = timed(f, states, meas, number=number, repeats=5)
         rows.append((B, "call", c, t / B, cpu_time(f, states, meas, number=number) / B))
-        g = jax.jit(_scanned)
+        g = compiler.jit(_scanned)
         seq = jnp.broadcast_to(path[:SCAN, None, :], (SCAN, B, 3))
         c, t, _ = timed(g, states, seq, repeats=3, number=2 if B == 1 else 1)
         per = SCAN * B

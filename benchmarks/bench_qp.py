@@ -20,7 +20,7 @@ import numpy as np
 from _timing import machine, timed
 from bench_nmpc import problems
 
-from jaxnmpc import nmpc, qp, solver
+from jaxnmpc import compiler, nmpc, qp, solver
 from jaxnmpc.params import ArmParams
 
 REFERENCE_ITERATIONS = 60
@@ -82,7 +82,7 @@ def capture(B: int) -> dict:
         lambda a: a.astype(dtype) if a.dtype == jnp.float32 else a,
         problems(ArmParams.paper().astype(jnp.float32), B))
     scales = solver._scales(config, dtype)
-    result = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))(
+    result = compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))(
         config, params, x0, desired, obstacles)
 
     def at(x0, desired, obstacles, U, lam):
@@ -91,7 +91,7 @@ def capture(B: int) -> dict:
         return dict(zip(FIELDS, solver.qp_data(U, lin, scales, 0.0, scales.penalty),
                         strict=True))
 
-    at = jax.jit(jax.vmap(at))
+    at = compiler.jit(jax.vmap(at))
     cold = at(x0, desired, obstacles, jnp.zeros_like(result.U),
               jnp.zeros_like(result.multipliers.reshape(B, -1)))
     final = at(x0, desired, obstacles, result.U, result.multipliers.reshape(B, -1))
@@ -107,7 +107,7 @@ def main(argv=None):
     qps = capture(args.problems)
     iterations = nmpc.NMPCConfig.paper().qp_iterations
     f64 = [jnp.asarray(qps[k]) for k in FIELDS]
-    reference = jax.jit(jax.vmap(lambda *a: qp.solve(*a, REFERENCE_ITERATIONS)))(*f64).x
+    reference = compiler.jit(jax.vmap(lambda *a: qp.solve(*a, REFERENCE_ITERATIONS)))(*f64).x
     methods = {f"interior point, {iterations} iterations":
                functools.partial(lambda *a, k: qp.solve(*a, k).x, k=iterations)}
     methods.update({f"ADMM, {k} iterations": functools.partial(admm, iterations=k)
@@ -115,13 +115,13 @@ def main(argv=None):
     print(f"{2 * args.problems} QPs (n = 8, m = 45); error of the step against the "
           f"interior point at {REFERENCE_ITERATIONS} iterations, float64, half voltage ranges")
     for name, fn in methods.items():
-        err = np.max(np.abs(np.asarray(jax.jit(jax.vmap(fn))(*f64)) - np.asarray(reference)),
+        err = np.max(np.abs(np.asarray(compiler.jit(jax.vmap(fn))(*f64)) - np.asarray(reference)),
                      axis=1)
         times = []
         for B in (1, 1024):
             rows = np.arange(B) % len(err)
             f32 = [jnp.asarray(qps[k][rows], jnp.float32) for k in FIELDS]
-            _, t, _ = timed(jax.jit(jax.vmap(fn)), *f32, repeats=5, number=3)
+            _, t, _ = timed(compiler.jit(jax.vmap(fn)), *f32, repeats=5, number=3)
             times.append(t / B * 1e3)
         print(f"{name:32s} error median {np.median(err):.1e}, p90 {np.percentile(err, 90):.1e}"
               f", max {err.max():.1e}; float32 {times[0]:.4f} ms at B = 1, "

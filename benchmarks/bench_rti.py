@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from _timing import machine
 
-from jaxnmpc import closed_loop, metrics, scenarios, sweep
+from jaxnmpc import closed_loop, compiler, metrics, scenarios, sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -41,7 +41,7 @@ def f32(tree):
 
 def closed_loop_row(scene, config, params, key) -> dict:
     t0 = time.perf_counter()
-    run = jax.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
+    run = compiler.jit(closed_loop.simulate).lower(scene, config, params, key).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(run(scene, config, params, key))
     t0 = time.perf_counter()

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, metrics, plotting, scenarios, sweep
+from jaxnmpc import closed_loop, compiler, metrics, plotting, scenarios, sweep
 from jaxnmpc.cache import enable_compilation_cache
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
@@ -60,7 +60,7 @@ def paper_scenes(log):
                         ("moving_target", scenarios.moving_target(60.0))):
         scene = f32(scene)
         t0 = time.perf_counter()
-        run = jax.jit(closed_loop.simulate).lower(scene, base, params, key,
+        run = compiler.jit(closed_loop.simulate).lower(scene, base, params, key,
                                                   measurement=meas).compile()
         log(f"[{name}] compiled in {time.perf_counter() - t0:.0f} s")
         out[name], curves[name] = {}, {}

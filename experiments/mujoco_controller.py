@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-from jaxnmpc import controller, mujoco_plant, scenarios
+from jaxnmpc import compiler, controller, mujoco_plant, scenarios
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -17,7 +17,7 @@ def main():
     data = mujoco.MjData(model)
     data.qpos[:] = scene.q0
     ctl = controller.init(config, params, spheres=1, key=jax.random.PRNGKey(0))
-    world, step = controller.World.from_scenario(scene), jax.jit(controller.step)
+    world, step = controller.World.from_scenario(scene), compiler.jit(controller.step)
     for k in range(scene.steps):
         x = jnp.concatenate([data.qpos, data.qvel])  # the plant's state (q, qd)
         z = controller.Measurements(spheres=scene.sphere_centers[k])  # NaN where not seen

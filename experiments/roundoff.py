@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxnmpc import closed_loop, metrics, mujoco_plant, scenarios, solver, sweep
+from jaxnmpc import closed_loop, compiler, metrics, mujoco_plant, scenarios, solver, sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -73,7 +73,7 @@ def main() -> None:
     if not args.skip_converged:
         configs["converged"] = NMPCConfig.paper(iterations=100, qp_iterations=20)
     for name, config in configs.items():
-        builtin = jax.jit(closed_loop.simulate)(scene, config, params, key)
+        builtin = compiler.jit(closed_loop.simulate)(scene, config, params, key)
         builtin = jax.tree.map(np.asarray, builtin)
         mj = mujoco_plant.simulate(scene, config, params, key)
         k = parting(builtin, mj)

@@ -13,6 +13,7 @@ only inside the functions that need it; `mjcf` works without it.
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, nmpc, predictor
+from jaxnmpc import closed_loop, compiler, nmpc, predictor
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
@@ -29,7 +30,12 @@ TIMESTEP = 0.002  # [s] MuJoCo's step: 250 per sampling period of 0.5 s
 # A thin rod has no inertia about its own axis, which MuJoCo does not accept for a moving body:
 # this fraction of its transverse inertia stands in (it adds < 1e-10 kg m^2 to M).
 AXIAL_FRACTION = 1e-9
-_SAMPLE = jax.jit(closed_loop.sample)  # one wrapper, so repeated runs share its compilations
+
+
+@functools.cache
+def _sample():
+    """`closed_loop.sample` jitted: one wrapper, so that repeated runs share its compilations."""
+    return compiler.jit(closed_loop.sample)
 
 
 def _num(x) -> str:
@@ -201,7 +207,7 @@ def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParam
     this scene's shapes: the controller part of `simulate`, to time its compilation apart."""
     meas = closed_loop.MeasurementNoise() if measurement is None else measurement
     init = closed_loop.initial_state(scenario, config, params, key, predictor_config)
-    return _SAMPLE.lower(
+    return _sample().lower(
         scenario, params, params, meas, init.x, init.controller, init.key,
         jnp.zeros((), jnp.int32)).compile()
 
@@ -236,7 +242,7 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     dtype = state.x.dtype
     set_state(data, state.x)
     mujoco.mj_forward(model, data)
-    run = _SAMPLE if sample is None else sample
+    run = _sample() if sample is None else sample
     ctl, key, x = state.controller, state.key, state.x
     rows = []
     for k in range(scenario.steps):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, closed_loop, metrics, plotting, predictor, scenarios
+from jaxnmpc import cache, closed_loop, compiler, metrics, plotting, predictor, scenarios
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
@@ -63,7 +63,7 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
         return _CLOSED_LOOPS[signature], 0.0, 0.0, False
     progress(f"[{name}] compiling the closed loop ({steps}, Np={config.Np}, Nc={config.Nc}) ...")
     t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(*args, **kwargs)
+    lowered = compiler.jit(fn).lower(*args, **kwargs)
     trace_s = time.perf_counter() - t0
     with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
         run = _CLOSED_LOOPS[signature] = lowered.compile()
@@ -261,8 +261,8 @@ def _reduce(f, x) -> float | None:
 def _predictor_run(cfg, path, steps: int, horizon: int):
     """One predictor fed the motion sample by sample: (max error over the horizon (steps,),
     update time [ms] (steps,), predictions (steps, horizon, 3))."""
-    update = jax.jit(predictor.update)
-    predict = jax.jit(predictor.predict, static_argnums=1)
+    update = compiler.jit(predictor.update)
+    predict = compiler.jit(predictor.predict, static_argnums=1)
     s = predictor.init(cfg, jax.random.PRNGKey(0), jnp.float32)
     jax.block_until_ready(update(s, path[0]))  # compile
     e, ms, p = [], [], []
@@ -370,7 +370,7 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
            "turn_at": TURN_AT, "dropout_fraction": DROPOUT_FRACTION, "gap": list(GAP)}
     for name, fields in METHODS.items():
         cfg = predictor.PredictorConfig(**fields)
-        run = jax.jit(jax.vmap(jax.vmap(functools.partial(_lead_errors, cfg, horizon=horizon),
+        run = compiler.jit(jax.vmap(jax.vmap(functools.partial(_lead_errors, cfg, horizon=horizon),
                                         (None, None, 0)), (0, 0, None)))
         row = {}
         for motion, p in paths.items():

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnmpc import compiler
 from jaxnmpc._pytree import leaf, pytree_dataclass, static
 from jaxnmpc._validate import check, concrete
 from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
@@ -220,7 +221,7 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
     """
     rng = np.random.default_rng(seed)
     params = ArmParams.paper()
-    fk, clear = jax.jit(forward_kinematics), jax.jit(clearance)  # eager would dispatch op by op
+    fk, clear = compiler.jit(forward_kinematics), compiler.jit(clearance)  # eager: op by op
     steps = int(round(duration / T))
     t = np.arange(steps + 1 + LOOKAHEAD) * T
     up = np.array([0.0, 0.0, 1.0])

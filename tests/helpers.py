@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, nmpc, predictor, solver
+from jaxnmpc import closed_loop, compiler, nmpc, predictor, solver
 from jaxnmpc.geometry import Box
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
@@ -61,7 +61,7 @@ def _with_value(config, Q, x0, d, o):
 
 # one program for every gradient test of one config structure: the derivative and, as its aux,
 # the value that the finite differences call (a second program would compile the solve again)
-jacobian_and_value = jax.jit(jax.jacfwd(_with_value, argnums=(1, 2), has_aux=True))
+jacobian_and_value = compiler.jit(jax.jacfwd(_with_value, argnums=(1, 2), has_aux=True))
 
 
 def _value(config, Q, x0, d, o):
@@ -112,7 +112,7 @@ def line_scene(offset=0.0) -> Scenario:
 
 # (scenario, config, key, measurement) -> Trace: one jitted function shared by the test files, so
 # that its program is compiled once per process (and loaded from the session's cache elsewhere)
-simulate = jax.jit(lambda s, config, key, m: closed_loop.simulate(
+simulate = compiler.jit(lambda s, config, key, m: closed_loop.simulate(
     s, config, P, key, predictor_config=LOOP_PREDICTOR, measurement=m))
 
 

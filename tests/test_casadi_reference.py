@@ -1,12 +1,11 @@
 """The CasADi model of the benchmark's peers against the JAX model it restates."""
 
 import casadi as ca
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import dynamics, geometry, nmpc
+from jaxnmpc import compiler, dynamics, geometry, nmpc
 from jaxnmpc.bench import casadi_reference
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import random_problem
@@ -58,7 +57,7 @@ def test_segment_box_distance_equals_geometry():
     R = ca.SX.sym("R", 3, 3)
     symbolic = ca.Function("d", [a, b, c, h, R],
                            [casadi_reference.segment_box_distance(a, b, c, h, R)])
-    reference = jax.jit(geometry.segment_box_distance)
+    reference = compiler.jit(geometry.segment_box_distance)
     r = np.random.default_rng(0)
     for i, (A, B) in enumerate(_segments(r, 400)):
         rot = np.eye(3) if i % 3 == 0 else _rotation(r)

@@ -5,22 +5,22 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxnmpc import dynamics
+from jaxnmpc import compiler, dynamics
 from jaxnmpc.params import ArmParams
 
 RNG = np.random.default_rng(42)
-step = jax.jit(dynamics.discrete_step, static_argnames=("substeps", "method"))
+step = compiler.jit(dynamics.discrete_step, static_argnames=("substeps", "method"))
 QS = RNG.uniform(-np.pi, np.pi, (8, 4))
 QDS = RNG.normal(size=(8, 4))
 # jitted once: eagerly each derivative below would dispatch (and compile) op by op, per point
-mass_hessian = jax.jit(jax.hessian(
+mass_hessian = compiler.jit(jax.hessian(
     lambda params, q, v: dynamics.kinetic_energy(params, q, v, rotors=False), argnums=2))
-mass_matrix = jax.jit(dynamics.mass_matrix)
-mass_rate = jax.jit(lambda params, q, qd: jax.jvp(
+mass_matrix = compiler.jit(dynamics.mass_matrix)
+mass_rate = compiler.jit(lambda params, q, qd: jax.jvp(
     lambda x: dynamics.mass_matrix(params, x), (q,), (qd,))[1])
-coriolis_matrix = jax.jit(dynamics.coriolis_matrix)
-bias_forces = jax.jit(dynamics.bias_forces)
-gravity = jax.jit(dynamics.gravity)
+coriolis_matrix = compiler.jit(dynamics.coriolis_matrix)
+bias_forces = compiler.jit(dynamics.bias_forces)
+gravity = compiler.jit(dynamics.gravity)
 
 
 def _np(params):
@@ -98,7 +98,7 @@ def test_appendix_differs_from_derivation_where_documented(paper_params):
     np.testing.assert_allclose(M[1, 3] - M_paper[1, 3], m4 * l2 * l4 * (c34 - 1) / 2, atol=1e-12)
 
     qj = jnp.asarray(q)
-    derived = _monomials(jax.jit(lambda v: dynamics.bias_forces(paper_params, qj, v)))
+    derived = _monomials(jax.jit(lambda v: dynamics.bias_forces(paper_params, qj, v)))  # nested
     printed = _printed_monomials(m, l, q)
     names = [f"qd{i + 1}qd{j + 1}" for i, j in zip(*np.triu_indices(4), strict=True)]
     wrong_c = {(k + 1, names[n]) for k in range(4) for n in range(10)
@@ -133,7 +133,7 @@ def test_actuator_steady_state_speed(paper_params):
     p = paper_params.replace(viscous=jnp.zeros(4), g=0.0)
     V = jnp.full(4, 24.0)
     x = jnp.zeros(8).at[:4].set(jnp.array([0.0, 0.0, 0.0, 0.0]))
-    x = jax.jit(lambda x: dynamics.rollout(p, x, jnp.tile(V, (120, 1)), 0.5, 4)[-1])(x)
+    x = compiler.jit(lambda x: dynamics.rollout(p, x, jnp.tile(V, (120, 1)), 0.5, 4)[-1])(x)
     k_eff = p.B_m + p.K_E * p.K_T / p.R_a
     expected = p.gear * p.K_T * V / (p.R_a * k_eff)
     # joints 3-4 spin fast enough for Coriolis coupling to shift them by under 1%
@@ -147,7 +147,7 @@ def test_energy_conserved_unactuated_undamped():
     def energy(x):
         return dynamics.kinetic_energy(p, x[:4], x[4:]) + dynamics.potential_energy(p, x[:4])
 
-    xs = jax.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((200, 4)), 0.5, 4))(x0)  # 100 s
+    xs = compiler.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((200, 4)), 0.5, 4))(x0)  # 100 s
     e = jax.vmap(energy)(xs)
     drift = float(jnp.max(jnp.abs(e - energy(x0))) / energy(x0))
     assert drift < 1e-6, drift
@@ -161,7 +161,7 @@ def test_rigid_arm_energy_conserved_fine_steps():
     def energy(x):
         return dynamics.kinetic_energy(p, x[:4], x[4:]) + dynamics.potential_energy(p, x[:4])
 
-    xs = jax.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((20, 4)), 0.5, 250))(x0)
+    xs = compiler.jit(lambda x: dynamics.rollout(p, x, jnp.zeros((20, 4)), 0.5, 250))(x0)
     e = jax.vmap(energy)(xs)
     scale = float(dynamics.potential_energy(p, x0[:4]) - dynamics.potential_energy(p, jnp.array(
         [0.0, -np.pi / 2, 0.0, 0.0])))
@@ -190,6 +190,7 @@ def test_euler_variant_is_first_order(paper_params):
 def test_check_grads_discrete_step(paper_params):
     x0 = jnp.array([0.1, 0.4, -0.5, 0.6, 0.1, -0.2, 1.5, -1.0])
     V = jnp.array([10.0, -5.0, 20.0, -24.0])
+    # jax.jit: check_grads transforms f, and compiler.jit's options are for top-level programs
     f = jax.jit(lambda p, x, v: dynamics.discrete_step(p, x, v, 0.5))
     check_grads(lambda x, v: f(paper_params, x, v), (x0, V), order=1, modes=["fwd", "rev"])
     check_grads(lambda p: f(p, x0, V), (paper_params,), order=1, modes=["rev"])
@@ -198,7 +199,7 @@ def test_check_grads_discrete_step(paper_params):
 def test_vmap_discrete_step_equals_loop(paper_params):
     xs = jnp.asarray(RNG.normal(size=(4, 8)))
     Vs = jnp.asarray(RNG.uniform(-24, 24, (4, 4)))
-    batched_step = jax.jit(jax.vmap(dynamics.discrete_step, (None, 0, 0, None)))
+    batched_step = compiler.jit(jax.vmap(dynamics.discrete_step, (None, 0, 0, None)))
     batched = batched_step(paper_params, xs, Vs, 0.5)
     for x, v, b in zip(xs, Vs, batched, strict=True):
         np.testing.assert_allclose(step(paper_params, x, v, 0.5), b, atol=1e-12)
@@ -232,8 +233,8 @@ def test_bias_forces_match_lagrangian_by_autodiff(paper_params):
         dV_dq = jax.grad(lambda x: dynamics.potential_energy(paper_params, x))(q)
         return ddt - dT_dq + dV_dq
 
-    ref = jax.jit(lagrangian_bias)
-    fast = jax.jit(lambda q, qd: dynamics.bias_forces(paper_params, q, qd))
+    ref = compiler.jit(lagrangian_bias)
+    fast = compiler.jit(lambda q, qd: dynamics.bias_forces(paper_params, q, qd))
     for q, qd in zip(QS, QDS, strict=True):
         np.testing.assert_allclose(fast(jnp.asarray(q), jnp.asarray(qd)),
                                    ref(jnp.asarray(q), jnp.asarray(qd)), atol=1e-12)

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-from jaxnmpc import geometry
+from jaxnmpc import compiler, geometry
 from jaxnmpc.kinematics import joint_positions
 
 SETTINGS = settings(max_examples=40, deadline=None)
@@ -14,12 +14,13 @@ coord = st.floats(-1.0, 1.0, allow_nan=False)
 vec3 = st.tuples(coord, coord, coord).map(np.array)
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
 
+# jax.jit where a test transforms the function (compiler.jit's options are for top-level programs)
 seg_point = jax.jit(geometry.segment_point_distance)
 seg_box = jax.jit(geometry.segment_box_distance)
-box_sdf = jax.jit(geometry.box_signed_distance)
+box_sdf = compiler.jit(geometry.box_signed_distance)
 # jitted: eagerly, every call of the loop-free box distance dispatches its ~50 candidates op by op
-link_distances = jax.jit(geometry.link_distances)
-clearance = jax.jit(geometry.clearance)
+link_distances = compiler.jit(geometry.link_distances)
+clearance = compiler.jit(geometry.clearance)
 soft_clearance = jax.jit(geometry.soft_clearance)
 
 
@@ -87,8 +88,8 @@ def golden_section_box_distance(a, b, box, iterations=60):
 
 
 # compiled once for both tests below (the same shapes: B pairs)
-golden = jax.jit(jax.vmap(golden_section_box_distance))
-loop_free = jax.jit(jax.vmap(geometry.segment_box_distance))
+golden = compiler.jit(jax.vmap(golden_section_box_distance))
+loop_free = compiler.jit(jax.vmap(geometry.segment_box_distance))
 B = 4000
 
 
@@ -140,7 +141,7 @@ def test_float32_box_distance_at_kinks_and_near_parallel_segments():
     np.testing.assert_allclose(ours, ref, atol=2e-6)
     one = jax.tree.map(lambda x: as32(x[-1]), box)
     hessian = jax.jacfwd(jax.jacfwd(lambda a: geometry.segment_box_distance(a, as32(KINK_B), one)))
-    grad = jax.jit(jax.grad(lambda a: jnp.sum(jnp.sin(hessian(a)))))(as32(KINK_A))
+    grad = compiler.jit(jax.grad(lambda a: jnp.sum(jnp.sin(hessian(a)))))(as32(KINK_A))
     assert np.all(np.isfinite(hessian(as32(KINK_A)))) and np.all(np.isfinite(grad))
 
 
@@ -254,7 +255,7 @@ def test_gradients_finite_at_degenerate_point_cases(case):
 
 def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
     box = geometry.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
-    inside = jax.jit(jax.grad(lambda a, b: geometry.capsule_box_distance(a, b, 0.03, box),
+    inside = compiler.jit(jax.grad(lambda a, b: geometry.capsule_box_distance(a, b, 0.03, box),
                               argnums=(0, 1)))(
         jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]))
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in inside)
@@ -266,7 +267,7 @@ def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
         [geometry.Sphere(jnp.array([0.3, 0.0, 0.0]), 0.1)],
         [geometry.Box(jnp.array([0.6, 0.0, 0.0]), jnp.array([0.1, 0.1, 0.1]))])
     for f in (geometry.clearance, lambda p, q, o: soft_clearance(p, q, o, 0.01)):
-        g = jax.jit(jax.grad(f, argnums=(0, 1)))(paper_params, q, obs)
+        g = compiler.jit(jax.grad(f, argnums=(0, 1)))(paper_params, q, obs)
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
 
 

@@ -11,6 +11,7 @@ mujoco = pytest.importorskip("mujoco")
 
 from jaxnmpc import (  # noqa: E402
     closed_loop,  # noqa: E402
+    compiler,
     dynamics,
     kinematics,
     metrics,
@@ -60,7 +61,7 @@ def test_mass_matrix_bias_and_acceleration_equal_dynamics(params):
 
 def test_one_period_under_constant_voltage_equals_discrete_step():
     model, data = mujoco_plant.load(P)
-    step = jax.jit(lambda x, V: dynamics.discrete_step(P, x, V, 0.5, substeps=64))
+    step = compiler.jit(lambda x, V: dynamics.discrete_step(P, x, V, 0.5, substeps=64))
     n = int(round(0.5 / mujoco_plant.TIMESTEP))
     for q, qd, V in zip(*random_states(4, seed=1), strict=True):
         x = np.concatenate([q, 0.1 * qd])
@@ -111,7 +112,7 @@ def rectangle_runs():
     scene = scenarios.rectangle(duration=DURATION)
     key = jax.random.PRNGKey(0)
     n = int(round(float(scene.T) / mujoco_plant.TIMESTEP))
-    ref = jax.jit(lambda s: closed_loop.simulate(s, CONFIG, P, key, predictor_config=PCFG,
+    ref = compiler.jit(lambda s: closed_loop.simulate(s, CONFIG, P, key, predictor_config=PCFG,
                                                  plant_substeps=n))(scene)
     run = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)
     return scene, jax.tree.map(np.asarray, ref), run
@@ -166,7 +167,7 @@ def test_in_float64_the_loop_does_not_amplify_the_plants_difference():
     max tip difference). `-m slow`: two 30-s closed loops, ~90 s."""
     scene = scenarios.rectangle(duration=30.0)
     key = jax.random.PRNGKey(0)
-    ref = jax.tree.map(np.asarray, jax.jit(
+    ref = jax.tree.map(np.asarray, compiler.jit(
         lambda s: closed_loop.simulate(s, CONFIG, P, key))(scene))
     run = mujoco_plant.simulate(scene, CONFIG, P, key)
     assert ref.tip.dtype == np.float64

@@ -1,18 +1,17 @@
 """The NMPC problem (jaxnmpc/nmpc.py): cost (5) computed by hand, the move horizon, and the
 settings' validation."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import nmpc
+from jaxnmpc import compiler, nmpc
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import random_problem as instance
 
 P = ArmParams.paper()
-_predict = jax.jit(nmpc.predict)
-_cost = jax.jit(nmpc.cost)
+_predict = compiler.jit(nmpc.predict)
+_cost = compiler.jit(nmpc.cost)
 
 
 def test_cost_is_eq5():

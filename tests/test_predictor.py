@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import predictor, scenarios
+from jaxnmpc import compiler, predictor, scenarios
 
 T = 0.5
 HORIZON = 5
@@ -27,7 +27,7 @@ def run(cfg, path, key=0):
 
         return jax.lax.scan(body, s, jnp.arange(path.shape[0] - HORIZON))
 
-    return jax.jit(go)(path)
+    return compiler.jit(go)(path)
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +56,9 @@ def test_beats_constant_velocity_on_paper_obstacle(obstacle_path, cfg):
 
 def test_lm_step_never_increases_window_loss(obstacle_path):
     s = predictor.init(CFG, jax.random.PRNGKey(3))
-    update = jax.jit(predictor.update)
-    step = jax.jit(predictor.lm_step)
-    loss = jax.jit(predictor.window_loss)
+    update = compiler.jit(predictor.update)
+    step = compiler.jit(predictor.lm_step)
+    loss = compiler.jit(predictor.window_loss)
     for k in range(30):
         s = update(s, obstacle_path[k])
         if k > 4:
@@ -89,9 +89,9 @@ def flat(weights):
 
 
 # jitted once for every state of the tests below (eagerly, each call dispatches op by op)
-dense = jax.jit(dense_lm_step, static_argnames="return_step")
-lm_step = jax.jit(predictor.lm_step)
-structured_step = jax.jit(lambda s: flat(predictor.lm_increment(s)))
+dense = compiler.jit(dense_lm_step, static_argnames="return_step")
+lm_step = compiler.jit(predictor.lm_step)
+structured_step = compiler.jit(lambda s: flat(predictor.lm_increment(s)))
 
 
 def bookkept(cfg, path, samples, key=2):
@@ -99,9 +99,9 @@ def bookkept(cfg, path, samples, key=2):
     measurement's window bookkeeping alone."""
     s = predictor.init(cfg, jax.random.PRNGKey(key))
     for k in range(samples - 1):
-        s = jax.jit(predictor.update)(s, path[k % path.shape[0]])
+        s = compiler.jit(predictor.update)(s, path[k % path.shape[0]])
     bare = predictor.PredictorConfig(window=cfg.window, iterations=0)
-    s = jax.jit(predictor.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
+    s = compiler.jit(predictor.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
     return s._replace(config=cfg)
 
 
@@ -138,10 +138,10 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
     """`update` runs its iterations on a carry that reuses each trial's forward pass: the result
     must be that of the dense steps run one after another on the updated window."""
     cfg = predictor.PredictorConfig(window=40, iterations=3)
-    bookkeeping = jax.jit(predictor.update)
+    bookkeeping = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(5))
     for k in range(45):
-        got = jax.jit(predictor.update)(s, obstacle_path[k])
+        got = compiler.jit(predictor.update)(s, obstacle_path[k])
         ref = bookkeeping(s._replace(config=predictor.PredictorConfig(window=40, iterations=0)),
                           obstacle_path[k])._replace(config=s.config)
         if int(ref.head) != int(s.head):  # a pair entered the window: the steps ran
@@ -154,7 +154,7 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
 
 @METHODS
 def test_missing_and_non_finite_measurements_are_skipped(obstacle_path, cfg):
-    update = jax.jit(predictor.update)
+    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
@@ -179,7 +179,7 @@ def test_missing_and_non_finite_measurements_are_skipped(obstacle_path, cfg):
 
 @METHODS
 def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
-    update = jax.jit(predictor.update)
+    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
@@ -195,7 +195,7 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
 
 @METHODS
 def test_weights_stay_finite_under_garbage(cfg):
-    update = jax.jit(predictor.update)
+    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     for _ in range(30):
@@ -216,8 +216,8 @@ def test_vmap_equals_loop_and_is_deterministic(obstacle_path, cfg):
         s = jax.lax.fori_loop(0, path.shape[0], lambda k, s: predictor.update(s, path[k]), s)
         return predictor.predict(s, HORIZON)
 
-    batched = jax.jit(jax.vmap(feed))(keys, paths)
-    single = jax.jit(feed)
+    batched = compiler.jit(jax.vmap(feed))(keys, paths)
+    single = compiler.jit(feed)
     for key, path, b in zip(keys, paths, batched, strict=True):
         np.testing.assert_allclose(single(key, path), b, atol=1e-10)
     np.testing.assert_array_equal(single(keys[0], paths[0]), single(keys[0], paths[0]))
@@ -271,7 +271,7 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, metho
         init = predictor.init(SCORED.replace(method=method), jax.random.PRNGKey(0))
         return jax.lax.scan(body, init, path)[1]
 
-    forecasts, error, samples = jax.tree.map(np.asarray, jax.jit(jax.vmap(go))(paths))
+    forecasts, error, samples = jax.tree.map(np.asarray, compiler.jit(jax.vmap(go))(paths))
     assert np.all(np.isfinite(error))
     for b in range(2):
         accepted = np.diff(samples[b], prepend=0) > 0
@@ -339,7 +339,7 @@ def test_rls_step_equals_textbook_update(obstacle_path, variance_cap):
     not excite to the variance cap, and without either, where no variance grows."""
     cfg = RLS if variance_cap else RLS.replace(forgetting=jnp.asarray(1.0),
                                                process_noise=jnp.asarray(0.0))
-    s = jax.jit(jax.lax.fori_loop, static_argnums=(0, 1, 2))(
+    s = compiler.jit(jax.lax.fori_loop, static_argnums=(0, 1, 2))(
         0, 30, lambda k, s: predictor.update(s, obstacle_path[k]), predictor.init(cfg, KEY))
     Pm = np.asarray(s.covariance) / float(cfg.forgetting) + float(cfg.process_noise)
     assert (np.diag(Pm) > float(cfg.prior_variance)).any() == variance_cap
@@ -415,7 +415,7 @@ def test_rls_covariance_stays_definite_and_bounded_over_20000_float32_updates():
         return s, s.covariance
 
     init = predictor.init(RLS, KEY, jnp.float32)
-    s, Ps = jax.jit(lambda s: jax.lax.scan(chunk, s, jnp.arange(0, LONG, 1000)))(init)
+    s, Ps = compiler.jit(lambda s: jax.lax.scan(chunk, s, jnp.arange(0, LONG, 1000)))(init)
     Ps = np.asarray(Ps)
     assert Ps.dtype == np.float32 and np.all(np.isfinite(Ps))
     np.testing.assert_array_equal(Ps, np.swapaxes(Ps, 1, 2))
@@ -437,8 +437,8 @@ def test_forecast_derivative_equals_central_differences(obstacle_path, cfg):
                               predictor.init(cfg, KEY))
         return jnp.sum(predictor.predict(s, HORIZON)[-1])
 
-    g = float(jax.jit(jax.grad(forecast))(1.0))
+    g = float(compiler.jit(jax.grad(forecast))(1.0))
     h = 1e-5  # central differences' truncation (~h^2) and round-off (~1e-10 / h) both < 1e-5
-    fd = (float(jax.jit(forecast)(1.0 + h)) - float(jax.jit(forecast)(1.0 - h))) / (2 * h)
+    fd = (float(compiler.jit(forecast)(1.0 + h)) - float(compiler.jit(forecast)(1.0 - h))) / (2 * h)
     assert np.isfinite(g)
     np.testing.assert_allclose(g, fd, rtol=1e-5)

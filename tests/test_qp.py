@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import scipy.optimize as so
 
-from jaxnmpc import qp
+from jaxnmpc import compiler, qp
 
 N, M = 8, 45  # the NMPC's sizes: 2 moves x 4 voltages, 5 steps x 9 constraints
-solve = jax.jit(lambda *a: qp.solve(*a, iterations=12))
-solve_until_held = jax.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True))
-solve_11 = jax.jit(lambda *a: qp.solve(*a, iterations=11))
+solve = jax.jit(lambda *a: qp.solve(*a, iterations=12))  # also nested in x_of: no top-level options
+solve_until_held = compiler.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True))
+solve_11 = compiler.jit(lambda *a: qp.solve(*a, iterations=11))
 
 
 def problem(rng, feasible):
@@ -68,8 +68,8 @@ def x_of(*args):
 
 
 # reverse mode and the value of ct . x, compiled once for the replayed QP's tests
-_vjp = jax.jit(lambda args, ct: jax.vjp(x_of, *args)[1](ct))
-_value = jax.jit(lambda args, ct: ct @ x_of(*args))
+_vjp = compiler.jit(lambda args, ct: jax.vjp(x_of, *args)[1](ct))
+_value = compiler.jit(lambda args, ct: ct @ x_of(*args))
 
 
 def replayed_qp() -> list:

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import scenarios
+from jaxnmpc import compiler, scenarios
 
 
 def test_paper_motions_are_eqs_9_and_10():
@@ -21,7 +21,7 @@ def test_paper_motions_are_eqs_9_and_10():
 
 def test_rectangle_path_is_a_closed_rectangle_at_constant_speed():
     t = jnp.linspace(0.0, 60.0, 6001)
-    pts = np.asarray(jax.jit(jax.vmap(scenarios.rectangle_path))(t[::10]))
+    pts = np.asarray(compiler.jit(jax.vmap(scenarios.rectangle_path))(t[::10]))
     np.testing.assert_allclose(pts[0], np.asarray(scenarios.rectangle_path(60.0)), atol=1e-9)
     speed = np.linalg.norm(np.diff(pts, axis=0), axis=1) / float(t[10] - t[0])
     perimeter = 2 * (scenarios.RECT_WIDTH + scenarios.RECT_HEIGHT)

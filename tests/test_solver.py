@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from helpers import P, compiled_programs, gradient_check, jacobian_and_value, stack
 
-from jaxnmpc import geometry, nmpc, solver
+from jaxnmpc import compiler, geometry, nmpc, solver
 from jaxnmpc.bench import slsqp
 from jaxnmpc.scenarios import random_problem as instance  # shared with the benchmark
 
 TIGHT = dict(qd_min=(-0.05, -0.05, -0.3, -0.3), qd_max=(0.05, 0.05, 0.3, 0.3))
 
 # jitted once: called eagerly, every solve would compile its SQP loop again (~10 s each)
-_jit_solve = jax.jit(solver.solve)
+_jit_solve = compiler.jit(solver.solve)
 
 
 def _solve(config, params, x0, desired, obstacles, warm=None):
@@ -24,7 +24,7 @@ def _solve(config, params, x0, desired, obstacles, warm=None):
     return _jit_solve(config, params, x0, desired, obstacles, warm)
 
 
-_predict = jax.jit(nmpc.predict)
+_predict = compiler.jit(nmpc.predict)
 
 
 FNS = slsqp.functions(P)  # compiled once for every instance: the data are arguments
@@ -48,7 +48,7 @@ N_TEST = 8  # instances per batch: one compiled batched solve serves every test
 
 @pytest.fixture(scope="module")
 def batched_solve():
-    return jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
+    return compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, controller, dynamics, scenarios
+from jaxnmpc import closed_loop, compiler, controller, dynamics, scenarios
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import Problems, f32
 from jaxnmpc.geometry import clearance
@@ -24,7 +24,7 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
     """The jitted pieces around the solve: perceive and pose the problem; move the plant."""
     world = controller.World.from_scenario(scene)
 
-    @jax.jit
+    @compiler.jit
     def pose(ctl: controller.ControllerState, x, key, k):
         key, k_meas = jax.random.split(key)
         z = closed_loop.measure(k_meas, scene, k, closed_loop.MeasurementNoise())
@@ -35,7 +35,7 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
         dp = jnp.linalg.norm(forward_kinematics(params, q) - scene.desired[k])
         return ctl, key, path, obstacles, dp, clearance(params, q, scene.obstacles(k))
 
-    @jax.jit
+    @compiler.jit
     def move(x, V):
         return dynamics.discrete_step(params, x, V, scene.T, closed_loop.PLANT_SUBSTEPS)
 

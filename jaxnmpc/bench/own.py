@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import nmpc, solver
+from jaxnmpc import compiler, nmpc, solver
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import Problems, f32
 from jaxnmpc.bench.timing import executable, timed
@@ -19,7 +19,7 @@ def make(config: nmpc.NMPCConfig, problems: Problems, rti: bool = False, log=pri
     params = f32(ArmParams.paper())
     cfg = config.replace(iterations=1) if rti else config
     cold = solver.initial_guess(cfg, jnp.float32)
-    compile_s, exe = executable(jax.jit(solver.solve), cfg, params, *problems.at(0), cold)
+    compile_s, exe = executable(compiler.jit(solver.solve), cfg, params, *problems.at(0), cold)
 
     def solve(problems, i, state):
         result = exe(cfg, params, *problems.at(i), cold if state is None else state)
@@ -36,7 +36,7 @@ def amortised(config: nmpc.NMPCConfig, problems: Problems, batches, log=print) -
     """{B: {"compile_s", "per_solve_s"}}: the vmapped solve on the problems tiled to B, cold
     starts (the batch packs the instances still running: `solver._converge_batched`)."""
     params = f32(ArmParams.paper())
-    batched = jax.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
+    batched = compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))
     out = {}
     for B in batches:
         if B == 1:

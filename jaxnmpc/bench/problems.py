@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, geometry, nmpc, scenarios
+from jaxnmpc import closed_loop, compiler, geometry, nmpc, scenarios
 from jaxnmpc.bench.timing import timed
 from jaxnmpc.params import ArmParams
 
@@ -72,7 +72,7 @@ def harvest(n: int, config: nmpc.NMPCConfig, log=print) -> tuple[Problems, dict]
     and that run's timing {"compile_s", "step_s"}, float32."""
     scene = f32(scenarios.rectangle(duration=n * float(config.T)))
     params = f32(ArmParams.paper())
-    compile_s, run_s, trace = timed(jax.jit(closed_loop.simulate), scene, config, params,
+    compile_s, run_s, trace = timed(compiler.jit(closed_loop.simulate), scene, config, params,
                                     jax.random.PRNGKey(0))
     log(f"[bench] closed-loop run for the problems: compiled in {compile_s:.1f} s, "
         f"{1e3 * run_s / n:.1f} ms per step")
@@ -102,7 +102,7 @@ def referee(config: nmpc.NMPCConfig):
     params = f64(ArmParams.paper())
     cfg = f64(config)
 
-    @jax.jit
+    @compiler.jit
     def judge(U, x0, desired, obstacles):
         pred = nmpc.predict(cfg, params, U, x0, desired, obstacles)
         return (nmpc.prediction_cost(cfg, pred, U),

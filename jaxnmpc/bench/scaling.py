@@ -11,7 +11,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc import predictor, scenarios, solver
+from jaxnmpc import compiler, predictor, scenarios, solver
 from jaxnmpc.bench.problems import f32
 from jaxnmpc.bench.timing import executable, timed
 from jaxnmpc.geometry import Obstacles
@@ -62,7 +62,7 @@ def predictor_scaling(windows, iterations, log=print) -> list[dict]:
     """One predictor update against the window N and LM iterations per sample, the window full."""
     t = scenarios.sample_times(420, SAMPLING_PERIOD)
     path = jax.vmap(scenarios.paper_obstacle)(t).astype(jnp.float32)
-    update = jax.jit(predictor.update)
+    update = compiler.jit(predictor.update)
     rows = []
     for N in windows:
         for it in iterations:
@@ -81,7 +81,7 @@ def predictor_scaling(windows, iterations, log=print) -> list[dict]:
 def growth(pairs, log=print) -> list[dict]:
     """B = 1 solve time against N_p and N_c at the rectangle's start."""
     params = f32(ArmParams.paper())
-    solve = jax.jit(solver.solve)
+    solve = compiler.jit(solver.solve)
     rows = []
     for Np, Nc in pairs:
         config = f32(NMPCConfig.paper(Np=Np, Nc=Nc))

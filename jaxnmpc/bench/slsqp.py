@@ -9,7 +9,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from jaxnmpc import nmpc
+from jaxnmpc import compiler, nmpc
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import f64
 from jaxnmpc.params import ArmParams
@@ -35,7 +35,7 @@ def functions(params: ArmParams) -> Functions:
         pred = nmpc.predict(config, params, U, x0, d, o)
         return nmpc.prediction_cost(config, pred, U), -nmpc.constraints(config, pred).reshape(-1)
 
-    return Functions(jax.jit(values), jax.jit(jax.jacfwd(values, argnums=1)))
+    return Functions(compiler.jit(values), compiler.jit(jax.jacfwd(values, argnums=1)))
 
 
 def box(config: nmpc.NMPCConfig) -> tuple[np.ndarray, np.ndarray]:
