@@ -89,22 +89,34 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
     assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
 
 
-def test_unrolled_derivatives_run_without_the_persistent_cache(monkeypatch, capsys):
+def test_unrolled_derivatives_keep_the_cache_only_with_the_librarys_compile_options(
+        monkeypatch, capsys):
     """Loading the unrolled gradient's executable from the persistent cache segfaults this
-    jaxlib (docs/cache.md): such a run has the cache off, an implicit one keeps it."""
+    jaxlib when XLA's default CPU emitters built it, not when the library's options did
+    (docs/cache.md): without the options such a run has the cache off; an implicit one keeps
+    it either way."""
     import jax
 
-    from jaxnmpc import cache
+    from jaxnmpc import cache, compiler
 
     seen = []
     monkeypatch.setattr(cli.commands, "cmd_sensitivity",
                         lambda args: seen.append(jax.config.jax_compilation_cache_dir))
+    on = str(cache.default_dir())
     try:
+        monkeypatch.setenv(compiler.ENV, "1")  # XLA's defaults
+        compiler._accepted.cache_clear()
         assert cli.main(["sensitivity"]) == 0
         assert "[cache] off" in capsys.readouterr().out
         assert cli.main(["sensitivity", "--differentiation", "implicit"]) == 0
-        assert seen == [None, str(cache.default_dir())]
+        monkeypatch.delenv(compiler.ENV)
+        compiler._accepted.cache_clear()
+        with_options = bool(compiler.options())
+        assert cli.main(["sensitivity"]) == 0
+        assert ("[cache] off" in capsys.readouterr().out) is not with_options
+        assert seen == [None, on, on if with_options else None]
     finally:
+        compiler._accepted.cache_clear()
         cache.enable_compilation_cache()  # the session's, as before
 
 

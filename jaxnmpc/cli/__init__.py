@@ -218,15 +218,8 @@ def main(argv=None) -> int:
         return 2
     if args.no_cache:
         cache.disable_compilation_cache()
-    elif getattr(args, "differentiation", None) == "unrolled":
-        # loading the unrolled closed-loop gradient's executable back from the persistent
-        # cache crashes this jaxlib's CPU backend (a segfault; compiling and writing it does
-        # not): such a run compiles anew (docs/cache.md)
-        cache.disable_compilation_cache()
-        commands.log("[cache] off for this run: the unrolled gradient is not loaded from the "
-                     "cache (docs/cache.md)")
     else:
-        _enable_cache()
+        _enable_cache()  # an unrolled derivative's run may turn it off (`commands.run`)
     if getattr(args, "distributed", False):
         from jaxnmpc import distributed
 

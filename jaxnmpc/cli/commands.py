@@ -26,6 +26,7 @@ def run(args):
     piecewise at the scale of a finite-difference step, docs/sensitivity.md; float32, the
     library's default, for the others). The setting is the process's and is put back after, so
     a command called in-process leaves its caller's as it was."""
+    _cache_for_unrolled(args)
     if not hasattr(args, "precision"):
         return args.func(args)
     import jax
@@ -36,6 +37,22 @@ def run(args):
         return args.func(args)
     finally:
         jax.config.update("jax_enable_x64", before)
+
+
+def _cache_for_unrolled(args) -> None:
+    """Loading an unrolled closed-loop gradient's executable back from the persistent cache
+    crashes this jaxlib (a segfault) when XLA's default CPU emitters built it, and loads fine
+    when the library's compile options did (docs/cache.md): without them (`jaxnmpc.compiler`,
+    `JAXNMPC_XLA_DEFAULTS`), such a run compiles anew. Decided here, after a multi-process
+    run has initialised the backend that `compiler.options()` asks."""
+    if getattr(args, "differentiation", None) != "unrolled" or args.no_cache:
+        return
+    from jaxnmpc import cache, compiler
+
+    if not compiler.options():
+        cache.disable_compilation_cache()
+        log("[cache] off for this run: without the library's compile options the unrolled "
+            "gradient is not loaded from the cache (docs/cache.md)")
 
 
 def cmd_paper(args):
