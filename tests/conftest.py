@@ -20,8 +20,9 @@ def paper_params():
 SHARES_WITH = {"test_tune.py": "test_sensitivity.py", "test_sweep.py": "test_closed_loop.py"}
 
 
-# The longest groups start first, so that no worker is left with one at the end (measured:
-# the sensitivity group alone runs ~5 of the suite's ~10 minutes on a worker).
+# The longest groups start first, so that no worker is left with one at the end (measured in
+# one run of the suite: the sensitivity fixture's compile took 119 s of a loaded worker, the
+# heaviest single piece; the group with the tuner's runs 87 s alone).
 LONGEST_FIRST = ("test_sensitivity.py", "test_tune.py", "test_solver.py", "test_closed_loop.py",
                  "test_sweep.py", "test_mujoco_plant.py", "test_solver_unrolled.py",
                  "test_oracle.py")
