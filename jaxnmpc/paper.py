@@ -370,8 +370,8 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
            "turn_at": TURN_AT, "dropout_fraction": DROPOUT_FRACTION, "gap": list(GAP)}
     for name, fields in METHODS.items():
         cfg = predictor.PredictorConfig(**fields)
-        run = compiler.jit(jax.vmap(jax.vmap(functools.partial(_lead_errors, cfg, horizon=horizon),
-                                        (None, None, 0)), (0, 0, None)))
+        lead_errors = functools.partial(_lead_errors, cfg, horizon=horizon)
+        run = compiler.jit(jax.vmap(jax.vmap(lead_errors, (None, None, 0)), (0, 0, None)))
         row = {}
         for motion, p in paths.items():
             p = jnp.asarray(p, jnp.float32)

@@ -221,7 +221,8 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
     """
     rng = np.random.default_rng(seed)
     params = ArmParams.paper()
-    fk, clear = compiler.jit(forward_kinematics), compiler.jit(clearance)  # eager: op by op
+    # jitted: eagerly, each call would dispatch op by op
+    fk, clear = compiler.jit(forward_kinematics), compiler.jit(clearance)
     steps = int(round(duration / T))
     t = np.arange(steps + 1 + LOOKAHEAD) * T
     up = np.array([0.0, 0.0, 1.0])
