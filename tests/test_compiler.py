@@ -31,6 +31,9 @@ def test_the_cpu_options_where_this_jaxlib_accepts_them(fresh):
     fresh.delenv("XLA_FLAGS", raising=False)
     expected = compiler.CPU_OPTIONS if _accepts(compiler.CPU_OPTIONS) else {}
     assert jax.default_backend() == "cpu"
+    first = compiler.options()
+    assert first == expected
+    first["xla_cpu_use_fusion_emitters"] = True  # a copy: the next caller's are unchanged
     assert compiler.options() == expected
 
 
@@ -46,14 +49,6 @@ def test_the_user_can_keep_xlas_defaults(fresh, env):
     for name, value in env.items():
         fresh.setenv(name, value)
     assert compiler.options() == {}
-
-
-def test_options_are_a_copy(fresh):
-    fresh.delenv(compiler.ENV, raising=False)
-    fresh.delenv("XLA_FLAGS", raising=False)
-    first = compiler.options()
-    first["xla_cpu_use_fusion_emitters"] = True
-    assert compiler.options() == (compiler.CPU_OPTIONS if _accepts(compiler.CPU_OPTIONS) else {})
 
 
 def test_the_options_change_the_machine_code_not_the_arithmetic():
