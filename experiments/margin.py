@@ -61,7 +61,7 @@ def paper_scenes(log):
         scene = f32(scene)
         t0 = time.perf_counter()
         run = compiler.jit(closed_loop.simulate).lower(scene, base, params, key,
-                                                  measurement=meas).compile()
+                                                       measurement=meas).compile()
         log(f"[{name}] compiled in {time.perf_counter() - t0:.0f} s")
         out[name], curves[name] = {}, {}
         for label, on in RUNS.items():

@@ -256,7 +256,7 @@ def test_gradients_finite_at_degenerate_point_cases(case):
 def test_gradients_finite_segment_inside_box_and_sphere_on_axis(paper_params):
     box = geometry.Box(jnp.zeros(3), jnp.array([0.5, 0.5, 0.5]))
     inside = compiler.jit(jax.grad(lambda a, b: geometry.capsule_box_distance(a, b, 0.03, box),
-                              argnums=(0, 1)))(
+                                   argnums=(0, 1)))(
         jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]))
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in inside)
     inner = seg_box(jnp.array([-0.1, 0.0, 0.0]), jnp.array([0.1, 0.0, 0.0]), box)

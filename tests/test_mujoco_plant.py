@@ -113,7 +113,7 @@ def rectangle_runs():
     key = jax.random.PRNGKey(0)
     n = int(round(float(scene.T) / mujoco_plant.TIMESTEP))
     ref = compiler.jit(lambda s: closed_loop.simulate(s, CONFIG, P, key, predictor_config=PCFG,
-                                                 plant_substeps=n))(scene)
+                                                      plant_substeps=n))(scene)
     run = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)
     return scene, jax.tree.map(np.asarray, ref), run
 

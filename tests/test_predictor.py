@@ -56,14 +56,12 @@ def test_beats_constant_velocity_on_paper_obstacle(obstacle_path, cfg):
 
 def test_lm_step_never_increases_window_loss(obstacle_path):
     s = predictor.init(CFG, jax.random.PRNGKey(3))
-    update = compiler.jit(predictor.update)
-    step = compiler.jit(predictor.lm_step)
     loss = compiler.jit(predictor.window_loss)
     for k in range(30):
         s = update(s, obstacle_path[k])
         if k > 4:
             before = float(loss(s.weights, s))
-            after = float(loss(step(s).weights, s))
+            after = float(loss(lm_step(s).weights, s))
             assert after <= before
 
 
@@ -89,6 +87,7 @@ def flat(weights):
 
 
 # jitted once for every state of the tests below (eagerly, each call dispatches op by op)
+update = compiler.jit(predictor.update)
 dense = compiler.jit(dense_lm_step, static_argnames="return_step")
 lm_step = compiler.jit(predictor.lm_step)
 structured_step = compiler.jit(lambda s: flat(predictor.lm_increment(s)))
@@ -99,9 +98,9 @@ def bookkept(cfg, path, samples, key=2):
     measurement's window bookkeeping alone."""
     s = predictor.init(cfg, jax.random.PRNGKey(key))
     for k in range(samples - 1):
-        s = compiler.jit(predictor.update)(s, path[k % path.shape[0]])
+        s = update(s, path[k % path.shape[0]])
     bare = predictor.PredictorConfig(window=cfg.window, iterations=0)
-    s = compiler.jit(predictor.update)(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
+    s = update(s._replace(config=bare), path[(samples - 1) % path.shape[0]])
     return s._replace(config=cfg)
 
 
@@ -138,12 +137,11 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
     """`update` runs its iterations on a carry that reuses each trial's forward pass: the result
     must be that of the dense steps run one after another on the updated window."""
     cfg = predictor.PredictorConfig(window=40, iterations=3)
-    bookkeeping = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(5))
     for k in range(45):
-        got = compiler.jit(predictor.update)(s, obstacle_path[k])
-        ref = bookkeeping(s._replace(config=predictor.PredictorConfig(window=40, iterations=0)),
-                          obstacle_path[k])._replace(config=s.config)
+        got = update(s, obstacle_path[k])
+        ref = update(s._replace(config=predictor.PredictorConfig(window=40, iterations=0)),
+                     obstacle_path[k])._replace(config=s.config)
         if int(ref.head) != int(s.head):  # a pair entered the window: the steps ran
             for _ in range(cfg.iterations):
                 ref = dense(ref)
@@ -154,7 +152,6 @@ def test_update_equals_bookkeeping_then_dense_steps(obstacle_path):
 
 @METHODS
 def test_missing_and_non_finite_measurements_are_skipped(obstacle_path, cfg):
-    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
@@ -179,7 +176,6 @@ def test_missing_and_non_finite_measurements_are_skipped(obstacle_path, cfg):
 
 @METHODS
 def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
-    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     for k in range(20):
         s = update(s, obstacle_path[k])
@@ -195,7 +191,6 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
 
 @METHODS
 def test_weights_stay_finite_under_garbage(cfg):
-    update = compiler.jit(predictor.update)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     for _ in range(30):
@@ -439,6 +434,7 @@ def test_forecast_derivative_equals_central_differences(obstacle_path, cfg):
 
     g = float(compiler.jit(jax.grad(forecast))(1.0))
     h = 1e-5  # central differences' truncation (~h^2) and round-off (~1e-10 / h) both < 1e-5
-    fd = (float(compiler.jit(forecast)(1.0 + h)) - float(compiler.jit(forecast)(1.0 - h))) / (2 * h)
+    value = compiler.jit(forecast)
+    fd = (float(value(1.0 + h)) - float(value(1.0 - h))) / (2 * h)
     assert np.isfinite(g)
     np.testing.assert_allclose(g, fd, rtol=1e-5)
