@@ -22,7 +22,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxnmpc import compiler
+from jaxnmpc import cache
 
 _EXECUTABLES: dict = {}  # one compiled program per (function, shapes, devices)
 
@@ -145,7 +145,7 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
             # shard_map: each device maps its own rows, and no collective is ever inserted
             local = jax.shard_map(_local_map(fn, mesh), mesh=mesh,
                                   in_specs=(P(), P("batch")), out_specs=P("batch"), check_vma=False)
-            _EXECUTABLES[key] = compiler.jit(local).lower(shared, part).compile()
+            _EXECUTABLES[key] = cache.lower(local, (shared, part), origin=fn).compile()
             compile_s += time.perf_counter() - t0
         if start == 0 and jax.process_count() > 1:
             # the processes compile apart, one sooner than another (or loads from the cache):

@@ -10,22 +10,37 @@ The CLI turns it on unless given `--no-cache`; a library user opts in with one c
 `watch()` tells a compile from a load: it counts JAX's own cache events
 (`/jax/compilation_cache/cache_hits`, `.../cache_misses`, the latter recorded for each entry
 written) over a block of code.
+
+The compilation cache saves XLA's work, not the tracing that comes before it (about 40 s for a
+closed-loop gradient). `lower(fn, *args)` keeps that too: the lowered program of a jaxnmpc
+function, exported (`jax.export`) into the same directory, keyed by the library's source, the
+JAX version, the arguments' structure, shapes and dtypes, and loaded instead of traced by a
+later process.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import os
+import pickle
 import tempfile
 import threading
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 from jax._src import monitoring
 
+from jaxnmpc import compiler
+
 ENV = "JAXNMPC_CACHE_DIR"
+LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
+LOWERED = "lowered"  # the subdirectory of the cache directory that holds exported programs
 # Programs compiling faster than this are not written: the closed loop, the solver and the
 # sensitivities take seconds, while the many one-op programs of eager code take milliseconds
 # and would only fill the directory.
@@ -182,3 +197,154 @@ def watch():
         yield w
     finally:
         w.stop()
+
+
+# --- lowered programs, kept on disk --------------------------------------------------------------
+
+@functools.cache
+def _source_digest() -> str:
+    """A digest of every Python file of this package and of the JAX version: a lowered program
+    is reused only by the code that traced it."""
+    import jaxlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256(f"{jax.__version__} {jaxlib.__version__}".encode())
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _lowered_dir() -> Path | None:
+    """Where lowered programs are kept, or None where they are not: the compilation cache off,
+    `JAXNMPC_LOWERED_CACHE=0`, or more than one process or device (an exported program is
+    tied to its device count, and a sharded call is left to jit)."""
+    root = jax.config.jax_compilation_cache_dir
+    if (not root or os.environ.get(LOWERED_ENV, "") == "0" or jax.process_count() > 1
+            or jax.device_count() > 1):
+        return None
+    return Path(root) / LOWERED
+
+
+def _origin_name(fn) -> str | None:
+    """The name that keys fn's programs: `module.qualname` of a module-level function of this
+    package, or of a `functools.partial` of one whose bound arguments are such functions or
+    plain constants; None for anything else (a closure or a lambda holds what no name shows)."""
+    if isinstance(fn, functools.partial):
+        bound = [*fn.args, *fn.keywords.values()]
+        names = [_origin_name(fn.func), *(
+            _origin_name(a) if callable(a) else repr(a) if isinstance(
+                a, str | int | float | bool | type(None)) else None for a in bound)]
+        return None if None in names else f"{names[0]}{names[1:]}{sorted(fn.keywords)}"
+    module, name = getattr(fn, "__module__", None) or "", getattr(fn, "__qualname__", "<>")
+    if (not module.startswith(__package__ + ".") or "<" in name
+            or getattr(fn, "__closure__", None)):
+        return None
+    return f"{module}.{name}"
+
+
+def _lowered_key(name: str, tree, leaves) -> str:
+    avals = [jax.typeof(x) for x in leaves]
+    parts = [_source_digest(), name, str(tree),
+             *(f"{a.dtype}{a.shape}{'w' if a.weak_type else ''}" for a in avals),
+             jax.default_backend(), str(jax.config.jax_enable_x64),
+             str(jax.config.jax_default_matmul_precision), repr(sorted(compiler.options().items()))]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+class Lowered(NamedTuple):
+    """A program ready for XLA: `compile()` gives the executable, called as fn is (the same
+    arguments' structure). loaded: its lowering came from the disk, nothing was traced."""
+    flat: jax.stages.Lowered  # of the flattened arguments
+    in_tree: jax.tree_util.PyTreeDef
+    out_tree: jax.tree_util.PyTreeDef
+    loaded: bool
+
+    def compile(self) -> Callable:
+        exe, in_tree, out_tree = self.flat.compile(), self.in_tree, self.out_tree
+
+        def run(*args, **kwargs):
+            leaves, tree = jax.tree.flatten((args, kwargs))
+            if tree != in_tree:
+                raise TypeError(f"arguments: expected the structure {in_tree}, got {tree}")
+            return jax.tree.unflatten(out_tree, exe(*leaves))
+
+        return run
+
+
+def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
+          origin: Callable | None = None):
+    """`compiler.jit(fn).lower(*args, **kwargs)`, its lowering kept in the compilation cache's
+    directory for later processes (every argument a traced array or a pytree of them).
+
+    origin: the function of this package that `fn` is made of, which keys the entry with the
+    package's source (default: fn itself): a module-level function, or a `functools.partial`
+    of one (`_origin_name`). For anything else, or where `_lowered_dir()` is None, this is the
+    plain lowering. A later process with the same source, JAX version, arguments' structure,
+    shapes and dtypes loads the program (milliseconds) instead of tracing it, and JAX's cache
+    then loads its executable. An entry that cannot be read, written or exported gives one
+    `CacheWarning`, and the program is traced as usual.
+
+    Returns:
+      A `jax.stages.Lowered`, or a `Lowered` (`.loaded`: read from the disk); each has
+      `compile()`, whose executable is called as fn is.
+    """
+    kwargs = kwargs or {}
+    root = _lowered_dir()
+    name = _origin_name(fn if origin is None else origin)
+    if root is None or name is None:
+        return compiler.jit(fn).lower(*args, **kwargs)
+    leaves, in_tree = jax.tree.flatten((args, kwargs))
+    path = root / f"{_lowered_key(name, in_tree, leaves)}.pkl"
+    entry = _read(path) if path.exists() else None
+    loaded = entry is not None
+    if entry is None:
+        try:
+            # the process that writes an entry compiles what later ones read: one executable
+            entry = _read(_export(fn, in_tree, leaves, path))
+        except Exception as e:  # the plain lowering raises fn's own errors, if any
+            plain = compiler.jit(fn).lower(*args, **kwargs)
+            warnings.warn(f"{path.name}: not exported ({e}); traced in every process",
+                          CacheWarning, stacklevel=2)
+            return plain
+    exported, out_tree = entry
+    return Lowered(compiler.jit(exported.call).lower(*leaves), in_tree, out_tree, loaded)
+
+
+def _read(source: Path | dict) -> tuple | None:
+    """(the deserialised `jax.export.Exported`, its output's pytree structure) of an entry
+    on the disk (None, with a warning, where it is damaged) or just written."""
+    try:
+        entry = pickle.loads(source.read_bytes()) if isinstance(source, Path) else source
+        return jax.export.deserialize(entry["program"]), entry["out_tree"]
+    except Exception as e:  # a damaged entry: traced again, and rewritten
+        if not isinstance(source, Path):
+            raise
+        warnings.warn(f"lowered program {source} is unreadable ({e}); tracing it again",
+                      CacheWarning, stacklevel=3)
+        return None
+
+
+def _export(fn, in_tree, leaves, path: Path) -> dict:
+    """Trace and export fn of the flattened arguments, and write the entry (atomically, for
+    processes reading beside this one). Raises what tracing or exporting raises."""
+    out_trees = []
+
+    def flat(*xs):
+        a, k = jax.tree.unflatten(in_tree, xs)
+        out, tree = jax.tree.flatten(fn(*a, **k))
+        out_trees.append(tree)
+        return out
+
+    program = jax.export.export(jax.jit(flat))(*leaves).serialize()
+    entry = {"out_tree": out_trees[0], "program": program}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".partial-")
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(entry, f)
+        os.replace(tmp, path)
+    except OSError as e:
+        warnings.warn(f"lowered program {path} could not be written ({e.strerror or e})",
+                      CacheWarning, stacklevel=3)
+    return entry

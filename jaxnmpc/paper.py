@@ -63,11 +63,12 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
         return _CLOSED_LOOPS[signature], 0.0, 0.0, False
     progress(f"[{name}] compiling the closed loop ({steps}, Np={config.Np}, Nc={config.Nc}) ...")
     t0 = time.perf_counter()
-    lowered = compiler.jit(fn).lower(*args, **kwargs)
+    lowered = cache.lower(fn, args, kwargs)
     trace_s = time.perf_counter() - t0
     with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
         run = _CLOSED_LOOPS[signature] = lowered.compile()
-    progress(f"[{name}] traced in {trace_s:.1f} s, {w.describe()}; running ...")
+    traced = "lowering loaded" if getattr(lowered, "loaded", False) else "traced"
+    progress(f"[{name}] {traced} in {trace_s:.1f} s, {w.describe()}; running ...")
     return run, trace_s, trace_s + w.seconds, w.loaded
 
 

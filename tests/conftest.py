@@ -49,6 +49,9 @@ def compilation_cache_dir(tmp_path_factory):
     path = root / "compilation-cache"
     mp = pytest.MonkeyPatch()
     mp.setenv(cache.ENV, str(path))
+    # no lowered programs kept (cache.lower): some tests replace the solve by a stand-in, which
+    # the package's source cannot key; tests/test_cache.py turns them on for its own
+    mp.setenv(cache.LOWERED_ENV, "0")
     cache.enable_compilation_cache(path)
     yield path
     mp.undo()

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 from jaxnmpc import cache, cli
@@ -115,3 +116,120 @@ def test_watch_tells_a_compile_from_a_reuse():
         f(jax.numpy.ones(3)).block_until_ready()
     assert first.compilations >= 1 and again.compilations == 0
     assert again.describe() == "already compiled in this process"
+
+
+# --- lowered programs (cache.lower) ---------------------------------------------------------
+
+LOWERED_PROGRAM = """
+import json
+import jax, jax.numpy as jnp
+import jaxnmpc
+from jaxnmpc import cache, kinematics
+from jaxnmpc.params import ArmParams
+
+jaxnmpc.enable_compilation_cache()
+lowered = cache.lower(kinematics.jacobian, (ArmParams.paper(), jnp.asarray([0.1, 0.4, -0.3, 0.2])))
+J = lowered.compile()(ArmParams.paper(), jnp.asarray([0.1, 0.4, -0.3, 0.2]))
+print(json.dumps({"loaded": lowered.loaded, "J": J.tolist()}))
+"""
+
+
+def test_a_second_process_loads_the_lowered_program_and_computes_the_same(tmp_path):
+    env = {**os.environ, "JAXNMPC_CACHE_DIR": str(tmp_path / "cache"),
+           cache.LOWERED_ENV: "1",
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    runs = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", LOWERED_PROGRAM], capture_output=True,
+                           text=True, env=env, timeout=300, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert [run["loaded"] for run in runs] == [False, True]
+    assert runs[0]["J"] == runs[1]["J"]  # bit for bit: one program
+    assert len(list((tmp_path / "cache" / cache.LOWERED).glob("*.pkl"))) == 1
+
+
+@pytest.fixture
+def lowered_on(tmp_path, monkeypatch):
+    """The compilation cache in a directory of this test, with lowered programs kept."""
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv(cache.LOWERED_ENV, "1")
+    cache.enable_compilation_cache(tmp_path / "cache")
+    yield tmp_path / "cache" / cache.LOWERED
+    cache.enable_compilation_cache(before)
+
+
+def _jacobian_lowered(dtype="float64"):
+    from jaxnmpc import kinematics
+    from jaxnmpc.params import ArmParams
+
+    P = jax.tree.map(lambda x: x.astype(dtype), ArmParams.paper())
+    q = jax.numpy.asarray([0.1, 0.4, -0.3, 0.2], dtype)
+    return cache.lower(kinematics.jacobian, (P, q)), q
+
+
+def test_a_lowered_program_is_not_reused_by_other_source_or_shapes(lowered_on, monkeypatch):
+    first, q = _jacobian_lowered()
+    again, _ = _jacobian_lowered()
+    assert (first.loaded, again.loaded) == (False, True)
+    monkeypatch.setattr(cache, "_source_digest", lambda: "edited")  # the package changed
+    assert not _jacobian_lowered()[0].loaded
+    assert not _jacobian_lowered("float32")[0].loaded  # other dtypes: another program
+    assert len(list(lowered_on.glob("*.pkl"))) == 3
+
+
+def test_a_damaged_entry_warns_and_is_traced_again(lowered_on):
+    first, q = _jacobian_lowered()
+    (entry,) = lowered_on.glob("*.pkl")
+    entry.write_bytes(b"not a program")
+    with pytest.warns(cache.CacheWarning, match="unreadable"):
+        again, _ = _jacobian_lowered()
+    assert not again.loaded
+    from jaxnmpc.params import ArmParams
+
+    P = ArmParams.paper()
+    assert jax.numpy.array_equal(again.compile()(P, q), first.compile()(P, q))
+    assert _jacobian_lowered()[0].loaded  # rewritten whole
+
+
+def test_a_function_that_fails_raises_its_own_error(lowered_on):
+    from jaxnmpc import kinematics
+    from jaxnmpc.params import ArmParams
+
+    with pytest.raises(jax.dtypes.TypePromotionError):  # float32 q, float64 params
+        cache.lower(kinematics.jacobian, (ArmParams.paper(), jax.numpy.zeros(4, "float32")))
+    assert not lowered_on.exists() or not list(lowered_on.glob("*.pkl"))
+
+
+def test_a_program_that_cannot_be_exported_warns_and_is_lowered_as_jit_lowers_it(
+        lowered_on, monkeypatch):
+    def refuse(fn):
+        raise ValueError("Cannot serialize code with custom calls")  # as jax.export says it
+
+    monkeypatch.setattr(jax.export, "export", refuse)
+    with pytest.warns(cache.CacheWarning, match="not exported"):
+        plain, q = _jacobian_lowered()
+    assert isinstance(plain, jax.stages.Lowered)
+    from jaxnmpc import compiler, kinematics
+    from jaxnmpc.params import ArmParams
+
+    P = ArmParams.paper()  # the same program as jit's: the same bits
+    np.testing.assert_array_equal(plain.compile()(P, q), compiler.jit(kinematics.jacobian)(P, q))
+
+
+def test_functions_from_elsewhere_and_the_switch_are_traced(lowered_on, monkeypatch):
+    """Only this package's module-level functions (and partials of them) key an entry by its
+    source: anything else is lowered as jit lowers it; `JAXNMPC_LOWERED_CACHE=0` (the test
+    suite's setting, where solves are replaced by stand-ins) turns the whole store off."""
+    import functools
+
+    from jaxnmpc import kinematics, sensitivity
+
+    assert cache._origin_name(kinematics.jacobian) == "jaxnmpc.kinematics.jacobian"
+    assert cache._origin_name(sensitivity.VALUE["tracking"]) is not None
+    assert cache._origin_name(functools.partial(kinematics.jacobian, jax.numpy.ones(3))) is None
+    plain = cache.lower(lambda x: x * 2.0, (jax.numpy.ones(3),))
+    assert isinstance(plain, jax.stages.Lowered)
+    monkeypatch.setenv(cache.LOWERED_ENV, "0")
+    assert isinstance(_jacobian_lowered()[0], jax.stages.Lowered)
+    assert not lowered_on.exists()

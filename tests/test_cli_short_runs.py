@@ -143,7 +143,9 @@ def test_sweep_flags_property(quick_solver, tmp_path_factory, Q, R, duration):
 
 def test_paper_runs_the_paper_preset(quick_solver, tmp_path, capsys):
     """`jaxnmpc paper` runs NMPCConfig.paper() and records its settings; its two scenes, of
-    both modes and different lengths, share one compiled closed loop."""
+    both modes and different lengths, share one compiled closed loop. (~40 s under load: the
+    padded float32 loop, the predictor study's programs and the figures and animations, the
+    main command as a user runs it.)"""
     run_cli(["paper", "--duration-rectangle", "1.0", "--duration-target", "0.5",
              "--predictor-steps", "1"], tmp_path)
     printed = capsys.readouterr().out

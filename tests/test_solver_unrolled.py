@@ -11,6 +11,8 @@ from jaxnmpc.scenarios import random_problem as instance
 
 
 def test_unrolled_gradient_matches_finite_differences():
+    """(~30 s under load: reverse mode through three SQP iterations and their QPs, the one check
+    of a solve's unrolled derivative against central differences.)"""
     config = nmpc.NMPCConfig.soft_only(iterations=3, qp_iterations=8,
                                        differentiation="unrolled")
     x0, d, _ = instance(4)
