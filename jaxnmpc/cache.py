@@ -41,6 +41,8 @@ from jaxnmpc import compiler
 ENV = "JAXNMPC_CACHE_DIR"
 LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
 LOWERED = "lowered"  # the subdirectory of the cache directory that holds exported programs
+# JAX settings that change what tracing produces (dtypes, precision, promotion): in the key
+TRACE_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
 # Programs compiling faster than this are not written: the closed loop, the solver and the
 # sensitivities take seconds, while the many one-op programs of eager code take milliseconds
 # and would only fill the directory.
@@ -247,8 +249,8 @@ def _lowered_key(name: str, tree, leaves) -> str:
     avals = [jax.typeof(x) for x in leaves]
     parts = [_source_digest(), name, str(tree),
              *(f"{a.dtype}{a.shape}{'w' if a.weak_type else ''}" for a in avals),
-             jax.default_backend(), str(jax.config.jax_enable_x64),
-             str(jax.config.jax_default_matmul_precision), repr(sorted(compiler.options().items()))]
+             jax.default_backend(), *(str(getattr(jax.config, flag)) for flag in TRACE_FLAGS),
+             repr(sorted(compiler.options().items()))]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
