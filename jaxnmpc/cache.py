@@ -12,7 +12,7 @@ The CLI turns it on unless given `--no-cache`; a library user opts in with one c
 written) over a block of code.
 
 The compilation cache saves XLA's work, not the tracing that comes before it (about 40 s for a
-closed-loop gradient). `lower(fn, *args)` keeps that too: the lowered program of a jaxnmpc
+closed-loop gradient). `lower(fn, args)` keeps that too: the lowered program of a jaxnmpc
 function, exported (`jax.export`) into the same directory, keyed by the library's source, the
 JAX version, the arguments' structure, shapes and dtypes, and loaded instead of traced by a
 later process.
@@ -275,71 +275,78 @@ class Lowered(NamedTuple):
 
 
 def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
-          origin: Callable | None = None):
+          origin: Callable | None = None) -> Lowered:
     """`compiler.jit(fn).lower(*args, **kwargs)`, its lowering kept in the compilation cache's
     directory for later processes (every argument a traced array or a pytree of them).
 
     origin: the function of this package that `fn` is made of, which keys the entry with the
     package's source (default: fn itself): a module-level function, or a `functools.partial`
-    of one (`_origin_name`). For anything else, or where `_lowered_dir()` is None, this is the
-    plain lowering. A later process with the same source, JAX version, arguments' structure,
-    shapes and dtypes loads the program (milliseconds) instead of tracing it, and JAX's cache
-    then loads its executable. An entry that cannot be read, written or exported gives one
-    `CacheWarning`, and the program is traced as usual.
-
-    Returns:
-      A `jax.stages.Lowered`, or a `Lowered` (`.loaded`: read from the disk); each has
-      `compile()`, whose executable is called as fn is.
+    of one (`_origin_name`). For anything else, or where `_lowered_dir()` is None, the program
+    is traced and nothing is kept. A later process with the same source, JAX version,
+    arguments' structure, shapes and dtypes loads the program (milliseconds) instead of
+    tracing it, and JAX's cache then loads its executable. An entry that cannot be read,
+    written or exported gives one `CacheWarning`, and the program is traced as usual.
     """
-    kwargs = kwargs or {}
+    leaves, in_tree = jax.tree.flatten((args, kwargs or {}))
+    flat = _flat(fn, in_tree)
     root = _lowered_dir()
     name = _origin_name(fn if origin is None else origin)
     if root is None or name is None:
-        return compiler.jit(fn).lower(*args, **kwargs)
-    leaves, in_tree = jax.tree.flatten((args, kwargs))
+        return _traced(flat, leaves, in_tree)
     path = root / f"{_lowered_key(name, in_tree, leaves)}.pkl"
     entry = _read(path) if path.exists() else None
     loaded = entry is not None
     if entry is None:
         try:
             # the process that writes an entry compiles what later ones read: one executable
-            entry = _read(_export(fn, in_tree, leaves, path))
-        except Exception as e:  # the plain lowering raises fn's own errors, if any
-            plain = compiler.jit(fn).lower(*args, **kwargs)
+            entry = _entry(_export(flat, leaves, path))
+        except Exception as e:  # tracing again raises fn's own errors, if any
+            traced = _traced(flat, leaves, in_tree)
             warnings.warn(f"{path.name}: not exported ({e}); traced in every process",
                           CacheWarning, stacklevel=2)
-            return plain
+            return traced
     exported, out_tree = entry
     return Lowered(compiler.jit(exported.call).lower(*leaves), in_tree, out_tree, loaded)
 
 
-def _read(source: Path | dict) -> tuple | None:
-    """(the deserialised `jax.export.Exported`, its output's pytree structure) of an entry
-    on the disk (None, with a warning, where it is damaged) or just written."""
+def _flat(fn, in_tree):
+    """fn of the flattened arguments, returning its flattened outputs; `flat.out_trees`
+    collects the outputs' structure at each trace."""
+    def flat(*xs):
+        a, k = jax.tree.unflatten(in_tree, xs)
+        out, tree = jax.tree.flatten(fn(*a, **k))
+        flat.out_trees.append(tree)
+        return out
+
+    flat.out_trees = []
+    return flat
+
+
+def _traced(flat, leaves, in_tree) -> Lowered:
+    lowered = compiler.jit(flat).lower(*leaves)
+    return Lowered(lowered, in_tree, flat.out_trees[-1], False)
+
+
+def _entry(data: dict) -> tuple:
+    """(the deserialised `jax.export.Exported`, its output's pytree structure) of an entry."""
+    return jax.export.deserialize(data["program"]), data["out_tree"]
+
+
+def _read(path: Path) -> tuple | None:
+    """An entry on the disk (`_entry`), or None, with a warning, where it is damaged."""
     try:
-        entry = pickle.loads(source.read_bytes()) if isinstance(source, Path) else source
-        return jax.export.deserialize(entry["program"]), entry["out_tree"]
+        return _entry(pickle.loads(path.read_bytes()))
     except Exception as e:  # a damaged entry: traced again, and rewritten
-        if not isinstance(source, Path):
-            raise
-        warnings.warn(f"lowered program {source} is unreadable ({e}); tracing it again",
+        warnings.warn(f"lowered program {path} is unreadable ({e}); tracing it again",
                       CacheWarning, stacklevel=3)
         return None
 
 
-def _export(fn, in_tree, leaves, path: Path) -> dict:
-    """Trace and export fn of the flattened arguments, and write the entry (atomically, for
-    processes reading beside this one). Raises what tracing or exporting raises."""
-    out_trees = []
-
-    def flat(*xs):
-        a, k = jax.tree.unflatten(in_tree, xs)
-        out, tree = jax.tree.flatten(fn(*a, **k))
-        out_trees.append(tree)
-        return out
-
+def _export(flat, leaves, path: Path) -> dict:
+    """Trace and export `flat` (`_flat`), and write the entry (atomically, for processes
+    reading beside this one). Raises what tracing or exporting raises."""
     program = jax.export.export(jax.jit(flat))(*leaves).serialize()
-    entry = {"out_tree": out_trees[0], "program": program}
+    entry = {"out_tree": flat.out_trees[-1], "program": program}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".partial-")

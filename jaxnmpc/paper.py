@@ -67,7 +67,7 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
     trace_s = time.perf_counter() - t0
     with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
         run = _CLOSED_LOOPS[signature] = lowered.compile()
-    traced = "lowering loaded" if getattr(lowered, "loaded", False) else "traced"
+    traced = "lowering loaded" if lowered.loaded else "traced"
     progress(f"[{name}] {traced} in {trace_s:.1f} s, {w.describe()}; running ...")
     return run, trace_s, trace_s + w.seconds, w.loaded
 

@@ -211,7 +211,7 @@ def test_a_program_that_cannot_be_exported_warns_and_is_lowered_as_jit_lowers_it
     monkeypatch.setattr(jax.export, "export", refuse)
     with pytest.warns(cache.CacheWarning, match="not exported"):
         plain, q = _jacobian_lowered()
-    assert isinstance(plain, jax.stages.Lowered)
+    assert not plain.loaded and not list(lowered_on.glob("*.pkl"))
     from jaxnmpc import compiler, kinematics
     from jaxnmpc.params import ArmParams
 
@@ -231,7 +231,7 @@ def test_functions_from_elsewhere_and_the_switch_are_traced(lowered_on, monkeypa
     assert cache._origin_name(sensitivity.VALUE["tracking"]) is not None
     assert cache._origin_name(functools.partial(kinematics.jacobian, jax.numpy.ones(3))) is None
     plain = cache.lower(lambda x: x * 2.0, (jax.numpy.ones(3),))
-    assert isinstance(plain, jax.stages.Lowered)
+    np.testing.assert_array_equal(plain.compile()(jax.numpy.ones(3)), 2.0 * np.ones(3))
     monkeypatch.setenv(cache.LOWERED_ENV, "0")
-    assert isinstance(_jacobian_lowered()[0], jax.stages.Lowered)
-    assert not lowered_on.exists()
+    assert not _jacobian_lowered()[0].loaded
+    assert not lowered_on.exists()  # nothing was written by either
