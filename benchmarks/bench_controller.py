@@ -62,7 +62,7 @@ def step_against_parts(calls: int, warm_samples: int = 40):
     world = controller.World.from_scenario(scene)
     Np = config.Np
     ctl = controller.init(config, params, spheres=1, key=jax.random.PRNGKey(0),
-                          dtype=jnp.float32)
+                          boxes=scene.box_mask.shape[-1], dtype=jnp.float32)
     x = jnp.concatenate([scene.q0, scene.qd0])
     t0 = time.perf_counter()
     step = compiler.jit(controller.step)

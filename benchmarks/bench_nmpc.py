@@ -40,19 +40,20 @@ def problems(params, B, seed=0):
 
 
 def split(config, params, x0, desired, obstacles):
-    """Per-problem time of the pieces of one solve at the zero warm start: the clearance's
-    joint Hessian (inside each linearisation), one whole linearisation, one QP, the first
-    pass (at the warm start) and one `_iterate` (a linearisation, the acceptance test, a QP)."""
+    """Per-problem time of the pieces of one solve at the zero warm start: the link-obstacle
+    distances' joint gradients and Hessians (inside each linearisation), one whole
+    linearisation, one QP, the first pass (at the warm start) and one `_iterate` (a
+    linearisation, the acceptance test, a QP)."""
     dtype = x0.dtype
-    scales = solver._scales(config, dtype)
+    rows = nmpc.constraint_rows(obstacles)  # 8 + P per horizon step
+    scales = solver._scales(config, dtype, rows)
     U = jnp.zeros((config.Nc, 4), dtype)
-    lam = jnp.zeros(config.Np * nmpc.CONSTRAINTS, dtype)
+    lam = jnp.zeros(config.Np * rows, dtype)
     problem = solver.Problem
 
     def hessian(x0, d, o):
         p = problem(x0, d, o)
-        return solver.clearance_hessian(config, params, solver._predict(
-            config, params, U, p).states, p)
+        return solver.pair_derivatives(params, solver._predict(config, params, U, p).states, p)
 
     def linearise(x0, d, o):
         return solver._linearise(config, params, U, problem(x0, d, o), scales, lam)
@@ -70,7 +71,7 @@ def split(config, params, x0, desired, obstacles):
     B = x0.shape[0]
     lin = jax.vmap(linearise)(x0, desired, obstacles)
     ctx = jax.vmap(init)(x0, desired, obstacles)
-    pieces = {"clearance Hessian": (hessian, (x0, desired, obstacles)),
+    pieces = {"pair derivatives": (hessian, (x0, desired, obstacles)),
               "linearise": (linearise, (x0, desired, obstacles)), "QP": (qp, (lin,)),
               "init": (init, (x0, desired, obstacles)),
               "iterate": (iterate, (x0, desired, obstacles, ctx))}

@@ -81,7 +81,7 @@ def capture(B: int) -> dict:
     x0, desired, obstacles = jax.tree.map(
         lambda a: a.astype(dtype) if a.dtype == jnp.float32 else a,
         problems(ArmParams.paper().astype(jnp.float32), B))
-    scales = solver._scales(config, dtype)
+    scales = solver._scales(config, dtype, nmpc.constraint_rows(obstacles))
     result = compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))(
         config, params, x0, desired, obstacles)
 
@@ -112,7 +112,8 @@ def main(argv=None):
                functools.partial(lambda *a, k: qp.solve(*a, k).x, k=iterations)}
     methods.update({f"ADMM, {k} iterations": functools.partial(admm, iterations=k)
                     for k in ADMM_ITERATIONS})
-    print(f"{2 * args.problems} QPs (n = 8, m = 45); error of the step against the "
+    m, n = qps["G"].shape[1:]  # G: the linearised constraints, (m, n) per QP
+    print(f"{2 * args.problems} QPs (n = {n}, m = {m}); error of the step against the "
           f"interior point at {REFERENCE_ITERATIONS} iterations, float64, half voltage ranges")
     for name, fn in methods.items():
         err = np.max(np.abs(np.asarray(compiler.jit(jax.vmap(fn))(*f64)) - np.asarray(reference)),

@@ -16,7 +16,7 @@ def main():
     model = mujoco.MjModel.from_xml_path(str(mujoco_plant.ARM_ASSET))
     data = mujoco.MjData(model)
     data.qpos[:] = scene.q0
-    ctl = controller.init(config, params, spheres=1, key=jax.random.PRNGKey(0))
+    ctl = controller.init(config, params, spheres=1, boxes=1, key=jax.random.PRNGKey(0))
     world, step = controller.World.from_scenario(scene), compiler.jit(controller.step)
     for k in range(scene.steps):
         x = jnp.concatenate([data.qpos, data.qvel])  # the plant's state (q, qd)

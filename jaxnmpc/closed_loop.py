@@ -63,9 +63,11 @@ class Trace(NamedTuple):
     one_step_error: jax.Array  # (K, S + 1) |one-step prediction - truth| [m]
     manipulability: jax.Array  # (K,) sqrt(det(J J^T))
     cost: jax.Array  # (K,) NMPC cost at the solution
-    violation: jax.Array  # (K,) max predicted constraint violation
+    violation: jax.Array  # (K,) max predicted constraint violation of the applied plan
+    warm_violation: jax.Array  # (K,) the same of the shifted previous plan
     iterations: jax.Array  # (K,) inner iterations used
     status: jax.Array  # (K,) int32 the solve's status (`solver.STATUS`)
+    test: jax.Array  # (K,) int32 the test that certified it (`solver.TESTS`)
     regularised: jax.Array  # (K,) bool the solve's implicit derivative was regularised
     # (a singular KKT matrix; only where it is taken: `solver.SolveResult.regularised`)
     skipped: jax.Array  # (K, S + 1) cumulative missing measurements per object
@@ -74,7 +76,7 @@ class Trace(NamedTuple):
 
     @property
     def converged(self) -> jax.Array:
-        """(K,) bool: the solve ended at a recognised stationary point."""
+        """(K,) bool: the solve ended at a certified stationary point."""
         return self.status == solver.CONVERGED
 
     @property
@@ -151,8 +153,9 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
         one_step_error=jnp.where(live & (k > 0), safe_norm(
             one_step - jnp.concatenate([truth_s, truth_t[None]])), 0.0),
         manipulability=manipulability(params, q), cost=result.cost,
-        violation=result.violation, iterations=result.iterations,
-        status=result.status, regularised=result.regularised,
+        violation=result.violation, warm_violation=result.warm_violation,
+        iterations=result.iterations, status=result.status, test=result.test,
+        regularised=result.regularised,
         skipped=jnp.concatenate([spheres.skipped, target.skipped[None]]),
         rejected=jnp.concatenate([spheres.rejected, target.rejected[None]]))
 
@@ -209,7 +212,7 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
         x=jnp.concatenate([scenario.q0, scenario.qd0]).astype(dtype),
         controller=controller.init(config, params, predictor_config,
                                    spheres=scenario.sphere_radius.shape[0], key=k_init,
-                                   dtype=dtype),
+                                   boxes=scenario.box_mask.shape[-1], dtype=dtype),
         key=k_loop)
 
 

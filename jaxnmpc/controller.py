@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxnmpc import nmpc, predictor, solver
-from jaxnmpc.geometry import Box, Obstacles
+from jaxnmpc.geometry import MOVING_LINKS, Box, Obstacles
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -98,7 +98,7 @@ class StepInfo(NamedTuple):
 
 def init(config: nmpc.NMPCConfig, params: ArmParams,
          predictor_config: predictor.PredictorConfig | None = None, *, spheres: int,
-         key: jax.Array, dtype=None) -> ControllerState:
+         key: jax.Array, boxes: int = 0, dtype=None) -> ControllerState:
     """A fresh controller: untrained predictors, a zero-voltage warm start.
 
     Args:
@@ -107,13 +107,16 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
       predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
       spheres: S, the number of sphere slots (static; the measurements' rows).
       key: PRNG key of the predictors' initial weights (split into S + 1).
+      boxes: K, the number of box slots of the `World` that `step` will get (static: the
+        solve's clearance bound has one row per link and obstacle slot).
       dtype: float dtype of the state (default: JAX's default float).
 
     Whether the target is tracked or a path followed is decided per call of `step` (a path
     given or not), so `init` needs no mode: the target's predictor is always there.
     """
-    if isinstance(spheres, bool) or not isinstance(spheres, int) or spheres < 0:
-        raise ValueError(f"init: spheres must be an int >= 0, got {spheres!r}")
+    for name, count in (("spheres", spheres), ("boxes", boxes)):
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"init: {name} must be an int >= 0, got {count!r}")
     dtype = dtype or jnp.result_type(float)
     pcfg = predictor.PredictorConfig() if predictor_config is None else predictor_config
     if pcfg.error_horizon < config.Np:  # each sphere scores the N_p lead times of its margin
@@ -123,7 +126,8 @@ def init(config: nmpc.NMPCConfig, params: ArmParams,
         config=config, params=params,
         spheres=jax.vmap(lambda k: predictor.init(pcfg, k, dtype))(keys[:spheres]),
         target=predictor.init(pcfg, keys[spheres], dtype),
-        solve=solver.initial_guess(config, dtype))
+        solve=solver.initial_guess(config, dtype,
+                                   pairs=MOVING_LINKS * (spheres + boxes)))
 
 
 # --- the stages of one step ---------------------------------------------------------------------
@@ -206,6 +210,11 @@ def _check(state: ControllerState, x, measurements: Measurements, world: World, 
            track, foresight):
     S = state.spheres.samples.shape[0]
     Np = state.config.Np
+    pairs = state.solve.multipliers.shape[-1] - nmpc.VELOCITY_ROWS
+    K = world.box_mask.shape[-1]
+    if pairs != MOVING_LINKS * (S + K):
+        raise ValueError(f"World.box_mask: {K} box slots, but the state was built for "
+                         f"{pairs // MOVING_LINKS - S} (controller.init(boxes=...))")
     shapes = [("x", x, (8,)), ("Measurements.spheres", measurements.spheres, (S, 3)),
               ("World.sphere_radius", world.sphere_radius, (S,)),
               ("World.sphere_mask", world.sphere_mask, (S,))]

@@ -21,6 +21,7 @@ from jaxnmpc.params import ArmParams
 # Distance given to an empty (masked) obstacle slot: far beyond any workspace distance, finite so
 # that soft-min and gradients stay finite.
 FAR = 1e3
+MOVING_LINKS = 3  # links 2-4, the rows of `link_distances`
 # The box distance's Newton refinement (`_newton_refined`) applies at a smooth stationary point
 # only: where its step in the segment's parameter s is at most this (a rounding-sized step:
 # at a kink it is the slope over the curvature, of order one) ...
@@ -305,12 +306,17 @@ def clearance(params: ArmParams, q: jax.Array, obstacles: Obstacles) -> jax.Arra
     return jnp.min(link_distances(params, q, obstacles))
 
 
+def soft_min(d: jax.Array, temperature) -> jax.Array:
+    """-tau log sum exp(-d / tau) over the last axis: never above min(d), and below it by at
+    most tau log(d.shape[-1]) (docs/geometry.md)."""
+    return -temperature * jax.nn.logsumexp(-d / temperature, axis=-1)
+
+
 def soft_clearance(params: ArmParams, q: jax.Array, obstacles: Obstacles,
                    temperature) -> jax.Array:
-    """Smooth D_o for the optimiser: -tau log sum exp(-d / tau) over all link-obstacle pairs.
+    """Smooth D_o for the optimiser: the soft minimum (`soft_min`) over all link-obstacle pairs.
 
-    Never larger than `clearance`, and smaller by at most tau log(n_live_pairs) (docs/geometry.md),
-    so a constraint on it is conservative. Empty slots contribute exp(-FAR / tau) = 0.
+    Never larger than `clearance`, and smaller by at most tau log(n_live_pairs) (docs/geometry.md).
+    Empty slots contribute exp(-FAR / tau) = 0.
     """
-    d = link_distances(params, q, obstacles)
-    return -temperature * jax.nn.logsumexp(-d / temperature)
+    return soft_min(link_distances(params, q, obstacles).reshape(-1), temperature)

@@ -13,6 +13,9 @@ from jaxnmpc.nmpc import NMPCConfig
 CAPTURE_RADIUS = 0.02  # [m]
 CAPTURE_HOLD = 5.0  # [s]
 HORIZON_ERROR_FROM_STEP = 41  # the predictors' error is judged after k = 40 (the paper's Fig. 8)
+# a plan applied with a predicted violation above this (m or rad/s) while the shifted previous
+# plan's was not counts as unsafe (`unsafe_steps`)
+UNSAFE_VIOLATION = 1e-3
 
 
 def _period(t: np.ndarray, T) -> float:
@@ -41,6 +44,13 @@ def _rms(x):
 def _over(window: np.ndarray, x: np.ndarray, reduce) -> float | None:
     """reduce(x[window]); None for an empty window (a run that does not reach it)."""
     return finite_or_none(reduce(x[window])) if window.any() else None
+
+
+def unsafe_steps(trace: Trace, margin: float = UNSAFE_VIOLATION) -> int:
+    """The instants whose applied plan broke its own predicted constraints by more than `margin`
+    while the shifted previous plan did not: a solve should have kept that plan instead."""
+    applied, shifted = np.asarray(trace.violation), np.asarray(trace.warm_violation)
+    return int(np.sum((applied > margin) & (shifted <= margin)))
 
 
 def capture_time(trace: Trace, radius=CAPTURE_RADIUS, hold=CAPTURE_HOLD,
@@ -100,6 +110,9 @@ def summary(trace: Trace, config: NMPCConfig, mode: str, transient: float = 10.0
         "converged_fraction": float(np.mean(trace.converged)),
         "unconverged_steps": int(np.sum(np.asarray(trace.status) == solver.RUNNING)),
         "infeasible_steps": int(np.sum(np.asarray(trace.status) == solver.INFEASIBLE)),
+        "stalled_steps": int(np.sum(np.asarray(trace.status) == solver.STALLED)),
+        "shifted_steps": int(np.sum(np.asarray(trace.status) == solver.SHIFTED)),
+        "unsafe_steps": unsafe_steps(trace),
         "mean_iterations": float(np.mean(trace.iterations)),
         "max_predicted_violation": finite_or_none(np.max(trace.violation)),
         "nonfinite_steps": int(np.sum(~finite)),

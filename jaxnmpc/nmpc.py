@@ -15,14 +15,14 @@ import numpy as np
 from jaxnmpc import dynamics
 from jaxnmpc._pytree import leaf, leaf_fields, pytree_dataclass, static, static_fields
 from jaxnmpc._validate import concrete
-from jaxnmpc.geometry import Obstacles, soft_clearance
+from jaxnmpc.geometry import MOVING_LINKS, Obstacles, link_distances, soft_min
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
 DIFFERENTIATION = ("implicit", "unrolled")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
-CONSTRAINTS = 9  # per horizon step: 8 velocity bounds (8) and the clearance bound
+VELOCITY_ROWS = 8  # per horizon step: the velocity bounds (8), upper then lower
 
 
 @pytree_dataclass
@@ -55,10 +55,13 @@ class NMPCConfig:
       merit_penalty: price of the scaled constraint violation in the l1 merit function and the
         elastic QP, relative to Q + R + terminal_weight + move_weight (it must exceed every
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
-      tol: convergence tolerance: a solve has converged when its next SQP step moves no
-        voltage by more than tol half voltage ranges (or would decrease the merit by less than
-        `solver.DECREASE_ULPS` ulps) and the scaled constraint violation (`constraint_scale`)
-        is below tol.
+      tol: convergence tolerance: a solve is certified (CONVERGED) when its scaled constraint
+        violation (`constraint_scale`) is at most tol and, under a trusted damping, its next SQP
+        step moves no voltage by more than tol half voltage ranges or would decrease the merit
+        by at most `decrease_tol` of it: the same test in either precision.
+      decrease_tol: the predicted merit decrease, relative to the merit, below which a feasible
+        iterate is certified (about 16 ulps of float32: a float32 merit resolves no less; a
+        smaller value there ends such solves STALLED, uncertified). docs/nmpc.md.
       prediction_margin: 1.0 grows each predicted sphere at step j by its predictor's measured
         error e_j (so the bound reads D_o >= d_safe + e_j for that sphere), 0.0 does not;
         traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
@@ -94,8 +97,9 @@ class NMPCConfig:
     terminal_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     clearance_temperature: jax.Array = leaf(0.005, shape=(), positive=True)
     dp_smoothing: jax.Array = leaf(1e-3, shape=(), nonnegative=True)
-    merit_penalty: jax.Array = leaf(10.0, shape=(), positive=True)
+    merit_penalty: jax.Array = leaf(2.0, shape=(), positive=True)
     tol: jax.Array = leaf(1e-4, shape=(), nonnegative=True)
+    decrease_tol: jax.Array = leaf(2e-6, shape=(), nonnegative=True)
     prediction_margin: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     margin_cap: jax.Array = leaf(0.05, shape=(), nonnegative=True)
     steps_used: jax.Array = leaf(None, shape=())
@@ -149,7 +153,19 @@ class Prediction(NamedTuple):
     states: jax.Array  # (Np, 8) predicted (q, qd)
     tip: jax.Array  # (Np, 3) predicted end-effector
     dp: jax.Array  # (Np,) D_p
-    do: jax.Array  # (Np,) smooth D_o
+    do: jax.Array  # (Np,) smooth D_o (the soft minimum of `pairs`), the cost's clearance
+    pairs: jax.Array  # (Np, P) each link-obstacle distance [m], P = `pair_count`; FAR if empty
+
+
+def pair_count(obstacles: Obstacles) -> int:
+    """P, the link-obstacle pairs of each horizon step: links 2-4 times the obstacle slots."""
+    return MOVING_LINKS * obstacles.count
+
+
+def constraint_rows(obstacles: Obstacles) -> int:
+    """The rows of `constraints` per horizon step: 8 velocity bounds and one clearance bound
+    per link-obstacle pair."""
+    return VELOCITY_ROWS + pair_count(obstacles)
 
 
 def padded(config: NMPCConfig) -> bool:
@@ -196,18 +212,17 @@ def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) ->
       as for `cost`: U (Nc, 4) [V], x0 (8,), desired (Np, 3) [m], obstacles over the horizon.
 
     Returns:
-      Prediction: states (Np, 8) at k+1..k+Np, tip (Np, 3) [m], D_p (Np,) smoothed [m] and the
-      soft-min clearance D_o (Np,) [m].
+      Prediction: states (Np, 8) at k+1..k+Np, tip (Np, 3) [m], D_p (Np,) smoothed [m], the
+      soft-min clearance D_o (Np,) [m] and each link-obstacle distance (Np, P) [m].
     """
     states = dynamics.rollout(params, x0, moves(config, U), config.T, config.substeps)
     tip = jax.vmap(forward_kinematics, (None, 0))(params, states[:, :4])
     e = tip - desired
     eps = config.dp_smoothing
     dp = jnp.sqrt(jnp.sum(e * e, axis=1) + eps**2) - eps
-    do = jax.vmap(lambda q, j: soft_clearance(params, q, obstacles_at(obstacles, j),
-                                              config.clearance_temperature))(
-        states[:, :4], jnp.arange(config.Np))
-    return Prediction(states, tip, dp, do)
+    pairs = jax.vmap(lambda q, j: link_distances(params, q, obstacles_at(obstacles, j)).reshape(
+        -1))(states[:, :4], jnp.arange(config.Np))
+    return Prediction(states, tip, dp, soft_min(pairs, config.clearance_temperature), pairs)
 
 
 def track_term(config: NMPCConfig, dp):
@@ -261,21 +276,24 @@ def prediction_cost(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
 
 
 def constraints(config: NMPCConfig, pred: Prediction) -> jax.Array:
-    """c(U) <= 0: velocity bounds (8) on every predicted state and the optional clearance bound;
-    (Np, 9) in rad/s and m. A disabled clearance constraint reads -1 (never active)."""
+    """c(U) <= 0: velocity bounds (8) on every predicted state and the optional clearance bound
+    D_o >= d_safe as one row per link-obstacle pair (the exact minimum is >= d_safe exactly when
+    every pair is; docs/nmpc.md); (Np, 8 + P) in rad/s and m. A disabled clearance constraint
+    reads -1 (never active); an empty obstacle slot about -FAR."""
     qd = pred.states[:, 4:]
     vel = jnp.concatenate([qd - config.qd_max[None, :], config.qd_min[None, :] - qd], axis=1)
-    clr = jnp.where(config.clearance_constraint > 0, config.d_safe - pred.do, -1.0)
-    c = jnp.concatenate([vel, clr[:, None]], axis=1)
+    clr = jnp.where(config.clearance_constraint > 0, config.d_safe - pred.pairs, -1.0)
+    c = jnp.concatenate([vel, clr], axis=1)
     # past N_p of a padded problem: -1, never active, no slope
     return jnp.where(step_mask(config)[:, None], c, -1.0) if padded(config) else c
 
 
-def constraint_scale(config: NMPCConfig) -> jax.Array:
-    """(9,) the natural unit of each column of `constraints`: half the velocity range of the
-    joint [rad/s], and do_max [m] for the clearance. Violations are compared in these units."""
+def constraint_scale(config: NMPCConfig, pairs: int) -> jax.Array:
+    """(8 + pairs,) the natural unit of each column of `constraints`: half the velocity range
+    of the joint [rad/s], and do_max [m] for each clearance pair. Violations are compared in
+    these units."""
     half = 0.5 * (config.qd_max - config.qd_min)
-    return jnp.concatenate([half, half, config.do_max[None]])
+    return jnp.concatenate([half, half, jnp.broadcast_to(config.do_max, (pairs,))])
 
 
 def cost(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> jax.Array:

@@ -20,7 +20,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from jaxnmpc import nmpc, qp
 from jaxnmpc._pytree import all_finite
-from jaxnmpc.geometry import Obstacles, soft_clearance
+from jaxnmpc.geometry import Obstacles, link_distances
 from jaxnmpc.nmpc import NMPCConfig, Prediction
 from jaxnmpc.params import ArmParams
 
@@ -30,11 +30,24 @@ from jaxnmpc.params import ArmParams
 # the solve is done. One linearisation and one QP per iteration, no separate line-search passes.
 
 # SolveResult.status
-RUNNING = 0  # the iteration budget ran out before the step fell below tol
-CONVERGED = 1  # a stationary point: the next SQP step is below tol, the violation below tol
+RUNNING = 0  # the iteration budget ran out first: U is the best plan seen (`_better`)
+CONVERGED = 1  # certified: a stationary point of the problem within tol (`_status`, `test`)
 INFEASIBLE = 2  # a stationary point of the elastic problem at the largest penalty, violated
 FALLBACK = 3  # non-finite input or result: U is the shifted warm start
-STATUS = ("running", "converged", "infeasible", "fallback")
+# the model can predict no decrease the merit could resolve, but the point is not certified
+# (the step was damped, or the constraints violated below the largest price): nothing is
+# certified, U is the best plan seen
+STALLED = 4
+# not certified, and no plan tried after the shifted warm start was better (less violation,
+# or as little and less cost): U is that shifted plan (the previous sample's, one move on)
+SHIFTED = 5
+STATUS = ("running", "converged", "infeasible", "fallback", "stalled", "shifted")
+
+# SolveResult.test: which test certified a CONVERGED solve
+NO_TEST = 0  # not certified
+SMALL_STEP = 1  # the next SQP step moves no voltage by more than tol half ranges
+SMALL_DECREASE = 2  # the next step would lower the merit by at most `decrease_tol` of it
+TESTS = ("none", "step", "decrease")
 
 # A batch of B solves under vmap computes max(MIN_LANES, B / LANE_SHARE) instances per SQP pass
 # (`lanes`, `_converge_batched`; measured in docs/nmpc.md)
@@ -43,13 +56,15 @@ MIN_LANES = 4
 
 
 class SolveResult(NamedTuple):
-    U: jax.Array  # (Nc, 4) optimal voltage moves [V]
+    U: jax.Array  # (Nc, 4) voltage moves [V]: the certified point, or the best plan seen
     cost: jax.Array  # () cost (5) (plus the optional terms) at U
     violation: jax.Array  # () max constraint violation at U (rad/s or m)
-    multipliers: jax.Array  # (Np, 9) velocity (8) and clearance (1) multipliers of c <= 0
-    step_norm: jax.Array  # () max |SQP step| at U, in half voltage ranges
+    warm_violation: jax.Array  # () the same of the shifted warm start (rad/s or m)
+    multipliers: jax.Array  # (Np, 8 + P) velocity (8) and pair clearance (P) multipliers
+    step_norm: jax.Array  # () max |SQP step| at the last iterate, in half voltage ranges
     iterations: jax.Array  # () int32 SQP steps tried (each one linearisation and one QP)
-    status: jax.Array  # () int32, one of RUNNING, CONVERGED, INFEASIBLE, FALLBACK
+    status: jax.Array  # () int32, one of STATUS
+    test: jax.Array  # () int32, one of TESTS: what certified a CONVERGED solve
     # () bool: the implicit derivative's KKT matrix at U was singular, so the derivative taken
     # is that of a regularised system (`kkt_matrix`). Set only where an implicit derivative is
     # taken (jvp, grad): False in a run that is not differentiated, and with "unrolled"
@@ -57,7 +72,7 @@ class SolveResult(NamedTuple):
 
     @property
     def converged(self) -> jax.Array:
-        """() bool: ended at a recognised stationary point of the constrained problem."""
+        """() bool: ended at a certified stationary point of the constrained problem."""
         return self.status == CONVERGED
 
     @property
@@ -109,7 +124,7 @@ class _Scales(NamedTuple):
 
 class _Linearisation(NamedTuple):
     cost: jax.Array  # () cost at U
-    c: jax.Array  # (m,) constraints at U, m = Np * nmpc.CONSTRAINTS
+    c: jax.Array  # (m,) constraints at U, m = Np * (8 + P)
     grad: jax.Array  # (n,) gradient of the cost, n = Nc * 4, in scaled voltages
     hess: jax.Array  # (n, n) Gauss-Newton Hessian of the cost, in scaled voltages
     jac_c: jax.Array  # (m, n) constraint Jacobian, in scaled voltages
@@ -124,6 +139,15 @@ class _Step(NamedTuple):
     elastic: jax.Array  # () bool: the QP kept a violation it could remove at a higher price
 
 
+class _Best(NamedTuple):
+    """The best plan evaluated so far: least excess violation, then least cost (`_better`)."""
+
+    U: jax.Array  # (Nc, 4) [V]
+    excess: jax.Array  # () scaled violation above tol, >= 0
+    cost: jax.Array  # ()
+    warm: jax.Array  # () bool: it is the shifted warm start
+
+
 class _Context(NamedTuple):
     U: jax.Array  # (Nc, 4) iterate [V]
     lin: _Linearisation  # the model at U
@@ -131,13 +155,18 @@ class _Context(NamedTuple):
     damping: jax.Array  # () Levenberg damping of the QP, relative to its diagonal
     penalty: jax.Array  # () l1 price of one unit of scaled violation (merit and elastic QP)
     iterations: jax.Array  # () int32 steps tried
-    status: jax.Array  # () int32: RUNNING until a stationary point is recognised
+    status: jax.Array  # () int32: RUNNING until the solve stops
+    test: jax.Array  # () int32: the test that certified it (TESTS)
+    best: _Best  # the best plan evaluated, accepted or not
+    warm_violation: jax.Array  # () max violation of the shifted warm start (rad/s or m)
 
 
-def _scales(config: NMPCConfig, dtype) -> _Scales:
+def _scales(config: NMPCConfig, dtype, rows: int) -> _Scales:
+    """The scales of a problem with `rows` constraint rows per horizon step."""
     return _Scales(
         voltage=jnp.tile(nmpc.voltage_scale(config), config.Nc).astype(dtype),
-        constraint=jnp.tile(nmpc.constraint_scale(config), config.Np).astype(dtype),
+        constraint=jnp.tile(nmpc.constraint_scale(config, rows - nmpc.VELOCITY_ROWS),
+                            config.Np).astype(dtype),
         lo=jnp.broadcast_to(config.v_min, (config.Nc, 4)).astype(dtype),
         hi=jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype),
         # merit_penalty times the sum of the cost's weights: the price then follows the
@@ -189,37 +218,51 @@ def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
     return g_tip, h_tip, g_do, h_do
 
 
-def clearance_hessian(config: NMPCConfig, params: ArmParams, states, problem: Problem):
-    """(Np, 4, 4) the Hessian of the soft clearance D_o in the joints at each predicted state
-    (states (Np, 8)), forward over forward: half or more of a linearisation's time in a batch,
-    and still the cheapest way measured (docs/nmpc.md)."""
-    return jax.vmap(lambda q, j: jax.jacfwd(jax.jacfwd(lambda q: soft_clearance(
-        params, q, nmpc.obstacles_at(problem.obstacles, j), config.clearance_temperature)))(q))(
-        states[:, :4], jnp.arange(config.Np))
+def pair_derivatives(params: ArmParams, states, problem: Problem):
+    """The gradient (Np, P, 4) and Hessian (Np, P, 4, 4) of each link-obstacle distance in the
+    joints at each predicted state (states (Np, 8)), forward over forward."""
+    Np = states.shape[0]
+
+    def at(q, j):
+        def gradient(q):
+            return jax.jacfwd(lambda q: link_distances(
+                params, q, nmpc.obstacles_at(problem.obstacles, j)).reshape(-1))(q)
+        return jax.jacfwd(lambda q: (gradient(q), gradient(q)), has_aux=True)(q)
+
+    hess, grad = jax.vmap(at)(states[:, :4], jnp.arange(Np))
+    return grad, hess
 
 
 def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction, d_q,
                          problem: Problem, lam) -> jax.Array:
-    """(n, n) the curvature of D_o in the joints that the GGN model omits, weighted by its
-    coefficient in the Lagrangian: R avoid'(D_o) from the cost and -lam from the bound."""
-    hq = clearance_hessian(config, params, pred.states, problem)
+    """(n, n) the curvature of the clearance in the joints that the GGN model omits, weighted by
+    its coefficient in the Lagrangian: R avoid'(D_o) times the Hessian of the soft minimum D_o
+    (the cost), and -lam_p times each pair's distance Hessian (the pair bounds)."""
+    g, h = pair_derivatives(params, pred.states, problem)
+    tau = config.clearance_temperature
+    w = jax.nn.softmax(-pred.pairs / tau, axis=-1)  # (Np, P) d D_o / d pair
+    g_do = jnp.einsum("jp,jpa->ja", w, g)
+    h_do = (jnp.einsum("jp,jpab->jab", w, h)
+            - (jnp.einsum("jp,jpa,jpb->jab", w, g, g) - g_do[:, :, None] * g_do[:, None, :]) / tau)
+    coef = (nmpc.avoid_weights(config, pred.do.dtype)
+            * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do))
     bound = config.clearance_constraint > 0
     if nmpc.padded(config):  # past N_p the bound is off
-        bound = bound & nmpc.step_mask(config)
-    w = (nmpc.avoid_weights(config, pred.do.dtype)
-         * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do)
-         - jnp.where(bound, lam.reshape(config.Np, -1)[:, -1], 0.0))
-    return jnp.einsum("kja,j,jab,ljb->kl", d_q, w, hq, d_q)
-
+        bound = bound & nmpc.step_mask(config)[:, None]
+    lam_pairs = jnp.where(bound, lam.reshape(config.Np, -1)[:, nmpc.VELOCITY_ROWS:], 0.0)
+    hq = coef[:, None, None] * h_do - jnp.einsum("jp,jpab->jab", lam_pairs, h)
+    return jnp.einsum("kja,jab,ljb->kl", d_q, hq, d_q)
 
 def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
                scales: _Scales, lam) -> _Linearisation:
     """One forward pass with forward sensitivities in all n voltages, and the model: the GGN
-    Hessian of the cost plus the curvature of D_o in the joints, weighted by its coefficient in
-    the Lagrangian with the multipliers lam (m,) of the last QP.
+    Hessian of the cost plus the curvature of the clearance in the joints, weighted by its
+    coefficient in the Lagrangian with the multipliers lam (m,) of the last QP.
 
     Without that curvature the model misses what bends the arm round an obstacle: along an
-    active clearance bound the GGN steps converged linearly (docs/nmpc.md)."""
+    active clearance bound the GGN steps converged linearly (docs/nmpc.md). Where it makes the
+    model indefinite, the GGN Hessian alone is the model (taking the eigenvalues' absolute
+    values instead: no better in the closed loop, worse from cold starts; docs/nmpc.md)."""
     n = U.size
 
     def outputs(U):
@@ -264,7 +307,8 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
     # the implicit derivative never passes the QP's loop, so it may stop once held
     sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
-                   *_kept(config), stop_when_held=config.differentiation == "implicit")
+                   *_kept(config, lin.c.size // config.Np),
+                   stop_when_held=config.differentiation == "implicit")
     model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
     decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad
@@ -273,18 +317,26 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
 
 
 def _status(config: NMPCConfig, lin: _Linearisation, step: _Step, scales: _Scales, damping,
-            penalty) -> jax.Array:
-    """CONVERGED when the QP's step is below tol (under a trusted damping) or its predicted
-    decrease below DECREASE_ULPS ulps of the merit, with the violation below tol; INFEASIBLE
-    when so but violated at the largest penalty; else RUNNING."""
+            penalty) -> tuple[jax.Array, jax.Array]:
+    """(status, test) of the iterate: CONVERGED when its scaled violation is at most tol and,
+    under a trusted damping, the QP's step moves no voltage by more than tol (SMALL_STEP) or
+    would lower the merit by at most `config.decrease_tol` of it (SMALL_DECREASE): tolerances of the
+    problem, the same in either precision. INFEASIBLE when so (or nothing resolvable is left)
+    but violated at the largest penalty; STALLED when the predicted decrease is below the
+    merit's resolution but nothing is certified; else RUNNING."""
     merit = _merit(lin, scales, penalty)
-    small = (jnp.max(jnp.abs(step.x)) <= config.tol) & (damping <= DAMPING_TRUSTED)
-    resolution = DECREASE_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
-    stationary = small | (step.decrease <= resolution)
+    trusted = damping <= DAMPING_TRUSTED
+    small_step = trusted & (jnp.max(jnp.abs(step.x)) <= config.tol)
+    small_decrease = trusted & (step.decrease <= config.decrease_tol * jnp.abs(merit))
+    unresolved = step.decrease <= DECREASE_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
     feasible = jnp.max(_violation(lin, scales)) <= config.tol
     priced_out = penalty >= PENALTY_MAX * scales.penalty
-    return jnp.where(stationary & feasible, CONVERGED,
-                     jnp.where(stationary & priced_out, INFEASIBLE, RUNNING)).astype(jnp.int32)
+    certified = feasible & (small_step | small_decrease)
+    stationary = small_step | small_decrease | unresolved
+    status = jnp.where(certified, CONVERGED, jnp.where(
+        stationary & priced_out, INFEASIBLE, jnp.where(unresolved, STALLED, RUNNING)))
+    test = jnp.where(certified, jnp.where(small_step, SMALL_STEP, SMALL_DECREASE), NO_TEST)
+    return status.astype(jnp.int32), test.astype(jnp.int32)
 
 
 def _damped(ctx: _Context, ratio) -> jax.Array:
@@ -303,12 +355,25 @@ def _priced(ctx: _Context, scales: _Scales) -> jax.Array:
                                                    PENALTY_MAX * scales.penalty), ctx.penalty)
 
 
+def _excess(config: NMPCConfig, lin: _Linearisation, scales: _Scales) -> jax.Array:
+    """() the scaled violation above tol, >= 0; inf where the model is not finite."""
+    excess = jnp.maximum(jnp.max(_violation(lin, scales)) - config.tol, 0.0)
+    return jnp.where(jnp.isfinite(excess) & jnp.isfinite(lin.cost), excess, jnp.inf)
+
+
+def _better(excess, cost, best: _Best) -> jax.Array:
+    """() bool: a plan of this excess violation and cost is better than the best so far:
+    less violation first (a plan within tol counts as none), then less cost."""
+    return (excess < best.excess) | ((excess == best.excess) & (cost < best.cost))
+
+
 def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
              ctx: _Context) -> _Context:
     """Try the QP's step (one linearisation at the trial point), accept or reject it on the l1
     merit, then solve the QP at the resulting iterate. The first pass (`_start`'s context, a
     zero step from the warm start) is always accepted: it is the model and QP at the warm
-    start, in the loop's one copy of the linearisation and the QP rather than a second."""
+    start, in the loop's one copy of the linearisation and the QP rather than a second.
+    Every trial, accepted or not, is a candidate for the best plan."""
     first = ctx.iterations < 0
     merit = _merit(ctx.lin, scales, ctx.penalty)
     trial = jnp.clip(ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape),
@@ -324,28 +389,36 @@ def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _S
                         jnp.where(accept, _damped(ctx, ratio),
                                   jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN)))
     penalty = _priced(ctx, scales)
+    excess = _excess(config, lin, scales)
+    best = jax.tree.map(functools.partial(jnp.where, _better(excess, lin.cost, ctx.best)),
+                        _Best(U=trial, excess=excess, cost=lin.cost, warm=first), ctx.best)
+    warm_violation = jnp.where(first, jnp.max(jnp.maximum(lin.c, 0.0)), ctx.warm_violation)
     U = jnp.where(accept, trial, ctx.U)
     lin = jax.tree.map(lambda new, old: jnp.where(accept, new, old), lin, ctx.lin)
     step = _solve_qp(config, U, lin, scales, damping, penalty)
+    status, test = _status(config, lin, step, scales, damping, penalty)
     return _Context(U=U, lin=lin, step=step, damping=damping, penalty=penalty,
-                    iterations=ctx.iterations + 1,
-                    status=_status(config, lin, step, scales, damping, penalty))
+                    iterations=ctx.iterations + 1, status=status, test=test, best=best,
+                    warm_violation=warm_violation)
 
 
 def _start(scales: _Scales, U0, lam0) -> _Context:
     """The loop's first context: at the warm start (moves U0 (Nc, 4), multipliers lam0
-    (Np, 9)) with a zero step, no model yet (zeros, never used: `_iterate` accepts its first
-    pass) and `iterations` -1, so that the first pass is the model and QP at U0 and counts
-    no SQP step."""
+    (Np, 8 + P)) with a zero step, no model yet (zeros, never used: `_iterate` accepts its
+    first pass) and `iterations` -1, so that the first pass is the model and QP at U0 and
+    counts no SQP step."""
     n, m = U0.size, lam0.size
     zero = jnp.zeros((), U0.dtype)
+    inf = jnp.full((), jnp.inf, U0.dtype)
     lin = _Linearisation(cost=zero, c=jnp.zeros(m, U0.dtype), grad=jnp.zeros(n, U0.dtype),
                          hess=jnp.zeros((n, n), U0.dtype), jac_c=jnp.zeros((m, n), U0.dtype))
     step = _Step(x=jnp.zeros(n, U0.dtype), z=lam0.reshape(-1), decrease=zero,
                  elastic=jnp.zeros((), bool))
     return _Context(U=U0, lin=lin, step=step, damping=zero, penalty=scales.penalty,
                     iterations=jnp.full((), -1, jnp.int32),
-                    status=jnp.asarray(RUNNING, jnp.int32))
+                    status=jnp.asarray(RUNNING, jnp.int32), test=jnp.asarray(NO_TEST, jnp.int32),
+                    best=_Best(U=U0, excess=inf, cost=inf, warm=jnp.ones((), bool)),
+                    warm_violation=inf)
 
 
 class _Data(NamedTuple):
@@ -394,11 +467,11 @@ def _at_solution_jvp(primals, tangents):
     _, (dg, dc) = jax.jvp(lambda data: grad_and_c(data, U), (data,), (ddata,))
     H, J = jax.jacfwd(lambda U: grad_and_c(data, U))(U)
     H, J = H.reshape(n, n), J.reshape(m, n)
-    scales = _scales(data.config, U.dtype)
+    scales = _scales(data.config, U.dtype, lam.shape[-1])
     u = U.reshape(-1)
     free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
     if nmpc.padded(data.config):  # the moves past N_c are not decided: identity rows
-        free = free & _kept(data.config)[0]
+        free = free & _kept(data.config, lam.shape[-1])[0]
     active = lam.reshape(-1) * scales.constraint > ACTIVE_MULTIPLIER
     K, regularised = kkt_matrix(H, J, free, active)
     rhs = -jnp.concatenate([jnp.where(free, dg, 0.0), jnp.where(active, dc, 0.0)])
@@ -447,13 +520,13 @@ def _shift(x, used=None):
     return x[jnp.minimum(jnp.arange(1, x.shape[0] + 1, dtype=jnp.int32), last)]
 
 
-def _kept(config: NMPCConfig):
-    """(n,) and (m,) bool, the variables and constraint rows of a padded problem that take
-    part in the QP; (None, None) when not padded."""
+def _kept(config: NMPCConfig, rows: int):
+    """(n,) and (m,) bool, the variables and constraint rows (`rows` per horizon step) of a
+    padded problem that take part in the QP; (None, None) when not padded."""
     if not nmpc.padded(config):
         return None, None
     return (jnp.repeat(nmpc.move_mask(config), 4),
-            jnp.repeat(nmpc.step_mask(config), nmpc.CONSTRAINTS))
+            jnp.repeat(nmpc.step_mask(config), rows))
 
 
 def _running(config: NMPCConfig, ctx: _Context) -> jax.Array:
@@ -463,7 +536,7 @@ def _running(config: NMPCConfig, ctx: _Context) -> jax.Array:
 
 def _pass(data: _Data, ctx: _Context) -> _Context:
     """One SQP iteration of one instance (`_iterate` on the data it sees)."""
-    scales = _scales(data.config, ctx.U.dtype)
+    scales = _scales(data.config, ctx.U.dtype, ctx.step.z.size // data.config.Np)
     return _iterate(data.config, data.params, data.problem, scales, ctx)
 
 
@@ -524,8 +597,8 @@ def _loop(data: _Data, ctx: _Context) -> _Context:
 def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
           warm: SolveResult | None = None) -> SolveResult:
     """Minimise the cost over U subject to the box (7), the velocity bounds (8) and the optional
-    clearance bound, by at most `config.iterations` SQP steps (`config.iterations = 1` with a
-    warm start is the real-time iteration).
+    clearance bound (one row per link-obstacle pair), by at most `config.iterations` SQP steps
+    (`config.iterations = 1` with a warm start is the real-time iteration).
 
     Args:
       config: controller settings.
@@ -533,18 +606,25 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
       x0: (8,) current state (q [rad], qd [rad/s]).
       desired: (Np, 3) desired tip positions at k+1..k+Np [m].
       obstacles: Obstacles whose sphere centres are (Np, S, 3) over the horizon, radii (S,) or
-        (Np, S); boxes (B, ...) static.
-      warm: the previous sample's result; its U (Nc, 4) and multipliers (Np, 9) are shifted by
-        one move.
+        (Np, S); boxes (K, ...) static.
+      warm: the previous sample's result; its U (Nc, 4) and multipliers (Np, 8 + P), P the
+        link-obstacle pairs (`nmpc.pair_count`), are shifted by one move.
 
     Returns:
-      SolveResult. Non-finite inputs or results return the (shifted) warm start with status
-      FALLBACK, never NaN. With `config.differentiation == "implicit"` derivatives reach U and
-      cost by the implicit-function theorem at the KKT point, not the multipliers or counters.
+      SolveResult: the certified point (status CONVERGED), else the best plan the solve
+      evaluated, least violation first and least cost second (status SHIFTED when that is the
+      shifted warm start). Non-finite inputs or
+      results return the shifted warm start with status FALLBACK, never NaN. With
+      `config.differentiation == "implicit"` derivatives reach U and cost by the
+      implicit-function theorem at the KKT point, not the multipliers or counters.
     """
     dtype = jnp.result_type(x0)
-    warm = initial_guess(config, dtype) if warm is None else warm
-    scales = _scales(config, dtype)
+    rows = nmpc.constraint_rows(obstacles)
+    warm = initial_guess(config, dtype, pairs=rows - nmpc.VELOCITY_ROWS) if warm is None else warm
+    if jnp.shape(warm.multipliers) != (config.Np, rows):
+        raise ValueError(f"warm.multipliers: expected shape {(config.Np, rows)} (Np, 8 + P for "
+                         f"{obstacles.count} obstacle slots), got {jnp.shape(warm.multipliers)}")
+    scales = _scales(config, dtype, rows)
     U0 = jnp.clip(_shift(warm.U, config.moves_used), scales.lo, scales.hi)
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)),
@@ -562,18 +642,21 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     # tangent may enter the while_loop, which reverse mode cannot pass)
     seen, seen_U0, seen_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
                                 else (data, U0, lam0))  # what the iterations see
-    ctx = _loop(seen, _start(_scales(seen.config, dtype), seen_U0, seen_lam0))
+    ctx = _loop(seen, _start(_scales(seen.config, dtype, rows), seen_U0, seen_lam0))
     if implicit:  # a constant of the derivative: a checkpointed caller saves it, never solves twice
         ctx = jax.tree.map(lambda x: checkpoint_name(x, SOLUTION), ctx)
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 
 def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
-    """The result at the last iterate: snapped onto the box, implicitly differentiable, and the
-    shifted warm start where anything is not finite."""
+    """The result: the certified iterate, else the best plan seen; snapped onto the box,
+    implicitly differentiable, and the shifted warm start where anything is not finite."""
     config = data.config
-    U = _snap_to_box(config, ctx.U)
-    lam = ctx.step.z.reshape(config.Np, nmpc.CONSTRAINTS)
+    converged = ctx.status == CONVERGED
+    shifted = ~converged & ctx.best.warm & (ctx.iterations > 0)
+    status = jnp.where(shifted, SHIFTED, ctx.status)
+    U = _snap_to_box(config, jnp.where(converged, ctx.U, ctx.best.U))
+    lam = ctx.step.z.reshape(config.Np, -1)
     regularised = jnp.zeros((), bool)
     if config.differentiation == "implicit":
         U, regularised = _at_solution(U, lam, data)
@@ -584,26 +667,28 @@ def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
     return SolveResult(
         U=jnp.where(ok, U, U0), cost=jnp.where(ok, cost, jnp.inf),
         violation=jnp.where(ok, violation, jnp.inf),
+        warm_violation=jnp.where(inputs_ok, ctx.warm_violation, jnp.inf),
         multipliers=jnp.where(ok, lam, lam0), step_norm=jnp.max(jnp.abs(ctx.step.x)),
-        iterations=ctx.iterations, status=jnp.where(ok, ctx.status, FALLBACK),
+        iterations=ctx.iterations, status=jnp.where(ok, status, FALLBACK).astype(jnp.int32),
+        test=jnp.where(ok, ctx.test, NO_TEST),
         regularised=ok & regularised)  # a fallback's derivative is the warm start's
 
 
 def _snap_to_box(config: NMPCConfig, U):
     """Voltages within SNAP of a bound put on it: the interior-point QP approaches a bound but
     never reaches it, and the derivative holds voltages at a bound fixed."""
-    scales = _scales(config, U.dtype)
+    lo, hi = (jnp.broadcast_to(b, U.shape).astype(U.dtype) for b in (config.v_min, config.v_max))
     tol = SNAP * nmpc.voltage_scale(config)[None, :]
-    return jnp.where(U <= scales.lo + tol, scales.lo,
-                     jnp.where(U >= scales.hi - tol, scales.hi, U))
+    return jnp.where(U <= lo + tol, lo, jnp.where(U >= hi - tol, hi, U))
 
 
-def initial_guess(config: NMPCConfig, dtype=None) -> SolveResult:
-    """A zero-voltage 'previous result' to warm-start the first solve."""
+def initial_guess(config: NMPCConfig, dtype=None, pairs: int = 0) -> SolveResult:
+    """A zero-voltage 'previous result' to warm-start the first solve of a problem with `pairs`
+    link-obstacle pairs per horizon step (`nmpc.pair_count`)."""
     dtype = dtype or jnp.result_type(float)
     z = jnp.zeros((), dtype)
     return SolveResult(
-        U=jnp.zeros((config.Nc, 4), dtype), cost=z, violation=z,
-        multipliers=jnp.zeros((config.Np, nmpc.CONSTRAINTS), dtype), step_norm=z,
+        U=jnp.zeros((config.Nc, 4), dtype), cost=z, violation=z, warm_violation=z,
+        multipliers=jnp.zeros((config.Np, nmpc.VELOCITY_ROWS + pairs), dtype), step_norm=z,
         iterations=jnp.zeros((), jnp.int32), status=jnp.asarray(RUNNING, jnp.int32),
-        regularised=jnp.zeros((), bool))
+        test=jnp.asarray(NO_TEST, jnp.int32), regularised=jnp.zeros((), bool))

@@ -215,6 +215,13 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
                  iterations=iterations,
                  collision_rate=float(collided.mean()), transient_s=MC_TRANSIENT,
                  converged_fraction=float(np.mean([r["converged_fraction"] for r in rows])),
+                 **{k: int(sum(r[k] for r in rows)) for k in (
+                     "unconverged_steps", "stalled_steps", "shifted_steps", "unsafe_steps",
+                     "infeasible_steps", "fallback_steps")},
+                 min_clearance_m=float(min((r["min_clearance_m"] for r in rows
+                                            if r["min_clearance_m"] is not None),
+                                           default=np.nan)),
+                 mean_iterations=float(np.mean([r["mean_iterations"] for r in rows])),
                  rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * scenes.steps / timing.run_s)
     spread = meta["rms_tracking_m"]
@@ -229,9 +236,11 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
         plotting.distribution(out / "monte_carlo_clearance.png",
                               [_mm(r["min_clearance_m"]) for r in rows],
                               "minimum true clearance [mm]", f"{n} random scenes")
-    log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f}; {tracking}; "
-        f"{100 * meta['converged_fraction']:.2f}% of the solves converged "
-        f"(--iterations {iterations}); "
+    log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f} (least clearance "
+        f"{1e3 * meta['min_clearance_m']:.1f} mm); {tracking}; "
+        f"{100 * meta['converged_fraction']:.2f}% of the solves certified "
+        f"(--iterations {iterations}, {meta['mean_iterations']:.2f} per solve; "
+        f"{meta['shifted_steps']} held the shifted plan, {meta['unsafe_steps']} unsafe); "
         f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s, total "
         f"{meta['total_s']:.1f} s")
     return {"rows": rows, "meta": meta}

@@ -232,6 +232,8 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
 SCALAR_METRICS = ("transient_s", "rms_tracking_error_m", "max_tracking_error_m",
                   "final_tracking_error_m", "min_clearance_m", "collision_steps",
                   "min_manipulability", "fallback_steps", "converged_fraction",
+                  "unconverged_steps", "infeasible_steps", "stalled_steps", "shifted_steps",
+                  "unsafe_steps", "mean_iterations",
                   "max_predicted_violation", "nonfinite_steps", "horizon_error_from_step",
                   "max_nn_horizon_error_after_k40_m", "capture_time_s",
                   "rms_distance_after_capture_m")

@@ -136,7 +136,9 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
         tracking_error=dp,
         horizon_error=h, one_step_error=h, manipulability=r.uniform(0.01, 0.1, K),
         cost=r.uniform(size=K), violation=r.uniform(0, 1e-4, K),
+        warm_violation=r.uniform(0, 1e-4, K),
         iterations=np.full(K, 3), status=np.full(K, solver.CONVERGED, np.int32),
+        test=np.full(K, solver.SMALL_DECREASE, np.int32),
         regularised=np.zeros(K, bool),
         skipped=np.zeros((K, S + 1), int), rejected=np.zeros((K, S + 1), int))
     return closed_loop.Trace(**fields)
@@ -144,5 +146,6 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
 
 # --- the closed-loop derivatives' settings: test_sensitivity and test_tune share their programs
 # a converged solve: finite differences see the solution, not an iteration budget's rounding
-DERIVATIVE_CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14)
+DERIVATIVE_CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14,
+                                          decrease_tol=1e-14)
 DERIVATIVE_PREDICTOR = predictor.PredictorConfig(window=10)

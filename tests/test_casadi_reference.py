@@ -1,6 +1,7 @@
 """The CasADi model of the benchmark's peers against the JAX model it restates."""
 
 import casadi as ca
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -97,22 +98,68 @@ CONFIGS = {"paper": nmpc.NMPCConfig.paper(),
 @pytest.mark.parametrize("sym", [ca.SX, ca.MX], ids=["SX", "MX"])
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_casadi_cost_and_constraints_equal_nmpc(name, sym):
-    """The whole problem: cost = nmpc.prediction_cost and constraints = nmpc.constraints, on
-    random voltages, to 1e-9."""
+    """The whole problem: cost = nmpc.prediction_cost and constraints = nmpc.constraints (all
+    Np (8 + P) rows: the velocity bounds and one clearance row per link-obstacle pair), on
+    random voltages, to 1e-9; and the NLP's g within [lbg, ubg] is those constraints <= 0."""
     config = CONFIGS[name]
     m = casadi_reference.model(config, P, 1, 1, sym=sym)
-    f = ca.Function("f", [m.U, m.p], [m.cost, m.constraints])
+    f = ca.Function("f", [m.U, m.p], [m.cost, m.constraints, m.g])
     r = np.random.default_rng(2)
     lo, hi = np.asarray(config.v_min), np.asarray(config.v_max)
+    clearance_on = float(config.clearance_constraint) > 0
     for seed in range(4):
         pr, (x0, d, o) = problem(seed)
         U = r.uniform(lo, hi, (config.Nc, 4))
-        J, c = f(U.ravel(), casadi_reference.parameters(pr))
+        J, c, g = f(U.ravel(), casadi_reference.parameters(pr))
         pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
         assert abs(float(J) - float(nmpc.prediction_cost(config, pred, jnp.asarray(U)))) <= 1e-9
-        np.testing.assert_allclose(np.asarray(c).ravel(),
-                                   np.asarray(nmpc.constraints(config, pred)).ravel(),
+        want = np.asarray(nmpc.constraints(config, pred))
+        pairs = nmpc.pair_count(o)
+        assert pairs == casadi_reference.pair_count(1, 1) == 6
+        assert want.shape == (config.Np, nmpc.constraint_rows(o)) == (config.Np, 8 + pairs)
+        c = np.asarray(c).ravel()
+        assert c.shape == (config.Np * (8 + pairs),)
+        np.testing.assert_allclose(c, want.ravel(), rtol=0, atol=1e-9)
+        # g per step: qd (4) and, when the bound is on, the P pair distances >= d_safe
+        per_step = 4 + (pairs if clearance_on else 0)
+        g = np.asarray(g).ravel().reshape(config.Np, per_step)
+        assert m.lbg.shape == m.ubg.shape == (config.Np * per_step,)
+        lbg, ubg = m.lbg.reshape(config.Np, per_step), m.ubg.reshape(config.Np, per_step)
+        from_g = [g[:, :4] - ubg[:, :4], lbg[:, :4] - g[:, :4]]
+        if clearance_on:
+            assert np.all(ubg[:, 4:] == np.inf)
+            from_g.append(lbg[:, 4:] - g[:, 4:])
+        np.testing.assert_allclose(np.concatenate(from_g, axis=1),
+                                   want[:, :8 + (pairs if clearance_on else 0)],
                                    rtol=0, atol=1e-9)
+
+
+def test_casadi_model_leaves_out_a_masked_slot():
+    """A masked obstacle slot constrains nothing: nmpc.py keeps its pairs at FAR (rows far
+    from active), and the CasADi model, built for the live slots only (the problems it is
+    given: `problems.casadi_problem`), has none of its rows; the live rows are the same."""
+    from jaxnmpc.bench.problems import Problems, casadi_problem
+
+    config = CONFIGS["paper"]
+    m = casadi_reference.model(config, P, 1, 0)
+    f = ca.Function("f", [m.U, m.p], [m.constraints])
+    r = np.random.default_rng(5)
+    for seed in range(2):
+        x0, d, o = random_problem(seed)
+        o = o.replace(box_mask=jnp.zeros_like(o.box_mask))
+        pr = casadi_problem(Problems(*jax.tree.map(lambda x: x[None], (x0, d, o))), 0)
+        assert pr.box_center.shape == (0, 3)
+        U = r.uniform(np.asarray(config.v_min), np.asarray(config.v_max), (config.Nc, 4))
+        pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
+        want = np.asarray(nmpc.constraints(config, pred))  # (Np, 8 + 3 (1 + 1))
+        pairs = want[:, 8:].reshape(config.Np, 3, 2)  # links 2-4, then sphere, box
+        np.testing.assert_array_equal(np.asarray(pred.pairs).reshape(config.Np, 3, 2)[:, :, 1],
+                                      geometry.FAR)
+        assert np.all(pairs[:, :, 1] <= float(config.d_safe) - geometry.FAR)
+        live = np.concatenate([want[:, :8], pairs[:, :, 0]], axis=1)
+        got = np.asarray(f(U.ravel(), casadi_reference.parameters(pr))).ravel()
+        assert got.shape == (config.Np * (8 + 3),)
+        np.testing.assert_allclose(got, live.ravel(), rtol=0, atol=1e-9)
 
 
 def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start():
@@ -146,7 +193,8 @@ def test_acados_stages_sum_to_the_nmpc_cost(name):
     st = acados_worker.stage(config, P)
     assert st.moves == (name == "extras")
     f = ca.Function("f", [st.x, st.u, st.p], [st.next_x, st.cost, st.terminal_cost,
-                                               st.clearance])
+                                               st.clearance, st.pairs])
+    assert st.pairs.shape == (acados_worker.PAIRS, 1)
     r = np.random.default_rng(3)
     lo, hi = np.asarray(config.v_min), np.asarray(config.v_max)
     for seed in range(3):
@@ -157,11 +205,19 @@ def test_acados_stages_sum_to_the_nmpc_cost(name):
                                            np.asarray(o.spheres.center[:, 0]),
                                            float(o.spheres.radius[0, 0]))
         x, J, do = np.concatenate([np.asarray(x0), np.zeros(st.x.shape[0] - 8)]), 0.0, []
+        pairs = []
         for j in range(config.Np):
-            x_next, cost, _, clearance = f(x, U[j], p[j])
+            x_next, cost, _, clearance, _ = f(x, U[j], p[j])
             J, x = J + float(cost), np.asarray(x_next).ravel()
-            do.append(float(f(x, U[j], p[j + 1])[3]))
+            at_next = f(x, U[j], p[j + 1])
+            do.append(float(at_next[3]))
+            pairs.append(np.asarray(at_next[4]).ravel())
         J += float(f(x, U[-1], p[-1])[2])
         pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
         assert abs(J - float(nmpc.prediction_cost(config, pred, jnp.asarray(U)))) <= 1e-9
         np.testing.assert_allclose(do, np.asarray(pred.do), rtol=0, atol=1e-9)
+        # the bound's rows: links 2-4 to the sphere, nmpc.py's sphere columns (the masked box's
+        # read FAR, never active: the acados OCP has no row for them)
+        by_link = np.asarray(pred.pairs).reshape(config.Np, 3, 2)
+        np.testing.assert_array_equal(by_link[:, :, 1], geometry.FAR)
+        np.testing.assert_allclose(np.stack(pairs), by_link[:, :, 0], rtol=0, atol=1e-9)

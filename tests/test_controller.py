@@ -18,8 +18,9 @@ WORLD = controller.World.from_scenario(SCENE)
 X = jnp.concatenate([SCENE.q0, SCENE.qd0])
 
 
-def fresh(spheres=1):
-    return controller.init(CONFIG, P, PCFG, spheres=spheres, key=jax.random.PRNGKey(0))
+def fresh(spheres=1, boxes=1):  # SCENE has one box
+    return controller.init(CONFIG, P, PCFG, spheres=spheres, boxes=boxes,
+                           key=jax.random.PRNGKey(0))
 
 
 def test_init_shapes():
@@ -28,6 +29,12 @@ def test_init_shapes():
     assert s.solve.U.shape == (CONFIG.Nc, 4) and not bool(s.solve.fallback)
     with pytest.raises(ValueError, match="spheres"):
         controller.init(CONFIG, P, spheres=-1, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="boxes"):
+        controller.init(CONFIG, P, spheres=1, boxes=-1, key=jax.random.PRNGKey(0))
+    # a state built for no box, stepped in a world of one: the solve's rows would not match
+    with pytest.raises(ValueError, match="World.box_mask"):
+        controller.step(fresh(boxes=0), X, controller.Measurements(spheres=jnp.zeros((1, 3))),
+                        WORLD, desired=jnp.zeros((CONFIG.Np, 3)))
 
 
 def test_bad_inputs_name_the_field():

@@ -65,3 +65,19 @@ def test_nonfinite_values_are_none_and_counted():
     assert m["rms_tracking_error_m"] is None and m["nonfinite_steps"] == 1
     assert m["final_tracking_error_m"] == pytest.approx(0.05)
     strict(json.dumps(m, allow_nan=False))
+
+
+def test_unsafe_steps_and_the_solve_statuses_are_counted():
+    """An applied plan more than 1 mm inside its own bound while the shifted plan was not is
+    unsafe; one whose shifted plan was as bad is not; the statuses are counted apart."""
+    from jaxnmpc import solver
+
+    tr = synthetic(6)
+    tr = tr._replace(violation=np.array([0.0, 2e-3, 2e-3, 5e-4, 0.0, 0.0]),
+                     warm_violation=np.array([0.0, 0.0, 3e-3, 0.0, 0.0, 0.0]),
+                     status=np.array([solver.CONVERGED, solver.RUNNING, solver.SHIFTED,
+                                      solver.STALLED, solver.SHIFTED, solver.CONVERGED]))
+    m = metrics.summary(tr, CONFIG, "path", T=0.5)
+    assert m["unsafe_steps"] == 1
+    assert (m["unconverged_steps"], m["shifted_steps"], m["stalled_steps"]) == (1, 2, 1)
+    assert m["converged_fraction"] == pytest.approx(2 / 6)

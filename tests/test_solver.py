@@ -20,7 +20,8 @@ _jit_solve = compiler.jit(solver.solve)
 def _solve(config, params, x0, desired, obstacles, warm=None):
     """`solver.solve` with the warm start always given (a cold one as the `initial_guess` that
     `solve` takes without one): one compiled program serves cold and warm solves."""
-    warm = solver.initial_guess(config, x0.dtype) if warm is None else warm
+    warm = (solver.initial_guess(config, x0.dtype, pairs=nmpc.pair_count(obstacles))
+            if warm is None else warm)
     return _jit_solve(config, params, x0, desired, obstacles, warm)
 
 
@@ -149,8 +150,9 @@ def test_initial_speed_beyond_the_bound_is_driven_back(single_solve):
 
 
 # a converged solve: the finite differences then see the solution, not an iteration budget
-# (with an active bound the Gauss-Newton steps converge linearly: ~100 iterations to 1e-7 V)
-CONVERGED = dict(iterations=200, qp_iterations=20, tol=1e-14)
+# (with an active bound the Gauss-Newton steps converge linearly: ~100 iterations to 1e-7 V);
+# no decrease certifies it, so it runs until the merit resolves none (it ends STALLED there)
+CONVERGED = dict(iterations=200, qp_iterations=20, tol=1e-14, decrease_tol=0.0)
 # With a bound active the reduced Hessian of these problems can have eigenvalues near 1e-5, so
 # the solution itself is known to ~1e-4 V: a small move weight conditions the reduced problem,
 # so that finite differences can judge the derivative.
@@ -194,30 +196,32 @@ def test_implicit_gradient_with_active_clearance_bound():
     """The clearance bound set 1 cm above the unconstrained solution's clearance: it binds."""
     x0, d, o = instance(2)
     free = nmpc.NMPCConfig.soft_only(**ACTIVE)
-    do = _predict(free, P, _solve(free, P, x0, d, o).U, x0, d, o).do
+    pairs = _predict(free, P, _solve(free, P, x0, d, o).U, x0, d, o).pairs
     # built as `free` was, so that its leaves have the same types: the compiled programs serve
     config = nmpc.NMPCConfig.soft_only(**ACTIVE, clearance_constraint=1.0,
-                                       d_safe=float(jnp.min(do)) + 0.01)
+                                       d_safe=float(jnp.min(pairs)) + 0.01)
     res = _solve(config, P, x0, d, o)
-    assert float(jnp.max(res.multipliers[:, 8])) > 1e-3 and float(res.violation) <= 1e-9
+    assert float(jnp.max(res.multipliers[:, 8:])) > 1e-3 and float(res.violation) <= 1e-9
     gradient_check(config, x0, d, o, rtol=ACTIVE_RTOL, eps=ACTIVE_EPS)
 
 
 def test_converged_status_is_a_stationary_point():
-    """A solve stopped by the default tolerance (its next step below 1e-4 half ranges) holds the
-    optimum that tol 1e-14 reaches from the same cold start (float64), before the budget ends.
-    Cold starts converge linearly (14-78 iterations here, docs/nmpc.md), so the budget is
-    CONVERGED's, which this file's single solve has compiled already. U itself is known only
-    to ~0.1 V along the cost's flattest direction there (the step under-reads the distance
-    when convergence is linear), so the cost is what is compared."""
-    stop = nmpc.NMPCConfig.soft_only(**{**CONVERGED, "tol": nmpc.NMPCConfig.tol})
+    """A solve stopped by the default tolerances (its next step below 1e-4 half ranges, or its
+    predicted decrease below 2e-6 of the merit) is certified before the budget ends, and its
+    cost is within 1e-4 of the optimum that a solve run to the merit's resolution reaches from
+    the same cold start (float64). Cold starts converge linearly, so the decrease of the next
+    step under-reads the gap left: measured 1.3e-6 to 4.4e-6 on seven seeds, 3.6e-5 on seed 6
+    (docs/nmpc.md). The budget is CONVERGED's, which this file's single solve has compiled."""
+    stop = nmpc.NMPCConfig.soft_only(**{**CONVERGED, "tol": nmpc.NMPCConfig.tol,
+                                        "decrease_tol": nmpc.NMPCConfig.decrease_tol})
     reference = nmpc.NMPCConfig.soft_only(**CONVERGED)
     for seed in range(N_TEST):
         problem = instance(seed)
         res, ref = _solve(stop, P, *problem), _solve(reference, P, *problem)
         assert int(res.status) == solver.CONVERGED, seed
+        assert int(res.test) != solver.NO_TEST, seed
         assert int(res.iterations) < CONVERGED["iterations"], seed
-        assert float(res.cost) <= float(ref.cost) * (1 + 1e-6), (seed, res.cost, ref.cost)
+        assert float(res.cost) <= float(ref.cost) * (1 + 1e-4), (seed, res.cost, ref.cost)
 
 
 def test_singular_kkt_system_is_regularised():
@@ -265,3 +269,63 @@ def test_a_padded_problem_solves_as_its_own(single_solve):
             pad = single_solve(padded, P, x0, hold(d), o6, pad)
     with pytest.raises(ValueError, match="NMPCConfig.steps_used"):
         config.replace(steps_used=3.0, moves_used=4.0)
+
+
+def _scaled_violation(config, U, x0, d, o):
+    """The max violation of U's constraints in their natural units (`nmpc.constraint_scale`)."""
+    c = nmpc.constraints(config, _predict(config, P, U, x0, d, o))
+    scale = nmpc.constraint_scale(config, nmpc.pair_count(o))[None, :]
+    return float(jnp.max(jnp.maximum(c / scale, 0.0)))
+
+
+def test_a_capped_solve_returns_its_best_plan_and_names_its_test(batched_solve):
+    """At the paper's settings, cold starts and the budget of 12: a solve either is certified
+    (and says by which test) or returns a plan whose scaled violation is no larger than the
+    shifted warm start's (beyond tol) and whose cost is no larger where both are feasible; a
+    warm start that breaks the clearance bound is repaired, not applied."""
+    config = nmpc.NMPCConfig.paper()
+    problems = [instance(seed) for seed in range(N_TEST)]
+    res = batched_solve(config, P, *batch(problems))
+    status, test = np.asarray(res.status), np.asarray(res.test)
+    np.testing.assert_array_equal(status == solver.CONVERGED, test != solver.NO_TEST)
+    assert (status != solver.CONVERGED).any()  # the budget ends some: the rule is exercised
+    tol = float(config.tol)
+    for i, (x0, d, o) in enumerate(problems):
+        warm = jnp.zeros_like(res.U[i])  # the cold start, shifted: still zero
+        ours, theirs = (_scaled_violation(config, U, x0, d, o) for U in (res.U[i], warm))
+        # (the snap onto the box moves a voltage by at most solver.SNAP half ranges)
+        assert ours <= max(theirs, tol) + 1e-6, (i, ours, theirs)
+        if theirs <= tol and status[i] != solver.CONVERGED:
+            assert float(res.cost[i]) <= float(nmpc.cost(config, P, warm, x0, d, o)) + 1e-9, i
+
+
+def test_the_clearance_bound_holds_on_every_pair(batched_solve):
+    """D_o >= d_safe as one row per link-obstacle pair: at a certified solution the exact
+    (hard-min) clearance of every predicted pose holds the bound to tol, where the soft minimum
+    it once bounded sits up to tau log(pairs) below it."""
+    config = nmpc.NMPCConfig.paper()
+    problems = [instance(seed) for seed in range(N_TEST)]
+    res = batched_solve(config, P, *batch(problems))
+    assert np.sum(np.asarray(res.converged)) >= 2
+    for i, (x0, d, o) in enumerate(problems):
+        if bool(res.converged[i]):
+            states = _predict(config, P, res.U[i], x0, d, o).states
+            exact = min(float(geometry.clearance(P, q, nmpc.obstacles_at(o, j)))
+                        for j, q in enumerate(states[:, :4]))
+            assert exact >= float(config.d_safe - config.tol * config.do_max), (i, exact)
+
+
+def test_the_linearisation_is_the_cost_s_gradient():
+    """The solver's gradient of the cost (in scaled voltages) equals `jax.grad` of `nmpc.cost`
+    with every weight non-zero, and its model is symmetric positive semi-definite."""
+    config = nmpc.NMPCConfig.paper(Nc=3, move_weight=0.3, terminal_weight=2.0, R=0.4)
+    x0, d, o = instance(4)
+    U = jnp.asarray(np.random.default_rng(0).uniform(-6.0, 6.0, (3, 4)))
+    rows = nmpc.constraint_rows(o)
+    scales = solver._scales(config, U.dtype, rows)
+    lin = solver._linearise(config, P, U, solver.Problem(x0, d, o), scales,
+                            jnp.zeros(config.Np * rows))
+    grad = jax.grad(lambda U: nmpc.cost(config, P, U, x0, d, o))(U)
+    np.testing.assert_allclose(lin.grad, grad.reshape(-1) * scales.voltage, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(lin.hess, lin.hess.T, rtol=0, atol=1e-14)
+    assert float(jnp.min(jnp.linalg.eigvalsh(lin.hess))) >= -1e-12

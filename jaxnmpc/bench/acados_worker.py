@@ -11,8 +11,9 @@ are weighted, the previous voltage; the dynamics are acados's RK4 (ERK) of
 discrete map); an external cost on each stage's state (eq. (5): the normalised
 tracking and avoidance terms, from `casadi_reference.tip_terms`) with its exact Hessian but
 not the dynamics' second derivatives; the voltage box (7) as input bounds; the velocity box (8)
-and the clearance bound as soft constraints with an exact (l1) penalty, so that a problem
-whose joint already moves faster than its bound stays solvable, as jaxnmpc's elastic QP does.
+and the clearance bound, one row per link-sphere pair (links 2-4: 3 rows, as
+`nmpc.constraints`), as soft constraints with an exact (l1) penalty, so that a problem whose
+joint already moves faster than its bound stays solvable, as jaxnmpc's elastic QP does.
 SQP with merit backtracking, or SQP-RTI (one iteration); full-condensing HPIPM.
 
 IN holds the problems (x0 (n, 8), desired (n, N, 3), spheres (n, N, 3), radius (n,)) and a
@@ -65,11 +66,13 @@ class Stage(NamedTuple):
     next_x: object  # the discrete dynamics: the state after T
     cost: object  # the stage's share of eq. (5)
     terminal_cost: object  # the last stage's (no move)
-    clearance: object  # smooth D_o at the stage's state [m]
+    clearance: object  # smooth D_o at the stage's state [m], the cost's
+    pairs: object  # (PAIRS,) each link-sphere distance at the stage's state [m], the bound's
     moves: bool  # whether the previous voltage is a state
 
 
 P = 10  # per stage: desired tip (3), sphere centre (3) and radius, the weights of eq. (5) (3)
+PAIRS = 3  # links 2-4 and the one sphere: the clearance bound's rows per stage
 
 
 def stage(config, params) -> Stage:
@@ -86,7 +89,8 @@ def stage(config, params) -> Stage:
     p = ca.SX.sym("p", P)
     des, sph, rad, w_track, w_avoid, w_move = p[0:3], p[3:6], p[6], p[7], p[8], p[9]
     empty = ca.SX(0, 1)
-    dp, do = ref.tip_terms(config, params, 1, 0)(x[:4], des, sph, rad, empty, empty, empty)
+    dp, do, pairs = ref.tip_terms(config, params, 1, 0)(x[:4], des, sph, rad, empty, empty,
+                                                        empty)
     track, avoid = ref.normalised(config, dp, do)
     terminal = w_track * track + w_avoid * avoid
     cost = terminal
@@ -95,7 +99,8 @@ def stage(config, params) -> Stage:
         cost = cost + w_move * ca.dot(du, du)
     f = ref.closed_form_state_derivative(params)
     next_x = ca.vertcat(ref.rk4(f, x, u, c["T"], config.substeps), u if moves else empty)
-    return Stage(ca.vertcat(x, u_prev), u, p, f(x, u), next_x, cost, terminal, do, moves)
+    return Stage(ca.vertcat(x, u_prev), u, p, f(x, u), next_x, cost, terminal, do, pairs,
+                 moves)
 
 
 def stage_parameters(config, desired, sphere, radius) -> np.ndarray:
@@ -138,7 +143,7 @@ def ocp(config, params, variant: dict):
     model.cost_expr_ext_cost_e = st.terminal_cost
     clearance = c["clearance_constraint"] > 0
     if clearance:
-        model.con_h_expr = model.con_h_expr_e = st.clearance
+        model.con_h_expr = model.con_h_expr_e = st.pairs  # each pair >= d_safe
     o = AcadosOcp()
     o.model = model
     o.dims.N = N
@@ -154,13 +159,13 @@ def ocp(config, params, variant: dict):
     cons.lbx = cons.lbx_e = np.asarray(config.qd_min, float)
     cons.ubx = cons.ubx_e = np.asarray(config.qd_max, float)
     if clearance:
-        cons.lh = cons.lh_e = np.array([c["d_safe"]])
-        cons.uh = cons.uh_e = np.array([UNBOUNDED])
+        cons.lh = cons.lh_e = np.full(PAIRS, c["d_safe"])
+        cons.uh = cons.uh_e = np.full(PAIRS, UNBOUNDED)
     # soft: with hard bounds 6 of 20 random problems ended in an infeasible QP
     cons.idxsbx = cons.idxsbx_e = np.arange(4)
     if clearance:
-        cons.idxsh = cons.idxsh_e = np.array([0])
-    ns = 4 + int(clearance)
+        cons.idxsh = cons.idxsh_e = np.arange(PAIRS)
+    ns = 4 + PAIRS * int(clearance)  # the same l1 price on every softened row
     for side in ("zl", "zu", "zl_e", "zu_e"):
         setattr(o.cost, side, SOFT_L1 * np.ones(ns))
     for side in ("Zl", "Zu", "Zl_e", "Zu_e"):
@@ -217,7 +222,7 @@ class Solver:
         for j, p in enumerate(stage_parameters(self.config, desired, sphere, radius)):
             s.set(j, "p", p)
         if self.ocp.model.con_h_expr is not None:  # the current state's clearance is given
-            s.constraints_set(0, "lh", np.array([-UNBOUNDED]))
+            s.constraints_set(0, "lh", np.full(PAIRS, -UNBOUNDED))
 
     def _start(self, x0, U) -> None:
         """The iterate from the plan U (N, 4): the states by the plan's first guess (x0 held)."""

@@ -8,8 +8,12 @@ kinetic energy of the thin rods (docs/model.md): M = d^2 T / d qd^2 and
 C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq; the tests hold the two to each other. The geometry is
 `geometry.py`'s loop-free capsule-box distance (closed-form candidates) written once more.
 Cost (5), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
-bound as constraints, with exact first and second derivatives. Needs `pip install casadi` (the
-`bench` and `test` extras).
+bound (one row per link-obstacle pair, as `nmpc.constraints`) as constraints, with exact first and
+second derivatives. Needs `pip install casadi` (the `bench` and `test` extras).
+
+The model is built for S spheres and K boxes, all of them live: the problems it is given hold
+the live slots only (`problems.casadi_problem`), so an empty slot, which `nmpc.py` keeps at
+`geometry.FAR` (its pair rows never active), has no row here at all.
 """
 
 from __future__ import annotations
@@ -189,8 +193,9 @@ class Model(NamedTuple):
     U: ca.SX | ca.MX  # (4 Nc,) decision variables, moves in sequence [V]
     p: ca.SX | ca.MX  # the problem's numbers (`parameters`)
     cost: ca.SX | ca.MX  # () eq. (5) and the optional terms, as `nmpc.prediction_cost`
-    constraints: ca.SX | ca.MX  # (Np * 9,) `nmpc.constraints` row-major: c <= 0
-    g: ca.SX | ca.MX  # the NLP's constraints: each step's qd (4) and, when on, D_o
+    # (Np * (8 + P),) `nmpc.constraints` row-major, P = 3 (S + K) link-obstacle pairs: c <= 0
+    constraints: ca.SX | ca.MX
+    g: ca.SX | ca.MX  # the NLP's constraints: each step's qd (4) and, when on, its P pairs
     lbg: np.ndarray
     ubg: np.ndarray
     lbx: np.ndarray  # (4 Nc,) voltage box (7)
@@ -209,10 +214,18 @@ def _soft_min(d, tau):
     return dmin - tau * ca.log(ca.sum1(ca.exp(-(d - dmin) / tau)))
 
 
+def pair_count(S: int, K: int) -> int:
+    """P, the link-obstacle pairs of one pose: links 2-4 times the S + K obstacles
+    (`nmpc.pair_count`)."""
+    return 3 * (S + K)
+
+
 def tip_terms(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Function:
-    """The cost's two distances at one pose, as an SX function: (q (4,), desired (3,), sphere
-    centres (3 S,), radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,)
-    row-major) -> (D_p, smooth D_o)."""
+    """The cost's two distances and the clearance bound's pairs at one pose, as an SX function:
+    (q (4,), desired (3,), sphere centres (3 S,), radii (S,), box centres (3 K,), half extents
+    (3 K,), rotations (9 K,) row-major) -> (D_p, smooth D_o, each link-obstacle distance
+    (P,)), the pairs in `geometry.link_distances`'s order flattened row-major: for each of links
+    2-4, the spheres then the boxes."""
     q, des = ca.SX.sym("q", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
     bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
@@ -230,24 +243,26 @@ def tip_terms(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Funct
             rot = ca.reshape(br[9 * k: 9 * k + 9], 3, 3).T  # row-major in
             d.append(segment_box_distance(a, b, bc[3 * k: 3 * k + 3], bh[3 * k: 3 * k + 3], rot)
                      - radii[link])
-    do = _soft_min(ca.vertcat(*d), c["clearance_temperature"])
+    pairs = ca.vertcat(*d)
+    do = _soft_min(pairs, c["clearance_temperature"])
     return ca.Function("tip_terms", [q, des, sph, rad, bc, bh, br],
-                       [ca.sqrt(ca.dot(e, e) + eps**2) - eps, do])
+                       [ca.sqrt(ca.dot(e, e) + eps**2) - eps, do, pairs])
 
 
 def stage(config: NMPCConfig, params: ArmParams, S: int, K: int,
           dynamics: str = "closed_form") -> ca.Function:
     """One horizon step as an SX function: (x (8,), V (4,), desired (3,), sphere centres (3 S,),
     radii (S,), box centres (3 K,), half extents (3 K,), rotations (9 K,) row-major) ->
-    (next state (8,), D_p, smooth D_o). dynamics: a key of DYNAMICS."""
+    (next state (8,), D_p, smooth D_o, the link-obstacle distances (P,) of `tip_terms`).
+    dynamics: a key of DYNAMICS."""
     f = DYNAMICS[dynamics](params)
     terms = tip_terms(config, params, S, K)
     x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
     bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
     x1 = rk4(f, x, V, _scalars(config)["T"], config.substeps)
-    dp, do = terms(x1[:4], des, sph, rad, bc, bh, br)
-    return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br], [x1, dp, do])
+    dp, do, pairs = terms(x1[:4], des, sph, rad, bc, bh, br)
+    return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br], [x1, dp, do, pairs])
 
 
 def normalised(config: NMPCConfig, dp, do):
@@ -266,10 +281,11 @@ def voltage_scale(config: NMPCConfig) -> np.ndarray:
 
 def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX,
           dynamics: str = "closed_form") -> Model:
-    """Cost, constraints and bounds of `nmpc.py`'s problem. sym: ca.SX inlines every step into
-    one expression graph; ca.MX calls the SX `stage` function once per step, so that derivatives
-    (and generated C) are made per step and shared across the horizon. dynamics: the peers'
-    closed-form ODE, or "lagrangian", the independent derivation (DYNAMICS)."""
+    """Cost, constraints and bounds of `nmpc.py`'s problem for S spheres and K boxes, every
+    slot live (the clearance bound: one row per link-obstacle pair). sym: ca.SX inlines every
+    step into one expression graph; ca.MX calls the SX `stage` function once per step, so that
+    derivatives (and generated C) are made per step and shared across the horizon. dynamics:
+    the peers' closed-form ODE, or "lagrangian", the independent derivation (DYNAMICS)."""
     Np, Nc = config.Np, config.Nc
     step = stage(config, params, S, K, dynamics)
     U = sym.sym("U", 4 * Nc)
@@ -279,23 +295,25 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX,
     c = _scalars(config)
     qd_lo, qd_hi = _np(config.qd_min), _np(config.qd_max)
     clearance_on = c["clearance_constraint"] > 0
+    P = pair_count(S, K)
     x, J, g, lbg, ubg, cons = x0, 0, [], [], [], []
     for j in range(Np):
         v = U[4 * min(j, Nc - 1): 4 * min(j, Nc - 1) + 4]
-        x, dp, do = step(x, v, des[3 * j: 3 * j + 3], sph[3 * j * S: 3 * (j + 1) * S], rad,
-                         bc, bh, br)
+        x, dp, do, pairs = step(x, v, des[3 * j: 3 * j + 3], sph[3 * j * S: 3 * (j + 1) * S],
+                                rad, bc, bh, br)
         track, avoid = normalised(config, dp, do)
         weight = c["Q"] + (c["terminal_weight"] if j == Np - 1 else 0.0)
         J += weight * track + c["R"] * avoid
         qd = x[4:]
-        cons += [qd - qd_hi, qd_lo - qd, c["d_safe"] - do if clearance_on else -1.0 + 0 * do]
+        cons += [qd - qd_hi, qd_lo - qd,
+                 c["d_safe"] - pairs if clearance_on else -1.0 + 0 * pairs]
         g.append(qd)
         lbg += list(qd_lo)
         ubg += list(qd_hi)
-        if clearance_on:
-            g.append(do)
-            lbg.append(c["d_safe"])
-            ubg.append(np.inf)
+        if clearance_on:  # each pair >= d_safe: the exact minimum D_o is
+            g.append(pairs)
+            lbg += [c["d_safe"]] * P
+            ubg += [np.inf] * P
     scale = voltage_scale(config)
     for j in range(1, Nc):
         dU = (U[4 * j: 4 * j + 4] - U[4 * j - 4: 4 * j]) / scale

@@ -18,7 +18,8 @@ def make(config: nmpc.NMPCConfig, problems: Problems, rti: bool = False, log=pri
     """The B = 1 solve compiled once (float32), as a Peer."""
     params = f32(ArmParams.paper())
     cfg = config.replace(iterations=1) if rti else config
-    cold = solver.initial_guess(cfg, jnp.float32)
+    cold = solver.initial_guess(cfg, jnp.float32,
+                                pairs=nmpc.pair_count(problems.at(0)[2]))
     compile_s, exe = executable(compiler.jit(solver.solve), cfg, params, *problems.at(0), cold)
 
     def solve(problems, i, state):

@@ -70,7 +70,8 @@ def _solver_table(c: dict, name: str) -> list[str]:
 
 def _compare(c: dict) -> list[str]:
     lines = ["## 1. Per solve: jaxnmpc against the peers", "",
-             "Paper settings (N_p = 5, N_c = 2, hard clearance bound). Every answer is judged "
+             "Paper settings (N_p = 5, N_c = 2, hard clearance bound: one row per link-obstacle "
+             "pair). Every answer is judged "
              "in float64 by `nmpc.py`'s cost and constraints (the CasADi model reproduces them "
              "to 1e-9, tests/test_casadi_reference.py); *best* is the lowest feasible cost any "
              "solver found for that problem; *warm* starts from the previous problem's solution "
@@ -156,7 +157,8 @@ def _acados(a: dict) -> list[str]:
              "multiple shooting, acados's RK4 (ERK, 4 stages) of the closed-form ODE, the "
              "external cost's exact Hessian (projected to positive definite) without the "
              "dynamics' second derivatives, the voltage box as input bounds, the velocity box "
-             "and the clearance bound soft with an exact l1 penalty, full-condensing HPIPM, "
+             "and the clearance bound (one row per link-sphere pair) soft with an exact l1 "
+             "penalty, full-condensing HPIPM, "
              f"merit backtracking, KKT tolerance {a['tol']:g}, at most {a['max_iter']} SQP "
              "iterations; RTI is one SQP iteration from the shifted previous solution. Its wall "
              "time includes the Python interface's calls that set each problem; *acados ms* is "

@@ -25,8 +25,10 @@ class Functions(NamedTuple):
     pass in the 8 moves (measured here, float64: 0.32 ms against 0.69 ms for the two values
     apart, 0.91 ms against 1.46 ms for the gradient by reverse mode and the Jacobian apart)."""
 
-    values: object  # ((), (Np * 9,)): eq. (5), and g(u) >= 0 in SciPy's sign
-    derivatives: object  # ((Nc * 4,), (Np * 9, Nc * 4)): their derivatives in u
+    # ((), (Np * (8 + P),)): eq. (5), and g(u) >= 0 in SciPy's sign (`nmpc.constraints`:
+    # P = `nmpc.pair_count` link-obstacle pairs per step)
+    values: object
+    derivatives: object  # ((Nc * 4,), (Np * (8 + P), Nc * 4)): their derivatives in u
 
 
 def functions(params: ArmParams) -> Functions:
