@@ -158,9 +158,9 @@ def iterations_flag(parser) -> None:
     (docs/nmpc.md, "What a larger budget buys")."""
     default = PAPER_DEFAULTS["iterations"]
     parser.add_argument("--iterations", type=positive(int), default=default,
-                        help=f"SQP iterations of each solve at most (default {default}; in "
-                             f"float32, 80 makes 99%% or more of the steps stationary; "
-                             f"docs/nmpc.md)")
+                        help=f"SQP iterations of each solve at most (default {default}; a "
+                             f"solve stops once certified, a capped one applies the best plan "
+                             f"it saw; docs/nmpc.md)")
 
 
 def derivative_flags(parser) -> None:
