@@ -307,7 +307,7 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
     # the implicit derivative never passes the QP's loop, so it may stop once held
     sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
-                   *_kept(config, lin.c.size // config.Np),
+                   *_kept(config, scales.constraint.size // config.Np),
                    stop_when_held=config.differentiation == "implicit")
     model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
@@ -613,10 +613,10 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     Returns:
       SolveResult: the certified point (status CONVERGED), else the best plan the solve
       evaluated, least violation first and least cost second (status SHIFTED when that is the
-      shifted warm start). Non-finite inputs or
-      results return the shifted warm start with status FALLBACK, never NaN. With
-      `config.differentiation == "implicit"` derivatives reach U and cost by the
-      implicit-function theorem at the KKT point, not the multipliers or counters.
+      shifted warm start). Non-finite inputs or results return the shifted warm start with
+      status FALLBACK, never NaN. With `config.differentiation == "implicit"` derivatives
+      reach U and cost by the implicit-function theorem at the KKT point, not the multipliers
+      or counters.
     """
     dtype = jnp.result_type(x0)
     rows = nmpc.constraint_rows(obstacles)
