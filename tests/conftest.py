@@ -1,7 +1,17 @@
 import os
 
-import jax
-import pytest
+# The suite compiles about a hundred programs and runs most of them for a few samples, so XLA's
+# compile time is most of its time: the machine code is generated without LLVM's optimisations
+# (a 4-step closed loop compiled in 7.1 s against 9.7 s here; the same HLO, the same arithmetic
+# rules), and tests/test_compiler.py compares optimised and unoptimised results. Tests that
+# compare two programs to the bit or run long compile optimised (helpers.OPTIMISED). Set before
+# JAX starts its backend; processes the tests start inherit it. The benchmarks run optimised.
+OPTIMISATION = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPTIMISATION}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -23,9 +33,9 @@ SHARES_WITH = {"test_tune.py": "test_sensitivity.py", "test_sweep.py": "test_clo
 # The longest groups start first, so that no worker is left with one at the end (measured in
 # one run of the suite: the sensitivity fixture's compile took 119 s of a loaded worker, the
 # heaviest single piece; the group with the tuner's runs 87 s alone).
-LONGEST_FIRST = ("test_sensitivity.py", "test_tune.py", "test_solver.py", "test_closed_loop.py",
-                 "test_sweep.py", "test_mujoco_plant.py", "test_solver_unrolled.py",
-                 "test_oracle.py")
+LONGEST_FIRST = ("test_sensitivity.py", "test_tune.py", "test_examples.py", "test_solver.py",
+                 "test_closed_loop.py", "test_sweep.py", "test_mujoco_plant.py",
+                 "test_solver_unrolled.py", "test_oracle.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -16,6 +16,9 @@ from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
 P = ArmParams.paper()
+# the compile options of a user's program, for tests that compare two programs to the bit
+# (tests/conftest.py compiles the suite at XLA's lowest optimisation level)
+OPTIMISED = {"xla_backend_optimization_level": 2}
 
 
 def strict(text: str):

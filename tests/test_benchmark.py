@@ -1,13 +1,17 @@
-"""A smoke run of `jaxnmpc bench` and its timing helper."""
+"""A smoke run of `jaxnmpc bench`, of the device check script and of their timing helper."""
 
 import json
+import math
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnmpc import cli
+from jaxnmpc import cli, solver
 from jaxnmpc.bench.timing import executable, timed
 
 
@@ -20,6 +24,31 @@ def test_timed_compiles_apart_and_returns_the_result():
     c, exe = executable(f, x)
     assert c > 0
     assert timed(exe, x)[0] == 0.0  # an executable has nothing left to compile
+
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def test_the_device_check_runs_at_tiny_sizes(tmp_path):
+    """benchmarks/bench_device.py --tiny, in a process of its own (float32 as a user's, not the
+    suite's float64): every section prints and writes finite figures, and the float64 run on
+    the default device (here the CPU) equals the CPU's."""
+    out = tmp_path / "device.json"
+    run = subprocess.run([sys.executable, str(BENCHMARKS / "bench_device.py"), "--tiny",
+                          "--json", str(out)], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    assert figures["backend"] == jax.default_backend()
+    assert [r["lane_share"] for r in figures["solve"]] == [solver.LANE_SHARE]
+    rates = [r["us_per_problem"] for r in figures["solve"]]
+    rates += [r["scenario_steps_per_s"] for r in figures["monte_carlo"]]
+    assert all(math.isfinite(r) and r > 0 for r in rates), rates
+    assert all(math.isfinite(figures["gradient"][k]) for k in ("dJ_dQ", "dJ_dR"))
+    assert figures["peak_memory"]["GB"] > 0
+    check = figures["device_equals_cpu"]
+    assert check["equal"] and check["max_tip_difference_m"] == 0.0, check
+    for line in ("solve B=", "monte-carlo B=", "gradient of a", "float64 monte-carlo"):
+        assert line in run.stdout, line
 
 
 @pytest.mark.slow

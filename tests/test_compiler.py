@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import OPTIMISED
 
 from jaxnmpc import compiler, dynamics, geometry, scenarios
 from jaxnmpc.params import ArmParams
@@ -37,6 +38,14 @@ def test_the_cpu_options_where_this_jaxlib_accepts_them(fresh):
     assert compiler.options() == expected
 
 
+def test_no_cpu_option_on_another_backend(fresh):
+    """On a GPU or TPU the CPU's options are never passed (XLA refuses unknown options)."""
+    fresh.delenv(compiler.ENV, raising=False)
+    fresh.delenv("XLA_FLAGS", raising=False)
+    fresh.setattr(jax, "default_backend", lambda: "gpu")
+    assert compiler.options() == {}
+
+
 def test_an_option_this_jaxlib_does_not_know_is_left_out(fresh):
     fresh.setattr(compiler, "CPU_OPTIONS", {"xla_cpu_no_such_option": False})
     assert compiler.options() == {}
@@ -53,7 +62,7 @@ def test_the_user_can_keep_xlas_defaults(fresh, env):
 
 def test_the_options_change_the_machine_code_not_the_arithmetic():
     """float64: a 10-s rollout of the arm and its clearance from the paper's box, compiled with
-    the options and with XLA's defaults, agree to rounding."""
+    the options, with XLA's defaults and optimised, agree to rounding."""
     params = ArmParams.paper()
     x0 = jnp.asarray([0.1, 0.4, -1.2, 0.3, 0.0, 0.0, 0.0, 0.0])
     V = jnp.asarray(np.random.default_rng(0).uniform(-24, 24, (20, 4)))
@@ -63,8 +72,13 @@ def test_the_options_change_the_machine_code_not_the_arithmetic():
         xs = dynamics.rollout(params, x0, V, 0.5, 4)
         return xs, jax.vmap(geometry.clearance, (None, 0, None))(params, xs[:, :4], obstacles)
 
+    # the reference at XLA's default optimisation level too (tests/conftest.py compiles the
+    # suite unoptimised)
+    optimised = jax.jit(run, compiler_options=OPTIMISED)
     (xs, d), (xs_ref, d_ref) = compiler.jit(run)(x0, V), jax.jit(run)(x0, V)
     assert xs.dtype == jnp.float64
     assert np.all(np.isfinite(xs_ref))
-    np.testing.assert_allclose(xs, xs_ref, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(d, d_ref, rtol=1e-12, atol=1e-12)
+    for x, ref in ((xs, xs_ref), (d, d_ref), ((xs, d), optimised(x0, V))):
+        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in jax.tree.leaves(x)]),
+                                   np.concatenate([np.ravel(a) for a in jax.tree.leaves(ref)]),
+                                   rtol=1e-12, atol=1e-12)

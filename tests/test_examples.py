@@ -29,7 +29,14 @@ def test_a_documented_block_runs(code, monkeypatch, tmp_path):
     exec(compile(code, "<documented block>", "exec"), {"__name__": "__main__"})
 
 
-@pytest.mark.parametrize("script", sorted((ROOT / "examples").glob("*.py")), ids=lambda p: p.name)
+# the tuner's example is a whole-tool run (tests/test_tune.py and the shortest `jaxnmpc tune`
+# test its pieces): under `-m slow` with the others of pyproject.toml
+WHOLE_TOOL = {"tune_weights.py"}
+
+
+@pytest.mark.parametrize("script", [
+    pytest.param(p, id=p.name, marks=[pytest.mark.slow] if p.name in WHOLE_TOOL else [])
+    for p in sorted((ROOT / "examples").glob("*.py"))])
 def test_an_example_runs(script, monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("JAXNMPC_EXAMPLE_SECONDS", SECONDS)
     monkeypatch.chdir(tmp_path)

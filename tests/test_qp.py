@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize as so
+from helpers import OPTIMISED
 
 from jaxnmpc import compiler, qp
 
@@ -136,6 +137,13 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     assert 0.0 <= objective(np.asarray(sol.x, float)) - objective(x64) <= bound
 
 
+# two programs compared to the bit: compiled as a user's are (tests/conftest.py compiles the rest
+# of the suite unoptimised, where the two loops' code may round differently)
+optimised_fixed = jax.jit(lambda *a: qp.solve(*a, iterations=12), compiler_options=OPTIMISED)
+optimised_until_held = jax.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True),
+                               compiler_options=OPTIMISED)
+
+
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_stopping_when_held_gives_the_fixed_counts_solution(dtype):
     """A held iterate never changes again, so the loop that stops at the hold returns what the
@@ -148,7 +156,7 @@ def test_stopping_when_held_gives_the_fixed_counts_solution(dtype):
     held_early = 0
     for args in cases:
         args = [jnp.asarray(a, dtype) for a in args]
-        fixed, early = solve(*args), solve_until_held(*args)
+        fixed, early = optimised_fixed(*args), optimised_until_held(*args)
         for name, a, b in zip(qp.QPSolution._fields, fixed, early, strict=True):
             np.testing.assert_array_equal(a, b, err_msg=name)
         held_early += float(solve_11(*args).gap) <= qp.hold_gap(dtype)

@@ -323,9 +323,14 @@ def test_the_linearisation_is_the_cost_s_gradient():
     U = jnp.asarray(np.random.default_rng(0).uniform(-6.0, 6.0, (3, 4)))
     rows = nmpc.constraint_rows(o)
     scales = solver._scales(config, U.dtype, rows)
-    lin = solver._linearise(config, P, U, solver.Problem(x0, d, o), scales,
-                            jnp.zeros(config.Np * rows))
-    grad = jax.grad(lambda U: nmpc.cost(config, P, U, x0, d, o))(U)
+
+    @compiler.jit  # one program: eagerly, each of the prediction's many ops compiles alone
+    def both(U):
+        lin = solver._linearise(config, P, U, solver.Problem(x0, d, o), scales,
+                                jnp.zeros(config.Np * rows))
+        return lin, jax.grad(lambda U: nmpc.cost(config, P, U, x0, d, o))(U)
+
+    lin, grad = both(U)
     np.testing.assert_allclose(lin.grad, grad.reshape(-1) * scales.voltage, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(lin.hess, lin.hess.T, rtol=0, atol=1e-14)
     assert float(jnp.min(jnp.linalg.eigvalsh(lin.hess))) >= -1e-12
