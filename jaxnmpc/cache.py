@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-from jax._src import monitoring
+from jax import monitoring
 
 from jaxnmpc import compiler
 

@@ -30,6 +30,9 @@ from jaxnmpc.scenarios import Scenario, time_scaled_spheres
 MEASUREMENT_AXES = ("noise", "dropout", "outlier")
 SCENE_AXES = ("obstacle_speed", "mass_scale")
 AXES = nmpc.SCALARS + MEASUREMENT_AXES + SCENE_AXES
+# config fields the scene must agree with: a swept value would change the controller's model
+# alone (the scene's samples, path and plant step are made at its own period)
+UNSWEPT = ("T",)
 
 
 def grid(**axes: Sequence[float]) -> dict[str, np.ndarray]:
@@ -45,6 +48,9 @@ def check_grid(points: Mapping[str, np.ndarray]) -> int:
         raise ValueError("grid: needs at least one axis")
     sizes = set()
     for name, values in points.items():
+        if name in UNSWEPT:
+            raise ValueError(f"grid.{name}: cannot be swept: the scene is sampled at its own "
+                             f"period (Scenario.T); make a scene per period and run each")
         if name not in AXES:
             raise ValueError(f"grid: unknown axis {name!r}; expected one of {AXES}")
         v = np.asarray(values, float)

@@ -55,3 +55,27 @@ def test_no_module_imports_from_a_layer_below_its_own():
             if name in rank and name != top and rank[name] > rank[top]:
                 wrong.append(f"{path.relative_to(ROOT)} imports {name}")
     assert wrong == []
+
+
+# JAX's internals that have no public handle: whether the backend has started (joining a run
+# must come first) and the distributed runtime's client (its heartbeat settings)
+JAX_INTERNALS = {"jaxnmpc/distributed.py": {"jax._src.xla_bridge", "jax._src.distributed"}}
+
+
+def test_no_module_reaches_into_jax_internals_where_a_public_api_exists():
+    """`jax._src` only where docs/architecture.md's rule allows it (JAX_INTERNALS), in the
+    package, the benchmarks and the experiments."""
+    wrong = []
+    for folder in ("jaxnmpc", "benchmarks", "experiments", "examples"):
+        for path in (ROOT / folder).rglob("*.py"):
+            name = str(path.relative_to(ROOT))
+            for node in ast.walk(ast.parse(path.read_text())):
+                modules = ([node.module] if isinstance(node, ast.ImportFrom) and node.module
+                           else [a.name for a in node.names] if isinstance(node, ast.Import)
+                           else [])
+                if isinstance(node, ast.ImportFrom) and node.module == "jax._src":
+                    modules = [f"jax._src.{a.name}" for a in node.names]
+                for m in modules:
+                    if m.startswith("jax._src") and m not in JAX_INTERNALS.get(name, set()):
+                        wrong.append(f"{name} imports {m}")
+    assert wrong == []

@@ -162,6 +162,8 @@ def test_bad_grid_names_the_axis():
         sweep.check_grid({"mass_scale": np.array([1.0, -1.0])})
     with pytest.raises(ValueError, match="lengths"):
         sweep.check_grid({"Q": np.ones(2), "R": np.ones(3)})
+    with pytest.raises(ValueError, match=r"grid\.T: cannot be swept"):
+        sweep.check_grid({"T": np.array([0.25, 0.5])})
     # a padded horizon beyond the static one, or half of the pair: named before any compile
     for bad in ({"steps_used": np.array([3.0, 6.0]), "moves_used": np.array([1.0, 1.0])},
                 {"steps_used": np.array([3.0])}):

@@ -24,19 +24,15 @@ def run(args):
     """The parsed command, in the floating point of its --precision (every command that runs
     the closed loop has one: float64 for those that differentiate, whose float32 loop is
     piecewise at the scale of a finite-difference step, docs/sensitivity.md; float32, the
-    library's default, for the others). The setting is the process's and is put back after, so
-    a command called in-process leaves its caller's as it was."""
+    library's default, for the others). The setting is this thread's (`jax.enable_x64`) for the
+    command's time, so a command called in-process leaves its caller's as it was."""
     _cache_for_unrolled(args)
     if not hasattr(args, "precision"):
         return args.func(args)
     import jax
 
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", args.precision == "float64")
-    try:
+    with jax.enable_x64(args.precision == "float64"):
         return args.func(args)
-    finally:
-        jax.config.update("jax_enable_x64", before)
 
 
 def _cache_for_unrolled(args) -> None:
