@@ -120,6 +120,7 @@ class _Scales(NamedTuple):
     lo: jax.Array  # (Nc, 4) voltage bounds [V]
     hi: jax.Array  # (Nc, 4)
     penalty: jax.Array  # () the first l1 price of one unit of scaled violation
+    forgiven: jax.Array  # () scaled violation per row the merit does not price (merit_slack tol)
 
 
 class _Linearisation(NamedTuple):
@@ -172,7 +173,8 @@ def _scales(config: NMPCConfig, dtype, rows: int) -> _Scales:
         # merit_penalty times the sum of the cost's weights: the price then follows the
         # multipliers when the weights are swept
         penalty=(config.merit_penalty * (config.Q + config.R + config.terminal_weight
-                                         + config.move_weight)).astype(dtype))
+                                         + config.move_weight)).astype(dtype),
+        forgiven=(config.merit_slack * config.tol).astype(dtype))
 
 
 def _predict(config: NMPCConfig, params: ArmParams, U, problem: Problem) -> Prediction:
@@ -185,9 +187,14 @@ def _violation(lin: _Linearisation, scales: _Scales) -> jax.Array:
     return jnp.maximum(lin.c / scales.constraint, 0.0)
 
 
+def _priced_violation(c, scales: _Scales) -> jax.Array:
+    """() the violation the merit prices: each row's scaled violation beyond `forgiven`."""
+    return jnp.sum(jnp.maximum(c / scales.constraint - scales.forgiven, 0.0))
+
+
 def _merit(lin: _Linearisation, scales: _Scales, penalty) -> jax.Array:
-    """The exact l1 merit: cost plus the penalty times the scaled constraint violation."""
-    return lin.cost + penalty * jnp.sum(_violation(lin, scales))
+    """The l1 merit: cost plus the penalty times the priced constraint violation."""
+    return lin.cost + penalty * _priced_violation(lin.c, scales)
 
 
 def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
@@ -309,9 +316,9 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
     sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
                    *_kept(config, scales.constraint.size // config.Np),
                    stop_when_held=config.differentiation == "implicit")
-    model_violation = jnp.sum(jnp.maximum(lin.c + lin.jac_c @ sol.x, 0.0) / scales.constraint)
+    model_violation = _priced_violation(lin.c + lin.jac_c @ sol.x, scales)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
-    decrease = penalty * (jnp.sum(_violation(lin, scales)) - model_violation) - quad
+    decrease = penalty * (_priced_violation(lin.c, scales) - model_violation) - quad
     return _Step(x=sol.x, z=sol.z, decrease=jnp.maximum(decrease, 0.0),
                  elastic=jnp.max(sol.t / scales.constraint) > config.tol)
 

@@ -315,6 +315,37 @@ def test_the_clearance_bound_holds_on_every_pair(batched_solve):
             assert exact >= float(config.d_safe - config.tol * config.do_max), (i, exact)
 
 
+def test_merit_slack_prices_only_what_the_certificate_refuses(batched_solve):
+    """merit_slack = 1 leaves each row's scaled violation up to tol out of the merit; from cold
+    starts the solves it certifies hold every row to tol and end where the exact merit's
+    certified ones do (cost to 1e-4 relative)."""
+    exact, slack = nmpc.NMPCConfig.paper(), nmpc.NMPCConfig.paper(merit_slack=1.0)
+    tol = float(exact.tol)
+    rows = nmpc.VELOCITY_ROWS + 1
+    scales = solver._scales(slack, jnp.float64, rows)
+    scaled = np.zeros(exact.Np * rows)
+    scaled[:3], scaled[3:5] = 0.5 * tol, 3.0 * tol  # within tol, and beyond it
+    n = exact.Nc * 4
+    lin = solver._Linearisation(cost=jnp.asarray(1.0), c=jnp.asarray(scaled) * scales.constraint,
+                                grad=jnp.zeros(n), hess=jnp.zeros((n, n)),
+                                jac_c=jnp.zeros((scaled.size, n)))
+    np.testing.assert_allclose(solver._merit(lin, scales, 10.0), 1.0 + 10.0 * 2 * 2.0 * tol,
+                               rtol=1e-12)
+    np.testing.assert_allclose(
+        solver._merit(lin, solver._scales(exact, jnp.float64, rows), 10.0),
+        1.0 + 10.0 * (3 * 0.5 + 2 * 3.0) * tol, rtol=1e-12)
+
+    problems = [instance(seed) for seed in range(N_TEST)]
+    ours, ref = (batched_solve(c, P, *batch(problems)) for c in (slack, exact))
+    both = np.asarray(ours.converged) & np.asarray(ref.converged)
+    assert both.sum() >= 2
+    for i, (x0, d, o) in enumerate(problems):
+        if bool(ours.converged[i]):
+            assert _scaled_violation(slack, ours.U[i], x0, d, o) <= tol + 1e-9, i
+        if both[i]:
+            np.testing.assert_allclose(ours.cost[i], ref.cost[i], rtol=1e-4, err_msg=str(i))
+
+
 def test_the_linearisation_is_the_cost_s_gradient():
     """The solver's gradient of the cost (in scaled voltages) equals `jax.grad` of `nmpc.cost`
     with every weight non-zero, and its model is symmetric positive semi-definite."""
