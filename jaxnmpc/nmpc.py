@@ -56,9 +56,10 @@ class NMPCConfig:
         elastic QP, relative to Q + R + terminal_weight + move_weight (it must exceed every
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
       merit_slack: the scaled violation per constraint row that the merit leaves unpriced, in
-        units of tol (0: the exact l1 merit). At 1 (the default) the merit prices only what
-        the certificate would refuse, so a step along an active nonlinear bound is not rejected
-        or damped for the second-order violation its linearisation cannot see; docs/nmpc.md.
+        units of tol (0, the default: the exact l1 merit). At 1 the merit prices only what the
+        certificate would refuse, so a step along an active nonlinear bound is not damped for
+        the second-order violation its linearisation cannot see: more solves certified, but a
+        closed loop less smooth in its parameters; docs/nmpc.md.
       tol: convergence tolerance: a solve is certified (CONVERGED) when its scaled constraint
         violation (`constraint_scale`) is at most tol and, under a trusted damping, its next SQP
         step moves no voltage by more than tol half voltage ranges or would decrease the merit
@@ -102,7 +103,7 @@ class NMPCConfig:
     clearance_temperature: jax.Array = leaf(0.005, shape=(), positive=True)
     dp_smoothing: jax.Array = leaf(1e-3, shape=(), nonnegative=True)
     merit_penalty: jax.Array = leaf(2.0, shape=(), positive=True)
-    merit_slack: jax.Array = leaf(1.0, shape=(), nonnegative=True)
+    merit_slack: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     tol: jax.Array = leaf(1e-4, shape=(), nonnegative=True)
     decrease_tol: jax.Array = leaf(2e-6, shape=(), nonnegative=True)
     prediction_margin: jax.Array = leaf(0.0, shape=(), nonnegative=True)

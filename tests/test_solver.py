@@ -316,11 +316,11 @@ def test_the_clearance_bound_holds_on_every_pair(batched_solve):
 
 
 def test_merit_slack_prices_only_what_the_certificate_refuses(batched_solve):
-    """merit_slack = 1 (the default) leaves each row's scaled violation up to tol out of the
-    merit; from cold starts the solves it certifies hold every row to tol and end where the
-    exact merit's (merit_slack = 0) certified ones do (cost to 1e-4 relative)."""
-    exact, slack = nmpc.NMPCConfig.paper(merit_slack=0.0), nmpc.NMPCConfig.paper()
-    assert float(slack.merit_slack) == 1.0
+    """merit_slack = 1 leaves each row's scaled violation up to tol out of the merit; from cold
+    starts the solves it certifies hold every row to tol and end where the exact merit's (the
+    default, merit_slack = 0) certified ones do (cost to 1e-4 relative)."""
+    exact, slack = nmpc.NMPCConfig.paper(), nmpc.NMPCConfig.paper(merit_slack=1.0)
+    assert float(exact.merit_slack) == 0.0
     tol = float(exact.tol)
     rows = nmpc.VELOCITY_ROWS + 1
     scales = solver._scales(slack, jnp.float64, rows)
