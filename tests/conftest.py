@@ -4,7 +4,7 @@ import os
 # compile time is most of its time: the machine code is generated without LLVM's optimisations
 # (a 4-step closed loop compiled in 7.1 s against 9.7 s here; the same HLO, the same arithmetic
 # rules), and tests/test_compiler.py compares optimised and unoptimised results. Tests that
-# compare two programs to the bit or run long compile optimised (helpers.OPTIMISED). Set before
+# compare two programs to the bit or run long compile optimised (helpers.optimised). Set before
 # JAX starts its backend; processes the tests start inherit it. The benchmarks run optimised.
 OPTIMISATION = "--xla_backend_optimization_level=0"
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):

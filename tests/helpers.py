@@ -16,9 +16,14 @@ from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
 P = ArmParams.paper()
-# the compile options of a user's program, for tests that compare two programs to the bit
-# (tests/conftest.py compiles the suite at XLA's lowest optimisation level)
-OPTIMISED = {"xla_backend_optimization_level": 2}
+
+
+def optimised(fn):
+    """`fn` jitted with the library's options at XLA's default optimisation level, as a user's
+    program is compiled: for tests that compare two programs to the bit or run long
+    (tests/conftest.py compiles the rest of the suite unoptimised)."""
+    return jax.jit(fn, compiler_options={**compiler.options(),
+                                         "xla_backend_optimization_level": 2})
 
 
 def strict(text: str):

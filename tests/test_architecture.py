@@ -62,20 +62,27 @@ def test_no_module_imports_from_a_layer_below_its_own():
 JAX_INTERNALS = {"jaxnmpc/distributed.py": {"jax._src.xla_bridge", "jax._src.distributed"}}
 
 
+def modules_imported(path: Path) -> set[str]:
+    """Every module a file imports, by its full name (`from a import b`: a.b as well as a)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+    return names
+
+
 def test_no_module_reaches_into_jax_internals_where_a_public_api_exists():
     """`jax._src` only where docs/architecture.md's rule allows it (JAX_INTERNALS), in the
-    package, the benchmarks and the experiments."""
+    package, the benchmarks, the experiments and the examples."""
     wrong = []
     for folder in ("jaxnmpc", "benchmarks", "experiments", "examples"):
         for path in (ROOT / folder).rglob("*.py"):
             name = str(path.relative_to(ROOT))
-            for node in ast.walk(ast.parse(path.read_text())):
-                modules = ([node.module] if isinstance(node, ast.ImportFrom) and node.module
-                           else [a.name for a in node.names] if isinstance(node, ast.Import)
-                           else [])
-                if isinstance(node, ast.ImportFrom) and node.module == "jax._src":
-                    modules = [f"jax._src.{a.name}" for a in node.names]
-                for m in modules:
-                    if m.startswith("jax._src") and m not in JAX_INTERNALS.get(name, set()):
-                        wrong.append(f"{name} imports {m}")
+            allowed = JAX_INTERNALS.get(name, set())
+            wrong += [f"{name} imports {m}" for m in sorted(modules_imported(path))
+                      if m.startswith("jax._src.")
+                      and not any(m == a or m.startswith(f"{a}.") for a in allowed)]
     assert wrong == []

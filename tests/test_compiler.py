@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import OPTIMISED
+from helpers import optimised
 
 from jaxnmpc import compiler, dynamics, geometry, scenarios
 from jaxnmpc.params import ArmParams
@@ -74,11 +74,9 @@ def test_the_options_change_the_machine_code_not_the_arithmetic():
 
     # the reference at XLA's default optimisation level too (tests/conftest.py compiles the
     # suite unoptimised)
-    optimised = jax.jit(run, compiler_options=OPTIMISED)
-    (xs, d), (xs_ref, d_ref) = compiler.jit(run)(x0, V), jax.jit(run)(x0, V)
-    assert xs.dtype == jnp.float64
-    assert np.all(np.isfinite(xs_ref))
-    for x, ref in ((xs, xs_ref), (d, d_ref), ((xs, d), optimised(x0, V))):
-        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in jax.tree.leaves(x)]),
-                                   np.concatenate([np.ravel(a) for a in jax.tree.leaves(ref)]),
-                                   rtol=1e-12, atol=1e-12)
+    ours, default = compiler.jit(run)(x0, V), jax.jit(run)(x0, V)
+    assert ours[0].dtype == jnp.float64
+    assert np.all(np.isfinite(default[0]))
+    for ref in (default, optimised(run)(x0, V)):
+        for a, b in zip(ours, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

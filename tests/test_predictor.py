@@ -3,7 +3,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import OPTIMISED
+from helpers import optimised
 
 from jaxnmpc import compiler, predictor, scenarios
 
@@ -412,8 +412,7 @@ def test_rls_covariance_stays_definite_and_bounded_over_20000_float32_updates():
 
     init = predictor.init(RLS, KEY, jnp.float32)
     # optimised as a user's program: 20,000 updates run 5x longer unoptimised (tests/conftest.py)
-    s, Ps = jax.jit(lambda s: jax.lax.scan(chunk, s, jnp.arange(0, LONG, 1000)),
-                    compiler_options={**compiler.options(), **OPTIMISED})(init)
+    s, Ps = optimised(lambda s: jax.lax.scan(chunk, s, jnp.arange(0, LONG, 1000)))(init)
     Ps = np.asarray(Ps)
     assert Ps.dtype == np.float32 and np.all(np.isfinite(Ps))
     np.testing.assert_array_equal(Ps, np.swapaxes(Ps, 1, 2))

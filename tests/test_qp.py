@@ -8,13 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.optimize as so
-from helpers import OPTIMISED
+from helpers import optimised
 
 from jaxnmpc import compiler, qp
 
 N, M = 8, 45  # the NMPC's sizes: 2 moves x 4 voltages, 5 steps x 9 constraints
 solve = jax.jit(lambda *a: qp.solve(*a, iterations=12))  # also nested in x_of: no top-level options
-solve_until_held = compiler.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True))
 solve_11 = compiler.jit(lambda *a: qp.solve(*a, iterations=11))
 
 
@@ -137,11 +136,10 @@ def test_a_float32_qp_holds_at_float32s_resolution():
     assert 0.0 <= objective(np.asarray(sol.x, float)) - objective(x64) <= bound
 
 
-# two programs compared to the bit: compiled as a user's are (tests/conftest.py compiles the rest
-# of the suite unoptimised, where the two loops' code may round differently)
-optimised_fixed = jax.jit(lambda *a: qp.solve(*a, iterations=12), compiler_options=OPTIMISED)
-optimised_until_held = jax.jit(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True),
-                               compiler_options=OPTIMISED)
+# two programs compared to the bit, so compiled as a user's are (unoptimised, the two loops'
+# code may round differently)
+fixed_12 = optimised(lambda *a: qp.solve(*a, iterations=12))
+until_held = optimised(lambda *a: qp.solve(*a, iterations=12, stop_when_held=True))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
@@ -156,7 +154,7 @@ def test_stopping_when_held_gives_the_fixed_counts_solution(dtype):
     held_early = 0
     for args in cases:
         args = [jnp.asarray(a, dtype) for a in args]
-        fixed, early = optimised_fixed(*args), optimised_until_held(*args)
+        fixed, early = fixed_12(*args), until_held(*args)
         for name, a, b in zip(qp.QPSolution._fields, fixed, early, strict=True):
             np.testing.assert_array_equal(a, b, err_msg=name)
         held_early += float(solve_11(*args).gap) <= qp.hold_gap(dtype)
