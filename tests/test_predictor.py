@@ -191,6 +191,32 @@ def test_outlier_is_rejected_then_a_real_jump_accepted(obstacle_path, cfg):
 
 
 @METHODS
+def test_a_network_far_off_does_not_reject_a_measurement_on_the_steady_course(obstacle_path,
+                                                                              cfg):
+    """A network thrown 1 m off (an overfit to one abrupt turn, as the adversarial scenes
+    provoke) would gate every true measurement as an outlier and never learn again; one on the
+    constant-velocity extrapolation is accepted, and a real outlier still rejected."""
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
+    for k in range(20):
+        s = update(s, obstacle_path[k])
+    w = s.weights
+    off = s._replace(weights=w._replace(b2=w.b2 + 1.0 / float(cfg.output_scale)))
+    assert float(jnp.linalg.norm(predictor.one_step(off) - obstacle_path[20])) > 0.9
+    steady = 2 * off.history[0] - off.history[1]
+    accepted = update(off, steady)
+    assert int(accepted.rejected) == 0 and int(accepted.samples) == int(off.samples) + 1
+    assert int(update(off, steady + jnp.array([0.0, 0.0, 1.0])).rejected) == 1
+    # with `bounded_change` the same network predicts no larger a change of step than any it
+    # was trained on: its forecast stays within that of the steady course
+    bounded = off._replace(config=off.config.replace(bounded_change=True))
+    largest = float(bounded.largest_change) * float(cfg.output_scale)
+    targets = np.diff(np.asarray(obstacle_path[1:20]), n=2, axis=0)  # the pairs of k = 3..19
+    np.testing.assert_allclose(largest, np.linalg.norm(targets, axis=1).max(), rtol=1e-6)
+    gap = float(jnp.linalg.norm(predictor.one_step(bounded) - steady))
+    assert gap == pytest.approx(largest, rel=1e-6)
+
+
+@METHODS
 def test_weights_stay_finite_under_garbage(cfg):
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
@@ -246,10 +272,33 @@ def brute_force_error(forecasts, measured, accepted, L, W):
     return out
 
 
+def brute_force_quantile(forecasts, measured, accepted, error, alpha, gain):
+    """q_j = s_j e_j at every sample by the adaptive rule written out: each scored lead-j error
+    above the bound in force raises s_j by gain (1 - alpha), one within it lowers s_j by
+    gain alpha, s_j >= 0 from 1, from the lead's second score on; e_j the window maximum after
+    the sample (`error`, (K, L))."""
+    K, L = error.shape
+    informed = np.cumsum(accepted) >= 2
+    s, q, out = np.ones(L), np.zeros(L), np.zeros((K, L))
+    scored = np.zeros(L, bool)  # the first score of a lead calibrates, it is not a miss
+    for k in range(K):
+        for j in range(1, L + 1):
+            if accepted[k] and k - j >= 0 and informed[k - j]:
+                err = np.linalg.norm(forecasts[k - j, j - 1] - measured[k])
+                if scored[j - 1]:
+                    s[j - 1] = max(s[j - 1] + gain * (float(err > q[j - 1]) - alpha), 0.0)
+                scored[j - 1] = True
+        if accepted[k]:
+            q = s * error[k]
+        out[k] = q
+    return out
+
+
 @pytest.mark.parametrize("method", ["window", "rls"])
 def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, method):
-    """e_j (vmapped over two motions, one with an abrupt turn) against its recomputation from
-    the stored forecasts and measurements; missing (NaN) and outlying samples score nothing."""
+    """e_j and the conformal bound q_j (vmapped over two motions, one with an abrupt turn)
+    against their recomputation from the stored forecasts and measurements; missing (NaN) and
+    outlying samples score nothing."""
     L, W = SCORED.error_horizon, SCORED.error_window
     smooth = np.array(obstacle_path[:40])
     turn = smooth.copy()
@@ -262,23 +311,31 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, metho
     def go(path):
         def body(s, z):
             s = predictor.update(s, z)
-            return s, (predictor.predict(s, L), s.error, s.samples)
+            return s, (predictor.predict(s, L), s.error, s.samples, s.quantile)
 
         init = predictor.init(SCORED.replace(method=method), jax.random.PRNGKey(0))
         return jax.lax.scan(body, init, path)[1]
 
-    forecasts, error, samples = jax.tree.map(np.asarray, compiler.jit(jax.vmap(go))(paths))
-    assert np.all(np.isfinite(error))
+    forecasts, error, samples, quantile = jax.tree.map(np.asarray,
+                                                       compiler.jit(jax.vmap(go))(paths))
+    assert np.all(np.isfinite(error)) and np.all(np.isfinite(quantile))
     for b in range(2):
         accepted = np.diff(samples[b], prepend=0) > 0
         assert accepted.sum() == 40 - 4  # three missing, one outlier
         expected = brute_force_error(forecasts[b], np.asarray(paths[b]), accepted, L, W)
         np.testing.assert_allclose(error[b], expected, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(
+            quantile[b], brute_force_quantile(forecasts[b], np.asarray(paths[b]), accepted,
+                                              expected, float(SCORED.miscoverage),
+                                              float(SCORED.quantile_gain)),
+            rtol=1e-10, atol=1e-15)
     # the turn shows: lead j scores it j samples later, and the window forgets it after W
     # accepted samples (row 26 leaves at 33: 30 was missing)
     assert error[1, 26, 0] > 0.02 > 10 * error[0, 26, 0]
     assert error[1, 28, 2] > 0.06 > error[1, 27, 2]
     assert error[1, 33, 0] < 0.5 * error[1, 32, 0]
+    # after the turn's first miss the bound inflates e_j, which holds the turn's error
+    assert quantile[1, 26, 0] > error[1, 26, 0] and np.all(quantile >= 0)
 
 
 @pytest.mark.parametrize("field,value", [("window", 0), ("kind", "rnn"), ("damping", -1.0),
@@ -286,7 +343,9 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, metho
                                          ("error_window", 0), ("method", "kalman"),
                                          ("forgetting", 1.5), ("forgetting", 0.0),
                                          ("process_noise", -1.0), ("prior_variance", 0.0),
-                                         ("noise_variance", float("inf"))])
+                                         ("noise_variance", float("inf")),
+                                         ("miscoverage", 1.0), ("miscoverage", 0.0),
+                                         ("quantile_gain", 0.0)])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         predictor.PredictorConfig(**{field: value})

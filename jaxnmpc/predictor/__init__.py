@@ -11,7 +11,9 @@ sample by one of two updates (`PredictorConfig.method`):
 Multi-step predictions feed the network's outputs back as inputs. With `error_horizon = L > 0`
 the predictor also scores itself: each sample it compares what it predicted j samples ago with
 what it now measures, j = 1..L, and keeps the largest such error of the last `error_window`
-scored samples as its error estimate e_j (`state.error`). Equations: docs/predictor.md.
+scored samples as its error estimate e_j (`state.error`), and an online conformal bound q_j
+on the next such error at level 1 - alpha (`state.quantile`: e_j inflated by a factor that
+adaptive conformal inference adapts). Equations: docs/predictor.md, docs/conformal.md.
 
 Here: the settings, the state and the sample's bookkeeping (history, outliers, the training
 pair, self-scoring). `network` holds the MLP, its scaled inputs and its Jacobian; `window` the
@@ -22,6 +24,7 @@ API (`config` travels inside the state, so callers pass the state alone):
     state = update(state, measurement)      # (3,), NaN / inf = missing
     path = predict(state, horizon)          # (horizon, 3)
     state.error                             # (L,) e_j [m], j = 1..L
+    state.quantile                          # (L,) q_j [m], the conformal bound of lead j
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ from jaxnmpc.predictor.window import (
     window_residuals,
 )
 
-__all__ = ["MLP", "PredictorConfig", "PredictorState", "error_estimate", "features", "init",
+__all__ = ["MLP", "PredictorConfig", "PredictorState", "conformal_step", "error_estimate",
+           "features", "init",
            "lm_increment", "lm_step", "mlp", "one_step", "output_jacobian", "predict", "reset",
            "rls_step", "target", "update", "window_loss", "window_residuals"]
 
@@ -76,12 +80,20 @@ class PredictorConfig:
         the last change of step in the inputs.
       damping: initial Levenberg-Marquardt damping (adapted from the measured loss decrease).
       init_scale: standard deviation of the initial input weights, times 1/sqrt(9).
-      outlier_gate: [m] a measurement farther than this from the one-step prediction is rejected
-        as an outlier, unless `outlier_patience` in a row were (then the object really moved).
+      outlier_gate: [m] a measurement farther than this from the one-step prediction and from
+        constant-velocity extrapolation is rejected as an outlier, unless `outlier_patience` in
+        a row were (then the object really moved).
       outlier_patience: consecutive rejections after which a measurement is accepted anyway.
+      bounded_change: "increment" MLP: the predicted change of step is shrunk to at most the
+        largest one the network has been trained on (`state.largest_change`), so a network fitted
+        to one abrupt turn cannot extrapolate beyond it (docs/conformal.md; off by default).
       error_horizon: L, the lead times j = 1..L at which the predictor scores its own
         predictions (0: no scoring). The controller raises it to its N_p.
       error_window: W, the scored samples over which e_j is the maximum error.
+      miscoverage: alpha, the long-run share of lead-j errors that may exceed the conformal
+        bound q_j = s_j e_j (docs/conformal.md).
+      quantile_gain: the step of the bound's inflation s_j (starting at 1, the window maximum):
+        each scored error moves it by quantile_gain * (1{error > q_j} - alpha).
       forgetting: "rls": the factor by which old samples are discounted each update (a window
         of N samples corresponds to about 1 - 1/N).
       process_noise: "rls": the variance q added to each weight's per update (a random walk of
@@ -107,8 +119,11 @@ class PredictorConfig:
     init_scale: jax.Array = leaf(0.25, shape=(), positive=True)
     outlier_gate: jax.Array = leaf(0.25, shape=(), positive=True)
     outlier_patience: jax.Array = leaf(3, shape=(), positive=True)
+    bounded_change: bool = static(False)
     error_horizon: int = static(0, minimum=0)
     error_window: int = static(20, minimum=1)
+    miscoverage: jax.Array = leaf(0.05, shape=(), positive=True)
+    quantile_gain: jax.Array = leaf(1.0, shape=(), positive=True)
     forgetting: jax.Array = leaf(0.99, shape=(), positive=True)
     process_noise: jax.Array = leaf(1.0, shape=(), nonnegative=True)
     prior_variance: jax.Array = leaf(1e4, shape=(), positive=True)
@@ -120,6 +135,10 @@ class PredictorConfig:
         if factor is not None and not factor <= 1.0:
             raise ValueError(f"PredictorConfig.forgetting: expected a factor in (0, 1], "
                              f"got {float(factor)}")
+        alpha = concrete(self.miscoverage)
+        if alpha is not None and not alpha < 1.0:
+            raise ValueError(f"PredictorConfig.miscoverage: expected alpha in (0, 1), "
+                             f"got {float(alpha)}")
 
     @property
     def weight_count(self) -> int:
@@ -162,6 +181,7 @@ class PredictorState(NamedTuple):
     skipped: jax.Array  # () int32 measurements skipped as missing (NaN / inf)
     rejected: jax.Array  # () int32 measurements rejected as outliers
     streak: jax.Array  # () int32 consecutive rejections
+    largest_change: jax.Array  # () the largest scaled training target |y| so far
     # self-scoring (L = error_horizon, W = error_window; docs/predictor.md)
     forecasts: jax.Array  # (L, L, 3) predictions made i + 1 updates ago: [i, j] = position j + 1
     #                       samples after the update that made it (row 0 the newest)
@@ -172,6 +192,8 @@ class PredictorState(NamedTuple):
     error_valid: jax.Array  # (W, L) bool
     error_head: jax.Array  # () int32, next ring row
     error: jax.Array  # (L,) e_j: max of the valid errors of lead j in the ring, 0 if none [m]
+    inflation: jax.Array  # (L,) s_j, adapted so that lead j's errors exceed s_j e_j at rate alpha
+    quantile: jax.Array  # (L,) q_j = s_j e_j: the online conformal bound of lead j's error [m]
 
 
 def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
@@ -191,10 +213,11 @@ def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
         damping=jnp.asarray(config.damping, dtype),
         covariance=config.prior_variance * jnp.eye(n, dtype=dtype), gated=zi,
         loss=jnp.zeros((), dtype), samples=zi,
-        skipped=zi, rejected=zi, streak=zi, forecasts=jnp.zeros((L, L, 3), dtype),
-        forecast_valid=jnp.zeros(L, bool), informed=jnp.zeros((), bool),
+        skipped=zi, rejected=zi, streak=zi, largest_change=jnp.zeros((), dtype),
+        forecasts=jnp.zeros((L, L, 3), dtype), forecast_valid=jnp.zeros(L, bool),
+        informed=jnp.zeros((), bool),
         errors=jnp.zeros((W, L), dtype), error_valid=jnp.zeros((W, L), bool), error_head=zi,
-        error=jnp.zeros(L, dtype))
+        error=jnp.zeros(L, dtype), inflation=jnp.ones(L, dtype), quantile=jnp.zeros(L, dtype))
 
 
 def error_estimate(errors: jax.Array, valid: jax.Array) -> jax.Array:
@@ -203,10 +226,24 @@ def error_estimate(errors: jax.Array, valid: jax.Array) -> jax.Array:
     return jnp.max(jnp.where(valid, errors, 0.0), axis=0, initial=0.0)
 
 
+def conformal_step(inflation: jax.Array, error: jax.Array, bound: jax.Array, alpha: jax.Array,
+                   gain: jax.Array) -> jax.Array:
+    """One adaptive-conformal update of the bounds' inflations s (L,) by the scored errors (L,)
+    against the bounds (L,) they were held to: s <- max(0, s + gain (1{error > bound} - alpha)).
+    The bound is s_j e_j: the score is the error relative to the recent maximum e_j.
+
+    Whatever the errors, the share above the bound in force tends to alpha
+    (|share - alpha| <= (max s / gain + 1) / samples: adaptive conformal inference, Gibbs and
+    Candes 2021, in the quantile-tracking form of Angelopoulos, Candes and Tibshirani 2023, on
+    the score error / e_j): docs/conformal.md."""
+    miss = (error > bound).astype(inflation.dtype)
+    return jnp.maximum(inflation + gain * (miss - alpha), 0.0)
+
+
 def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> PredictorState:
     """Score the stored forecasts of this sample against its accepted measurement (3,): the
     forecast made j updates ago for j samples ahead is forecasts[j - 1, j - 1]. A missing or
-    rejected measurement scores nothing (the ring and e_j stay as they were)."""
+    rejected measurement scores nothing (the ring, e_j and q_j stay as they were)."""
     cfg = state.config
     lead = jnp.arange(cfg.error_horizon)
     # a safe norm: an exact forecast (a still object) has a zero error, whose norm's derivative
@@ -214,12 +251,19 @@ def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> 
     err = safe_norm(state.forecasts[lead, lead] - measurement[None, :])  # (L,)
     ok = state.forecast_valid & jnp.isfinite(err)
     row = state.error_head
-    errors = jnp.where(accept, state.errors.at[row].set(jnp.where(ok, err, 0.0)), state.errors)
+    err = jnp.where(ok, err, 0.0)
+    errors = jnp.where(accept, state.errors.at[row].set(err), state.errors)
     valid = jnp.where(accept, state.error_valid.at[row].set(ok), state.error_valid)
+    estimate = error_estimate(errors, valid)
+    # the bound is in force once a lead has an error behind it: the first score calibrates
+    calibrated = jnp.any(state.error_valid, axis=0)
+    inflation = jnp.where(accept & ok & calibrated,
+                          conformal_step(state.inflation, err, state.quantile, cfg.miscoverage,
+                                         cfg.quantile_gain), state.inflation)
     return state._replace(
         errors=errors, error_valid=valid,
         error_head=jnp.where(accept, (row + 1) % cfg.error_window, row),
-        error=error_estimate(errors, valid))
+        error=estimate, inflation=inflation, quantile=inflation * estimate)
 
 
 def _remember(state: PredictorState) -> PredictorState:
@@ -246,7 +290,11 @@ def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Arr
         return 2 * h[0] - h[1]
     if cfg.kind == "ca":
         return 3 * h[0] - 3 * h[1] + h[2]
-    return decode(cfg, h, mlp(state.weights, features(cfg, h, state.origin)))
+    out = mlp(state.weights, features(cfg, h, state.origin))
+    if cfg.bounded_change and cfg.scaling == "increment":
+        size = safe_norm(out)
+        out = out * jnp.minimum(1.0, state.largest_change / jnp.maximum(size, 1e-30))
+    return decode(cfg, h, out)
 
 
 def predict(state: PredictorState, horizon: int) -> jax.Array:
@@ -279,7 +327,12 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     finite = jnp.all(jnp.isfinite(measurement))
     pred = one_step(state)
     safe_meas = jnp.where(finite, measurement, pred)
-    jump = jnp.sqrt(jnp.sum((safe_meas - pred) ** 2))
+    # an outlier is far from the model's prediction and from constant-velocity extrapolation:
+    # near the latter it is the network that is off (overfitted to an abrupt turn), and
+    # rejecting the measurement would keep it from ever learning better
+    steady = 2 * state.history[0] - state.history[1]
+    jump = jnp.minimum(jnp.sqrt(jnp.sum((safe_meas - pred) ** 2)),
+                       jnp.sqrt(jnp.sum((safe_meas - steady) ** 2)))
     far = jump > cfg.outlier_gate
     patience = cfg.outlier_patience  # traced, so of the caller's dtype: compare in it
     streak = (state.streak + 1).astype(jnp.result_type(patience))
@@ -314,6 +367,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
         history=history, real=real, origin=origin, inputs=inputs, targets=targets, valid=valid,
         head=head, samples=state.samples + count(accept), skipped=state.skipped + count(~finite),
         rejected=state.rejected + count(outlier), streak=jnp.where(outlier, state.streak + 1, 0),
+        largest_change=jnp.where(pair_ok, jnp.maximum(state.largest_change, safe_norm(y)),
+                                 state.largest_change),
         informed=jnp.where(restart, False, state.informed | accept))
     if cfg.kind == "mlp" and cfg.method == "rls":
         state = state._replace(**rls_step(state, x, y, pair_ok)._asdict())
