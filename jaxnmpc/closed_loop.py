@@ -56,6 +56,7 @@ class Trace(NamedTuple):
     desired: jax.Array  # (K, 3) path point or true target at t_k
     spheres: jax.Array  # (K, S, 3) true sphere centres at t_k
     predicted_spheres: jax.Array  # (K, S, Np, 3) predicted centres at t_k+1..t_k+Np
+    margin: jax.Array  # (K, S, Np) [m] the prediction margin each predicted sphere was grown by
     predicted_target: jax.Array  # (K, Np, 3) predicted target (mode "target"; else the path)
     clearance: jax.Array  # (K,) true D_o at t_k, exact geometry [m]
     tracking_error: jax.Array  # (K,) |tip - desired| at t_k [m] (D_p unsmoothed)
@@ -105,7 +106,10 @@ def measure(key: jax.Array, scenario: Scenario, k, m: MeasurementNoise) -> contr
     S = scenario.sphere_radius.shape[0]
     truth = jnp.concatenate([scenario.sphere_centers[k], scenario.desired[k][None]])
     z = _measure(key, truth, m)
-    return controller.Measurements(spheres=z[:S], target=z[S])
+    spheres = z[:S]
+    if scenario.sphere_seen is not None:
+        spheres = jnp.where(scenario.sphere_seen[k][:, None], spheres, jnp.nan)
+    return controller.Measurements(spheres=spheres, target=z[S])
 
 
 def _horizon(arr, k, Np):
@@ -147,6 +151,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     return Trace(
         t=t, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
+        margin=info.obstacles.spheres.radius.T - scenario.sphere_radius[:, None],
         clearance=clearance(plant, q, scenario.obstacles(k)),
         tracking_error=safe_norm(tip - truth_t),
         horizon_error=jnp.where(live, h_err, 0.0),
@@ -281,9 +286,10 @@ def pad(scenario: Scenario, steps: int) -> Padded:
     def hold(a):  # the last sample repeated: finite, and never read by a step that is run
         return jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)])
 
+    seen = None if scenario.sphere_seen is None else hold(scenario.sphere_seen)
     padded = scenario.replace(desired=hold(scenario.desired),
-                              sphere_centers=hold(scenario.sphere_centers), mode="path",
-                              steps=int(steps))
+                              sphere_centers=hold(scenario.sphere_centers), sphere_seen=seen,
+                              mode="path", steps=int(steps))
     # one type per leaf whatever built it: a scene sampled from Python floats holds weakly typed
     # arrays, which would key a program of their own
     padded = jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)), padded)

@@ -165,9 +165,10 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     the origin): a sphere is left out of the problem, and the arm holds its tip instead of
     chasing an unseen target (docs/controller.md).
 
-    With `config.prediction_margin` on, sphere s at horizon step j is grown by its predictor's
-    measured error e_j (capped at `config.margin_cap`), so the clearance bound holds on the true
-    sphere whenever the prediction is within its recent error (docs/nmpc.md).
+    With `config.prediction_margin` on, sphere s at horizon step j is grown by a bound on its
+    predictor's lead-j error (capped at `config.margin_cap`): the recent maximum e_j, or the
+    conformal bound q_j (`config.margin_rule`), so the clearance bound holds on the true
+    sphere whenever the prediction is within it (docs/nmpc.md, docs/conformal.md).
 
     Returns:
       (sphere_paths (S, Np, 3), target_path (Np, 3), obstacles with centres (Np, S, 3) and
@@ -193,7 +194,8 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         else:
             target_path = desired
         seen = state.spheres.samples > 0
-        margin = cfg.prediction_margin * jnp.minimum(state.spheres.error[:, :Np], cfg.margin_cap)
+        bound = state.spheres.quantile if cfg.margin_rule == "conformal" else state.spheres.error
+        margin = cfg.prediction_margin * jnp.minimum(bound[:, :Np], cfg.margin_cap)
     obstacles = Obstacles.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
                                        world.sphere_radius[None, :] + margin.T,
                                        world.sphere_mask & seen, world.boxes, world.box_mask)

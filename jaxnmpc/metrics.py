@@ -53,6 +53,39 @@ def unsafe_steps(trace: Trace, margin: float = UNSAFE_VIOLATION) -> int:
     return int(np.sum((applied > margin) & (shifted <= margin)))
 
 
+def margin_misses(trace: Trace, sphere_mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """How often the prediction margin failed to cover the predictor's error, per lead time.
+
+    The forecast of sphere s made at sample k for k + j is covered when its realised error
+    |predicted - true| is at most the margin it was grown by (`Trace.margin`). The forecasts
+    made once a lead-j error has been scored count (k >= j + 1: before that the bound has no
+    data and is nil, a calibration period of N_p + 1 samples at most), those whose truth the
+    run reaches, of the slots in `sphere_mask` (S,), or (B, S) for a batch (default: all).
+
+    Args:
+      trace: one run's Trace, or a batch of them (leading axes before K).
+
+    Returns:
+      (misses (Np,), forecasts (Np,)) counts: misses / forecasts is the empirical miscoverage.
+    """
+    pred, truth = np.asarray(trace.predicted_spheres), np.asarray(trace.spheres)
+    margin = np.asarray(trace.margin)
+    K, S, Np = pred.shape[-4:-1]
+    pred, truth = pred.reshape(-1, K, S, Np, 3), truth.reshape(-1, K, S, 3)
+    margin = margin.reshape(-1, K, S, Np)
+    B = pred.shape[0]
+    live = np.ones(S, bool) if sphere_mask is None else np.asarray(sphere_mask, bool)
+    live = np.broadcast_to(live.reshape(-1, 1, S), (B, 1, S))  # (S,) or one row per run
+    misses, counts = np.zeros(Np, int), np.zeros(Np, int)
+    for j in range(1, Np + 1):
+        first = j + 1  # the first forecast made after a lead-j error was scored
+        err = np.linalg.norm(pred[:, first: K - j, :, j - 1] - truth[:, first + j:], axis=-1)
+        counted = np.broadcast_to(live, err.shape)
+        misses[j - 1] = int(np.sum(counted & ~(err <= margin[:, first: K - j, :, j - 1])))
+        counts[j - 1] = int(np.sum(counted))
+    return misses, counts
+
+
 def capture_time(trace: Trace, radius=CAPTURE_RADIUS, hold=CAPTURE_HOLD,
                  T: float | None = None) -> float | None:
     """First t with D_p <= radius after which D_p stays <= radius for `hold` s; None if that

@@ -19,6 +19,7 @@ from jaxnmpc.geometry import MOVING_LINKS, Obstacles, link_distances, soft_min
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
+MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
@@ -67,9 +68,12 @@ class NMPCConfig:
       decrease_tol: the predicted merit decrease, relative to the merit, below which a feasible
         iterate is certified (about 16 ulps of float32: a float32 merit resolves no less; a
         smaller value there ends such solves STALLED, uncertified). docs/nmpc.md.
-      prediction_margin: 1.0 grows each predicted sphere at step j by its predictor's measured
-        error e_j (so the bound reads D_o >= d_safe + e_j for that sphere), 0.0 does not;
-        traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
+      prediction_margin: 1.0 grows each predicted sphere at step j by a bound on its
+        predictor's lead-j error (so the bound reads D_o >= d_safe + margin_j for that
+        sphere), 0.0 does not; traced. Applied by `controller.horizon_obstacles`; docs/nmpc.md.
+      margin_rule: which bound: "max", the largest lead-j error of the predictor's recent
+        scored samples (e_j); "conformal", its online conformal bound q_j at level
+        1 - `PredictorConfig.miscoverage` (docs/conformal.md).
       margin_cap: [m] the largest margin e_j applied (a predictor that has just lost its object
         would otherwise push the arm away by its whole error).
       steps_used, moves_used: () traced horizons N_p <= Np and N_c <= Nc of a problem padded
@@ -85,6 +89,7 @@ class NMPCConfig:
     qp_iterations: int = static(12, minimum=1)
     substeps: int = static(1, minimum=1)
     differentiation: str = static("implicit", choices=DIFFERENTIATION)
+    margin_rule: str = static("max", choices=MARGIN_RULES)
     T: jax.Array = leaf(SAMPLING_PERIOD, shape=(), positive=True)
     Q: jax.Array = leaf(1.0, shape=(), nonnegative=True)
     R: jax.Array = leaf(0.05, shape=(), nonnegative=True)

@@ -27,6 +27,8 @@ LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <=
 MODES = ("path", "target")
 # [m] each coordinate of an unused (masked) sphere slot: far outside the arm's reach
 UNUSED_SPHERE_CENTRE = 10.0
+START_CLEARANCE = 0.05  # [m] a random scene's arm starts at least this far from every obstacle
+UP = np.array([0.0, 0.0, 1.0])
 
 
 # eq. (9) as a family: r1 = a cos(w1 t) + b, r2 = c cos(w2 t), rotating at w2 about the base,
@@ -75,6 +77,8 @@ class Scenario:
       T: sampling period [s].
       steps: number of control steps.
       mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
+      sphere_seen: (L, S) bool, whether each sphere is measured at each instant (a sensor's
+        gaps: unseen is a missing measurement, NaN); None (default): always.
     """
 
     q0: jax.Array = leaf(shape=JOINTS)
@@ -88,12 +92,16 @@ class Scenario:
     T: jax.Array = leaf(shape=(), positive=True)
     steps: int = static(minimum=1)
     mode: str = static("path", choices=MODES)
+    sphere_seen: jax.Array | None = leaf(None)
 
     def __post_init__(self):
         L = self.steps + 1 + LOOKAHEAD
         S = np.shape(self.sphere_radius)[0] if np.ndim(self.sphere_radius) else None
         check("Scenario.desired", self.desired, shape=(L, 3))
         check("Scenario.sphere_centers", self.sphere_centers, shape=(L, S, 3))
+        if self.sphere_seen is not None and np.shape(self.sphere_seen) != (L, S):
+            raise ValueError(f"Scenario.sphere_seen: expected shape {(L, S)}, got "
+                             f"{np.shape(self.sphere_seen)}")
         check("Scenario.sphere_radius", self.sphere_radius, positive=True)
         d = concrete(self.desired)
         if d is not None:
@@ -208,6 +216,49 @@ def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
     return scenario.replace(sphere_centers=scaled.reshape(scenario.sphere_centers.shape))
 
 
+def _start_and_path(rng, fk, t: np.ndarray):
+    """A random reachable start pose q0 (4,) and an ellipse through its tip in a vertical plane,
+    traversed once in 30-60 s; None when the draw is rejected (the tip too near or far from the
+    base axis, or the path beyond 95% of the reach).
+
+    Returns:
+      (q0, tip (3,), path (L, 3), tangent (3,) of the plane, ax_u, ax_v the half axes [m]).
+    """
+    q0 = rng.uniform([-np.pi, 0.2, -1.6, -0.2], [np.pi, 0.7, -0.8, 0.8])
+    tip = np.asarray(fk(ArmParams.paper(), jnp.asarray(q0)))
+    radial = np.hypot(tip[0], tip[1])
+    az = np.arctan2(tip[1], tip[0])
+    tangent = np.array([-np.sin(az), np.cos(az), 0.0])
+    ax_u, ax_v = rng.uniform(0.06, 0.15, 2)
+    phi = rng.choice([-1.0, 1.0]) * 2 * np.pi * t / rng.uniform(30.0, 60.0)
+    path = (tip[None, :] + ax_u * np.sin(phi)[:, None] * tangent[None, :]
+            + ax_v * (1 - np.cos(phi))[:, None] * UP[None, :])
+    if not 0.45 <= radial <= 0.9 or np.max(np.linalg.norm(path, axis=1)) > 0.95 * REACH:
+        return None
+    return q0, tip, path, tangent, ax_u, ax_v
+
+
+def _side_cube(rng, tip, tangent, ax_u) -> Box:
+    """The static 10 cm cube of a random scene, beside its path."""
+    side = rng.choice([-1.0, 1.0])
+    return Box(tip + side * (ax_u + rng.uniform(0.12, 0.2)) * tangent
+               + np.array([0.0, 0.0, rng.uniform(-0.05, 0.15)]), np.full(3, 0.05))
+
+
+def _scene(q0, path, centers, radius, cube, T, steps, seen=None) -> Scenario:
+    obs = Obstacles.create([Sphere(centers[0], radius)], [cube])
+    return Scenario(
+        q0=jnp.asarray(q0), qd0=jnp.zeros(4), desired=jnp.asarray(path),
+        sphere_centers=jnp.asarray(centers[:, None, :]), sphere_radius=obs.spheres.radius,
+        sphere_mask=obs.sphere_mask, boxes=obs.boxes, box_mask=obs.box_mask,
+        T=jnp.asarray(T, float), mode="path", steps=steps,
+        sphere_seen=None if seen is None else jnp.asarray(seen[:, None]))
+
+
+def _stack(scenes: list[Scenario]) -> Scenario:
+    return jax.tree.map(lambda *x: jnp.stack(x), *scenes)
+
+
 def random_scenes(seed: int, n: int, duration: float = 30.0,
                   T: float = SAMPLING_PERIOD) -> tuple[Scenario, jax.Array, jax.Array]:
     """n random path-following scenes, stacked (leaves with a leading axis n); docs/scenarios.md.
@@ -225,20 +276,13 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
     fk, clear = compiler.jit(forward_kinematics), compiler.jit(clearance)
     steps = int(round(duration / T))
     t = np.arange(steps + 1 + LOOKAHEAD) * T
-    up = np.array([0.0, 0.0, 1.0])
     scenes, eq9, phases = [], [], []
     while len(scenes) < n:
-        q0 = rng.uniform([-np.pi, 0.2, -1.6, -0.2], [np.pi, 0.7, -0.8, 0.8])
-        tip = np.asarray(fk(params, jnp.asarray(q0)))
-        radial = np.hypot(tip[0], tip[1])
-        az = np.arctan2(tip[1], tip[0])
-        tangent = np.array([-np.sin(az), np.cos(az), 0.0])
-        ax_u, ax_v = rng.uniform(0.06, 0.15, 2)
-        phi = rng.choice([-1.0, 1.0]) * 2 * np.pi * t / rng.uniform(30.0, 60.0)
-        path = (tip[None, :] + ax_u * np.sin(phi)[:, None] * tangent[None, :]
-                + ax_v * (1 - np.cos(phi))[:, None] * up[None, :])
-        if not 0.45 <= radial <= 0.9 or np.max(np.linalg.norm(path, axis=1)) > 0.95 * REACH:
+        drawn = _start_and_path(rng, fk, t)
+        if drawn is None:
             continue
+        q0, tip, path, tangent, ax_u, ax_v = drawn
+        radial, az = np.hypot(tip[0], tip[1]), np.arctan2(tip[1], tip[0])
         t_cross = rng.uniform(0.3, 0.7) * duration
         w2 = rng.choice([-1.0, 1.0]) * rng.uniform(0.005, 0.02) * np.pi
         p = np.array([rng.uniform(0.03, 0.1), rng.uniform(0.02, 0.08) * np.pi,
@@ -246,21 +290,140 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
                       rng.uniform(0.02, 0.08) * np.pi, tip[2] + ax_v + rng.uniform(-0.1, 0.1)])
         phase = az - w2 * t_cross
         centers = np.asarray(eq9_family(t, p, phase)).T
-        side = rng.choice([-1.0, 1.0])
-        cube = Box(tip + side * (ax_u + rng.uniform(0.12, 0.2)) * tangent
-                   + np.array([0.0, 0.0, rng.uniform(-0.05, 0.15)]), np.full(3, 0.05))
-        obs = Obstacles.create([Sphere(centers[0], rng.uniform(0.06, 0.12))], [cube])
-        if float(clear(params, jnp.asarray(q0), obs)) < 0.05:
+        cube = _side_cube(rng, tip, tangent, ax_u)
+        scene = _scene(q0, path, centers, rng.uniform(0.06, 0.12), cube, T, steps)
+        if float(clear(params, jnp.asarray(q0), scene.obstacles(0))) < START_CLEARANCE:
             continue  # the arm would start in contact
-        scenes.append(Scenario(
-            q0=jnp.asarray(q0), qd0=jnp.zeros(4), desired=jnp.asarray(path),
-            sphere_centers=jnp.asarray(centers[:, None, :]), sphere_radius=obs.spheres.radius,
-            sphere_mask=obs.sphere_mask, boxes=obs.boxes, box_mask=obs.box_mask,
-            T=jnp.asarray(T, float), mode="path", steps=steps))
+        scenes.append(scene)
         eq9.append(p)
         phases.append(phase)
-    return (jax.tree.map(lambda *x: jnp.stack(x), *scenes), jnp.asarray(np.array(eq9)),
-            jnp.asarray(np.array(phases)))
+    return _stack(scenes), jnp.asarray(np.array(eq9)), jnp.asarray(np.array(phases))
+
+
+# --- adversarial motions (docs/scenarios.md): what a predictor of smooth motion cannot foresee --
+
+MOTIONS = ("random", "adversarial")  # the Monte-Carlo families (`jaxnmpc monte-carlo --motions`)
+ADVERSARIAL = ("zigzag", "turns", "stop_and_go", "gaps")
+APPROACH = 20.0  # [s] a shorter run's adversarial sphere is aimed as in a run of this length
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def _triangle(x):
+    """A triangle wave of period 1 and amplitude 1 (0 at x = 0)."""
+    f = np.mod(x + 0.25, 1.0)
+    return 4 * np.abs(f - 0.5) - 1
+
+
+def _zigzag(rng, t, anchor, t_cross, across):
+    """Drifting across the path at 1-3 cm/s while swinging in a triangle wave of 3-8 cm
+    amplitude and 3-8 s period along a random direction (up to 14 cm/s, reversing at once)."""
+    drift = rng.uniform(0.01, 0.03) * across
+    swing = _unit(rng.normal(size=3)) * rng.uniform(0.03, 0.08)
+    wave = _triangle(t / rng.uniform(3.0, 8.0) + rng.uniform())
+    return anchor + (t - t_cross)[:, None] * drift + wave[:, None] * swing
+
+
+def _turns(rng, t, anchor, t_cross, across):
+    """A constant speed of 2-6 cm/s whose direction changes abruptly every 2-6 s, each new
+    heading drawn around the direction back to the path's crossing point."""
+    speed, dt = rng.uniform(0.02, 0.06), t[1] - t[0]
+    start = anchor - speed * t_cross * across  # heading straight for the crossing point
+    c, heading, next_turn = np.empty((t.shape[0], 3)), across, rng.uniform(2.0, 6.0)
+    c[0] = start
+    for k in range(1, t.shape[0]):
+        if t[k] >= next_turn:
+            back = anchor - c[k - 1]
+            heading = _unit(rng.normal(size=3) + 2.0 * back / max(np.linalg.norm(back), 1e-3))
+            next_turn = t[k] + rng.uniform(2.0, 6.0)
+        c[k] = c[k - 1] + speed * dt * heading
+    return c
+
+
+def _stop_and_go(rng, t, anchor, t_cross, across):
+    """Along a line across the path: moving at 2-8 cm/s for 1-4 s, then still for 1-3 s, and
+    again, reversing at a third of the restarts; through the crossing point at t_cross."""
+    dt = t[1] - t[0]
+    v, s, moving, until = np.zeros(t.shape[0]), 0.0, True, rng.uniform(1.0, 4.0)
+    speed = rng.uniform(0.02, 0.08)
+    for k in range(t.shape[0]):
+        if t[k] >= until:
+            moving = not moving
+            until = t[k] + (rng.uniform(1.0, 4.0) if moving else rng.uniform(1.0, 3.0))
+            if moving:
+                speed = rng.uniform(0.02, 0.08) * (-1.0 if rng.uniform() < 1 / 3 else 1.0)
+        s += speed * dt if moving else 0.0
+        v[k] = s
+    v -= np.interp(t_cross, t, v)
+    return anchor + v[:, None] * across
+
+
+def _gaps(rng, t, seen):
+    """Measurement gaps of 1-3 s at random instants, and 20% of the other samples dropped."""
+    seen[rng.uniform(size=t.shape[0]) < 0.2] = False
+    for _ in range(rng.integers(2, 5)):
+        start = rng.uniform(0.0, t[-1])
+        seen[(t >= start) & (t < start + rng.uniform(1.0, 3.0))] = False
+    seen[0] = True  # a predictor needs one sighting to place the sphere at all
+    return seen
+
+
+def adversarial_scenes(seed: int, n: int, duration: float = 30.0,
+                       T: float = SAMPLING_PERIOD) -> tuple[Scenario, list[str]]:
+    """n path-following scenes whose sphere moves as a predictor of smooth motion cannot
+    foresee, the families `ADVERSARIAL` in turn: zigzags (triangle waves), abrupt turns,
+    stop-and-go, and the abrupt turns seen through gaps and dropouts. The start, path and cube
+    are drawn as `random_scenes` draws them; the sphere (radius 6-12 cm) is aimed at the path
+    at a random instant between 30% and 70% of the run (of `APPROACH` s for a shorter run).
+    docs/scenarios.md.
+
+    Returns:
+      (scenes stacked, each with `sphere_seen`; the family of each scene (n,)).
+    """
+    rng = np.random.default_rng(seed)
+    params = ArmParams.paper()
+    fk, clear = compiler.jit(forward_kinematics), compiler.jit(clearance)
+    steps = int(round(duration / T))
+    t = np.arange(steps + 1 + LOOKAHEAD) * T
+    scenes, families = [], []
+    while len(scenes) < n:
+        family = ADVERSARIAL[len(scenes) % len(ADVERSARIAL)]
+        drawn = _start_and_path(rng, fk, t)
+        if drawn is None:
+            continue
+        q0, tip, path, tangent, ax_u, ax_v = drawn
+        # a short run keeps the crossing of a 20-s one, so the sphere starts away from the arm
+        k_cross = int(rng.uniform(0.3, 0.7) * max(steps, APPROACH / T))
+        # the sphere crosses the path at its point of then, moving across the path's plane
+        anchor = path[k_cross] + rng.uniform(-0.05, 0.05, 3)
+        across = _unit(np.cross(tangent, UP) * rng.choice([-1.0, 1.0])
+                       + rng.uniform(-0.5, 0.5) * UP)
+        motion = _zigzag if family == "zigzag" else _stop_and_go if family == "stop_and_go" \
+            else _turns
+        centers = motion(rng, t, anchor, t[k_cross], across)
+        seen = np.ones(t.shape[0], bool)
+        if family == "gaps":
+            seen = _gaps(rng, t, seen)
+        cube = _side_cube(rng, tip, tangent, ax_u)
+        scene = _scene(q0, path, centers, rng.uniform(0.06, 0.12), cube, T, steps, seen)
+        if float(clear(params, jnp.asarray(q0), scene.obstacles(0))) < START_CLEARANCE:
+            continue
+        scenes.append(scene)
+        families.append(family)
+    return _stack(scenes), families
+
+
+def motion_scenes(motions: str, seed: int, n: int, duration: float = 30.0
+                  ) -> tuple[Scenario, list[str]]:
+    """n scenes of a Monte-Carlo family (`MOTIONS`), `random_scenes` or `adversarial_scenes`,
+    and the motion of each scene (n,) ("random", or its adversarial family)."""
+    if motions not in MOTIONS:
+        raise ValueError(f"motions: expected one of {MOTIONS}, got {motions!r}")
+    if motions == "random":
+        return random_scenes(seed, n, duration)[0], ["random"] * n
+    return adversarial_scenes(seed, n, duration)
 
 
 # --- single NMPC problems (the tests' and the benchmark's generator) -----------------------------

@@ -140,6 +140,7 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
         t=t, q=r.normal(size=(K, 4)), qd=r.normal(size=(K, 4)) * 0.1,
         V=r.uniform(-20, 20, (K, 4)), tip=r.normal(size=(K, 3)), desired=r.normal(size=(K, 3)),
         spheres=r.normal(size=(K, S, 3)), predicted_spheres=r.normal(size=(K, S, Np, 3)),
+        margin=np.zeros((K, S, Np)),
         predicted_target=r.normal(size=(K, Np, 3)), clearance=r.uniform(0.01, 0.2, K),
         tracking_error=dp,
         horizon_error=h, one_step_error=h, manipulability=r.uniform(0.01, 0.1, K),
