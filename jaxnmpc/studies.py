@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import cache, oracle, plotting, scenarios, sensitivity, sweep
+from jaxnmpc import cache, metrics, oracle, plotting, scenarios, sensitivity, sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
@@ -194,21 +194,47 @@ def _spread(values) -> dict:
             "p95": float(np.percentile(v, 95)), "max": float(v.max())}
 
 
+MARGINS = ("off", "max", "conformal")  # `jaxnmpc monte-carlo --margin`
+
+
+def margin_config(config: NMPCConfig, margin: str) -> NMPCConfig:
+    """The controller with the prediction margin `margin` (`MARGINS`) on or off."""
+    if margin not in MARGINS:
+        raise ValueError(f"margin: expected one of {MARGINS}, got {margin!r}")
+    if margin == "off":
+        return config.replace(prediction_margin=0.0)
+    return config.replace(prediction_margin=1.0, margin_rule=margin)
+
+
 def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
                       predictor_config=None, iterations: int = NMPCConfig.iterations,
+                      motions: str = "random", margin: str = "off",
                       log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution.
-    predictor_config: the predictors' settings (default `PredictorConfig()`)."""
+    predictor_config: the predictors' settings (default `PredictorConfig()`). motions: the
+    scene family (`scenarios.MOTIONS`); on the adversarial one each scene is also run by the
+    oracle rung (the true future positions), so that a collision the scene forces on any
+    controller is told apart. margin: the prediction margin (`MARGINS`)."""
     t0 = time.perf_counter()
-    scenes, _, _ = scenarios.random_scenes(seed, n, duration)
+    scenes, families = scenarios.motion_scenes(motions, seed, n, duration)
     gen_s = time.perf_counter() - t0
-    log(f"[monte-carlo] {n} random scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
-    config = NMPCConfig.paper(iterations=iterations)
+    log(f"[monte-carlo] {n} {motions} scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
+    config = margin_config(NMPCConfig.paper(iterations=iterations), margin)
     with cache.watch() as w:
         traces, timing = sweep.monte_carlo(scenes, config, chunk=chunk,
                                            predictor_config=predictor_config)
     rows = sweep.metric_rows(traces, config, "path", transient=MC_TRANSIENT,
                              T=float(scenes.T[0]))
+    for r, family in zip(rows, families, strict=True):
+        r["motion"] = family
+    if motions == "adversarial":
+        truth, _ = sweep.monte_carlo(scenes, config.replace(prediction_margin=0.0), chunk=chunk,
+                                     oracle=True)
+        oracle_clear = np.min(np.asarray(truth.clearance), axis=1)
+        for r, c in zip(rows, oracle_clear, strict=True):
+            r.update(oracle_min_clearance_m=float(c), oracle_collides=bool(c <= 0))
+    misses, forecasts = metrics.margin_misses(traces, scenes.sphere_mask)
+    clear = np.asarray(traces.clearance)
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]
     meta = _meta(timing, scenes=n, duration_s=duration, generate_s=gen_s, seed=seed,
@@ -222,6 +248,12 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
                                             if r["min_clearance_m"] is not None),
                                            default=np.nan)),
                  mean_iterations=float(np.mean([r["mean_iterations"] for r in rows])),
+                 motions=motions, margin=margin,
+                 steps_below_d_safe_fraction=float(np.mean(clear < float(config.d_safe))),
+                 miscoverage_by_lead=(misses / np.maximum(forecasts, 1)).tolist(),
+                 collisions_where_oracle_safe=(
+                     int(sum(r["collision_steps"] > 0 and not r["oracle_collides"]
+                             for r in rows)) if motions == "adversarial" else None),
                  rms_tracking_m=_spread(rms), total_s=time.perf_counter() - t0,
                  scenario_steps_per_s=n * scenes.steps / timing.run_s)
     spread = meta["rms_tracking_m"]
@@ -232,10 +264,10 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
         sweep.write_table(rows, out / "monte_carlo", meta)
         plotting.distribution(out / "monte_carlo_tracking.png", [_mm(v) for v in rms],
                               f"RMS tracking error after {MC_TRANSIENT:g} s [mm]",
-                              f"{n} random scenes")
+                              f"{n} {motions} scenes")
         plotting.distribution(out / "monte_carlo_clearance.png",
                               [_mm(r["min_clearance_m"]) for r in rows],
-                              "minimum true clearance [mm]", f"{n} random scenes")
+                              "minimum true clearance [mm]", f"{n} {motions} scenes")
     log(f"[monte-carlo] collision rate {meta['collision_rate']:.3f} (least clearance "
         f"{1e3 * meta['min_clearance_m']:.1f} mm); {tracking}; "
         f"{100 * meta['converged_fraction']:.2f}% of the solves certified "
@@ -243,6 +275,13 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
         f"{meta['shifted_steps']} held the shifted plan, {meta['unsafe_steps']} unsafe); "
         f"{w.describe(timing.compile_s)}, run {timing.run_s:.1f} s, total "
         f"{meta['total_s']:.1f} s")
+    guarded = meta["collisions_where_oracle_safe"]
+    log(f"[monte-carlo] margin {margin}: {100 * meta['steps_below_d_safe_fraction']:.3f}% of "
+        f"the steps below d_safe; miscoverage by lead time "
+        f"{', '.join(f'{100 * m:.1f}%' for m in meta['miscoverage_by_lead'])}"
+        + ("" if guarded is None else
+           f"; {guarded} collisions on scenes where the oracle rung has none "
+           f"({sum(r['oracle_collides'] for r in rows)} scenes collide even there)"))
     return {"rows": rows, "meta": meta}
 
 

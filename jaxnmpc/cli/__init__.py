@@ -33,6 +33,7 @@ from jaxnmpc.cli.arguments import (
     pairs,
     positive,
     precision_flag,
+    probability,
     sections,
 )
 
@@ -120,8 +121,17 @@ def _add_sensitivity(sub) -> None:
 
 
 def _add_monte_carlo(sub) -> None:
-    mc = sub.add_parser("monte-carlo", help="closed loop on random scenes")
+    mc = sub.add_parser("monte-carlo", help="closed loop on random or adversarial scenes")
     mc.add_argument("--scenes", type=positive(int), default=256)
+    mc.add_argument("--motions", choices=("random", "adversarial"), default="random",
+                    help="the spheres' motions: smooth random ones, or zigzags, abrupt turns, "
+                         "stop-and-go and gaps, each scene also run by the oracle rung "
+                         "(docs/scenarios.md)")
+    mc.add_argument("--margin", choices=("off", "max", "conformal"), default="off",
+                    help="the prediction margin: none, the recent maximum error, or the online "
+                         "conformal bound (docs/conformal.md)")
+    mc.add_argument("--alpha", type=probability, default=None,
+                    help="the conformal bound's miscoverage (default: the predictor's, 0.05)")
     mc.add_argument("--duration", type=duration, default=30.0)
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--chunk", type=positive(int), default=None)

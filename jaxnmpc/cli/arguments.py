@@ -73,6 +73,14 @@ def nonneg_float(value):
     return x
 
 
+def probability(value):
+    """A probability strictly between 0 and 1 (a miscoverage level alpha)."""
+    x = nonneg_float(value)
+    if not 0 < x < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value}")
+    return x
+
+
 def nonneg_int(value):
     try:
         x = int(value)

@@ -13,7 +13,9 @@ def predictor_config(args):
     """The predictor settings of `--predictor` (docs/predictor.md)."""
     from jaxnmpc.predictor import PredictorConfig
 
-    return PredictorConfig(method=args.predictor)
+    alpha = getattr(args, "alpha", None)
+    return PredictorConfig(method=args.predictor,
+                           **({} if alpha is None else {"miscoverage": alpha}))
 
 
 def log(msg):
@@ -136,7 +138,8 @@ def cmd_monte_carlo(args):
     join_distributed(args)
     studies.monte_carlo_study(args.out, args.scenes, args.duration, args.seed, args.chunk,
                               predictor_config=predictor_config(args),
-                              iterations=args.iterations, log=log)
+                              iterations=args.iterations, motions=args.motions,
+                              margin=args.margin, log=log)
 
 
 def cmd_tune(args):
