@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,6 +59,16 @@ def test_unwritable_out_is_reported_before_computing(tmp_path):
     r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "paper", "--out",
                         str(blocker / "sub")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--out" in r.stderr and "compiling" not in r.stdout
+
+
+def test_each_command_s_default_out_is_made_when_it_is_missing(tmp_path, monkeypatch):
+    """A new user's `jaxnmpc paper` (no --out) writes into ./paper_out: the default directory is
+    checked and made as a given one is, for every command."""
+    monkeypatch.chdir(tmp_path)
+    parser = cli.build_parser()
+    for command in ("paper", "simulate", "monte-carlo", "tune", "oracle"):
+        out = parser.parse_args([command]).out
+        assert out.is_dir() and out.parent == Path("."), command
 
 
 def test_nc_above_np_rejected():

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
-from pathlib import Path
 
 from jaxnmpc import cache
 from jaxnmpc.cli import commands
@@ -40,7 +39,7 @@ from jaxnmpc.cli.arguments import (
 
 def _add_paper(sub) -> None:
     paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")
-    paper.add_argument("--out", type=out_dir, default=Path("paper_out"))
+    paper.add_argument("--out", type=out_dir, default="paper_out")
     paper.add_argument("--Np", type=positive(int), default=5)
     paper.add_argument("--Nc", type=positive(int), default=2)
     paper.add_argument("--seed", type=int, default=0)
@@ -65,7 +64,7 @@ def _add_simulate(sub) -> None:
     sim.add_argument("--noise", type=nonneg_float, default=0.0, help="measurement noise std [m]")
     sim.add_argument("--duration", type=duration, default=60.0)
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--out", type=out_dir, default=Path("out"))
+    sim.add_argument("--out", type=out_dir, default="out")
     sim.add_argument("--no-animation", action="store_true")
     sim.add_argument("--no-figures", action="store_true",
                      help="write the metrics only: no figures and no animation")
@@ -82,7 +81,7 @@ def _add_simulate(sub) -> None:
 def _add_predictor(sub) -> None:
     prd = sub.add_parser("predictor", help="predictor accuracy and training time (Figs. 8-9)")
     prd.add_argument("--steps", type=positive(int), default=200)
-    prd.add_argument("--out", type=out_dir, default=Path("out"))
+    prd.add_argument("--out", type=out_dir, default="out")
     prd.set_defaults(func=commands.cmd_predictor)
 
 
@@ -99,7 +98,7 @@ def _add_sweep(sub) -> None:
     swp.add_argument("--duration", type=duration, default=None)
     swp.add_argument("--chunk", type=positive(int), default=None, help="points per call")
     distributed_flags(swp)
-    swp.add_argument("--out", type=out_dir, default=Path("out"))
+    swp.add_argument("--out", type=out_dir, default="out")
     iterations_flag(swp)
     precision_flag(swp, "float32")
     swp.set_defaults(func=commands.cmd_sweep)
@@ -116,7 +115,7 @@ def _add_sensitivity(sub) -> None:
                           "and 1e-4, flagged where they disagree (the loop is not smooth "
                           "there) or disagree with the gradient")
     derivative_flags(sen)
-    sen.add_argument("--out", type=out_dir, default=Path("out"))
+    sen.add_argument("--out", type=out_dir, default="out")
     sen.set_defaults(func=commands.cmd_sensitivity)
 
 
@@ -138,7 +137,7 @@ def _add_monte_carlo(sub) -> None:
     mc.add_argument("--predictor", choices=("window", "rls"), default="window",
                     help=PREDICTOR_HELP)
     distributed_flags(mc)
-    mc.add_argument("--out", type=out_dir, default=Path("out"))
+    mc.add_argument("--out", type=out_dir, default="out")
     iterations_flag(mc)
     precision_flag(mc, "float32")
     mc.set_defaults(func=commands.cmd_monte_carlo)
@@ -153,7 +152,7 @@ def _add_tune(sub) -> None:
     tun.add_argument("--learning-rate", type=positive(float), default=0.15)
     derivative_flags(tun)
     distributed_flags(tun)
-    tun.add_argument("--out", type=out_dir, default=Path("out"))
+    tun.add_argument("--out", type=out_dir, default="out")
     tun.set_defaults(func=commands.cmd_tune)
 
 
@@ -172,7 +171,7 @@ def _add_oracle(sub) -> None:
                      help=f"comma-separated, among {','.join(NAMES)} (default: all)")
     orc.add_argument("--chunk", type=positive(int), default=None)
     distributed_flags(orc)
-    orc.add_argument("--out", type=out_dir, default=Path("out"))
+    orc.add_argument("--out", type=out_dir, default="out")
     iterations_flag(orc)
     precision_flag(orc, "float32")
     orc.set_defaults(func=commands.cmd_oracle)
@@ -190,7 +189,7 @@ def _add_bench(sub) -> None:
     ben.add_argument("--install-acados", action="store_true",
                      help="make acados's own environment (pip install comma-deps-acados) if "
                           "there is none, for the acados section")
-    ben.add_argument("--out", type=out_dir, default=Path("benchmarks"))
+    ben.add_argument("--out", type=out_dir, default="benchmarks")
     ben.set_defaults(func=commands.cmd_bench)
 
 
