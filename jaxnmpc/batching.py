@@ -24,12 +24,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxnmpc import cache
 
-_EXECUTABLES: dict = {}  # one compiled program per (function, shapes, devices)
-
-
-def clear_compiled() -> None:
-    """Forget every program `map_batched` compiled (as `jax.clear_caches` does for jit's)."""
-    _EXECUTABLES.clear()
+__all__ = ["batch_size", "local_map", "map_batched", "Timing"]
 
 
 class Timing(NamedTuple):
@@ -58,7 +53,7 @@ def _key(fn, shared, part, mesh):
             tuple(d.id for d in mesh.devices.flat))
 
 
-def _local_map(fn, mesh):
+def local_map(fn, mesh):
     """vmap over a device's rows (a single row runs unbatched); but a loop (`lax.map`) where
     several CPU devices of one process share its thread pool: there batched linear algebra
     re-enters the pool from inside a device's program and can wait forever for a worker
@@ -139,14 +134,15 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
     outputs = []
     for start in range(0, total, size):  # every part has the same shapes: one executable
         part = jax.device_put(jax.tree.map(lambda x, s=start: x[s: s + size], host), rows)
-        key = _key(fn, shared, part, mesh)
-        if key not in _EXECUTABLES:
-            t0 = time.perf_counter()
+        def build(part=part):
             # shard_map: each device maps its own rows, and no collective is ever inserted
-            local = jax.shard_map(_local_map(fn, mesh), mesh=mesh,
+            local = jax.shard_map(local_map(fn, mesh), mesh=mesh,
                                   in_specs=(P(), P("batch")), out_specs=P("batch"), check_vma=False)
-            _EXECUTABLES[key] = cache.lower(local, (shared, part), origin=fn).compile()
-            compile_s += time.perf_counter() - t0
+            return cache.lower(local, (shared, part), origin=fn).compile()
+
+        t0 = time.perf_counter()
+        program, built = cache.compiled(_key(fn, shared, part, mesh), build)
+        compile_s += time.perf_counter() - t0 if built else 0.0
         if start == 0 and jax.process_count() > 1:
             # the processes compile apart, one sooner than another (or loads from the cache):
             # start running together, so that the run time is the run and not the wait
@@ -156,7 +152,7 @@ def _map_local(fn, shared, batch, chunk, devices) -> tuple:
             distributed.barrier("compiled")
             compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        outputs.append(jax.tree.map(np.asarray, _EXECUTABLES[key](shared, part)))
+        outputs.append(jax.tree.map(np.asarray, program(shared, part)))
         run_s += time.perf_counter() - t0
     out = jax.tree.map(lambda *x: np.concatenate(x)[:n], *outputs)
     return out, Timing(d, 1, n, total, size, compile_s, run_s)

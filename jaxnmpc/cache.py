@@ -16,6 +16,10 @@ closed-loop gradient). `lower(fn, args)` keeps that too: the lowered program of 
 function, exported (`jax.export`) into the same directory, keyed by the library's source, the
 JAX version, the arguments' structure, shapes and dtypes, and loaded instead of traced by a
 later process.
+
+`compiled(key, build)` is the one store of this process's compiled programs: the batched maps
+(`batching.map_batched`) and the commands' closed loops (`paper`) keep theirs there, so a second
+call with the same key neither retraces nor recompiles, and `clear_compiled()` forgets them all.
 """
 
 from __future__ import annotations
@@ -31,12 +35,17 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 from jax import monitoring
 
 from jaxnmpc import compiler
+
+__all__ = ["CacheWarning", "clear_compiled", "COMPILE", "compiled", "default_dir",
+           "disable_compilation_cache",
+           "enable_compilation_cache", "ENV", "HIT", "lower", "LOWERED", "Lowered", "LOWERED_ENV",
+           "MIN_COMPILE_S", "origin_name", "TRACE_FLAGS", "Watch", "watch", "WRITE"]
 
 ENV = "JAXNMPC_CACHE_DIR"
 LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
@@ -201,6 +210,26 @@ def watch():
         w.stop()
 
 
+# --- this process's compiled programs ------------------------------------------------------------
+
+_COMPILED: dict = {}  # compiled programs of this process, by their callers' keys
+
+
+def compiled(key, build: Callable[[], Any]) -> tuple[Any, bool]:
+    """The program `build()` returns (a compiled executable), built once per hashable `key` in
+    this process. Returns (program, built): built is False when it was already there."""
+    if key in _COMPILED:
+        return _COMPILED[key], False
+    program = _COMPILED[key] = build()
+    return program, True
+
+
+def clear_compiled() -> None:
+    """Forget every program `compiled` kept (as `jax.clear_caches` does for jit's): the next
+    call compiles, or loads from the persistent cache."""
+    _COMPILED.clear()
+
+
 # --- lowered programs, kept on disk --------------------------------------------------------------
 
 @functools.cache
@@ -228,14 +257,14 @@ def _lowered_dir() -> Path | None:
     return Path(root) / LOWERED
 
 
-def _origin_name(fn) -> str | None:
+def origin_name(fn) -> str | None:
     """The name that keys fn's programs: `module.qualname` of a module-level function of this
     package, or of a `functools.partial` of one whose bound arguments are such functions or
     plain constants; None for anything else (a closure or a lambda holds what no name shows)."""
     if isinstance(fn, functools.partial):
         bound = [*fn.args, *fn.keywords.values()]
-        names = [_origin_name(fn.func), *(
-            _origin_name(a) if callable(a) else repr(a) if isinstance(
+        names = [origin_name(fn.func), *(
+            origin_name(a) if callable(a) else repr(a) if isinstance(
                 a, str | int | float | bool | type(None)) else None for a in bound)]
         return None if None in names else f"{names[0]}{names[1:]}{sorted(fn.keywords)}"
     module, name = getattr(fn, "__module__", None) or "", getattr(fn, "__qualname__", "<>")
@@ -281,7 +310,7 @@ def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
 
     origin: the function of this package that `fn` is made of, which keys the entry with the
     package's source (default: fn itself): a module-level function, or a `functools.partial`
-    of one (`_origin_name`). For anything else, or where `_lowered_dir()` is None, the program
+    of one (`origin_name`). For anything else, or where `_lowered_dir()` is None, the program
     is traced and nothing is kept. A later process with the same source, JAX version,
     arguments' structure, shapes and dtypes loads the program (milliseconds) instead of
     tracing it, and JAX's cache then loads its executable. An entry that cannot be read,
@@ -290,7 +319,7 @@ def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
     leaves, in_tree = jax.tree.flatten((args, kwargs or {}))
     flat = _flat(fn, in_tree)
     root = _lowered_dir()
-    name = _origin_name(fn if origin is None else origin)
+    name = origin_name(fn if origin is None else origin)
     if root is None or name is None:
         return _traced(flat, leaves, in_tree)
     path = root / f"{_lowered_key(name, in_tree, leaves)}.pkl"

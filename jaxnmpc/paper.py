@@ -23,23 +23,19 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
+__all__ = ["compare_methods", "COMPARE_STEPS", "COUNTS", "DROPOUT_FRACTION",
+           "GAP", "METHODS", "report_predictor", "run_experiment", "run_paper", "run_predictor",
+           "SETTINGS", "settings", "summary", "SUMMARY_ROWS", "TURN_AT", "TURN_STEP"]
+
 SETTINGS = ("Np", "Nc", "iterations", "T", "Q", "R", "clearance_constraint", "d_safe")
 COUNTS = ("Np", "Nc", "iterations")  # the settings that are ints
 
 
-def log_line(msg: str) -> None:
+def _log_line(msg: str) -> None:
     print(msg, flush=True)
 
 
 # --- one closed-loop scene ------------------------------------------------------------------------
-
-_CLOSED_LOOPS: dict = {}  # compiled closed loops of this process, by function and signature
-
-
-def clear_compiled() -> None:
-    """Forget the closed loops compiled in this process (the next run compiles or loads)."""
-    _CLOSED_LOOPS.clear()
-
 
 def _default_float(tree):
     """Every float leaf in the library's float type: float32, or float64 under jax_enable_x64
@@ -58,22 +54,30 @@ def _compiled(fn, args, kwargs, name, steps, config, progress):
     neither retraces nor recompiles. Returns (executable, trace_s, compile_s, loaded)."""
     signature = (fn, jax.tree.structure((args, kwargs)),
                  tuple(jax.typeof(x) for x in jax.tree.leaves((args, kwargs))))
-    if signature in _CLOSED_LOOPS:
+    spent = {}
+
+    def build():
+        progress(f"[{name}] compiling the closed loop ({steps}, Np={config.Np}, "
+                 f"Nc={config.Nc}) ...")
+        t0 = time.perf_counter()
+        lowered = cache.lower(fn, args, kwargs)
+        spent["trace_s"] = time.perf_counter() - t0
+        with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
+            run = lowered.compile()
+        traced = "lowering loaded" if lowered.loaded else "traced"
+        progress(f"[{name}] {traced} in {spent['trace_s']:.1f} s, {w.describe()}; running ...")
+        spent.update(compile_s=spent["trace_s"] + w.seconds, loaded=w.loaded)
+        return run
+
+    run, built = cache.compiled(signature, build)
+    if not built:
         progress(f"[{name}] the closed loop ({steps}) is already compiled")
-        return _CLOSED_LOOPS[signature], 0.0, 0.0, False
-    progress(f"[{name}] compiling the closed loop ({steps}, Np={config.Np}, Nc={config.Nc}) ...")
-    t0 = time.perf_counter()
-    lowered = cache.lower(fn, args, kwargs)
-    trace_s = time.perf_counter() - t0
-    with cache.watch() as w:  # the compilation alone: XLA's, or a load from the cache
-        run = _CLOSED_LOOPS[signature] = lowered.compile()
-    traced = "lowering loaded" if lowered.loaded else "traced"
-    progress(f"[{name}] {traced} in {trace_s:.1f} s, {w.describe()}; running ...")
-    return run, trace_s, trace_s + w.seconds, w.loaded
+        return run, 0.0, 0.0, False
+    return run, spent["trace_s"], spent["compile_s"], spent["loaded"]
 
 
 def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: float = 0.0,
-                   animate: bool = True, progress: Callable[[str], None] = log_line,
+                   animate: bool = True, progress: Callable[[str], None] = _log_line,
                    plant: str = "builtin", length: int | None = None,
                    predictor_config: predictor.PredictorConfig | None = None,
                    figures: bool = True) -> dict:
@@ -230,7 +234,7 @@ def run_paper(out: Path, Np: int = 5, Nc: int = 2, seed: int = 0,
               duration_rectangle: float = 90.0, duration_target: float = 60.0,
               predictor_steps: int = 200, animate: bool = True,
               iterations: int = NMPCConfig.iterations,
-              log: Callable[[str], None] = log_line) -> dict:
+              log: Callable[[str], None] = _log_line) -> dict:
     """Both scenes at `NMPCConfig.paper()` in one compiled closed loop, then the predictor
     study: figures, `metrics.json` and the printed summary."""
     t0 = time.perf_counter()
@@ -313,7 +317,7 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
     if compare and steps >= COMPARE_STEPS:
         results["methods"] = compare_methods(steps, horizon)
     elif compare:
-        log_line(f"(the online updates' comparison needs --steps >= {COMPARE_STEPS}: skipped)")
+        _log_line(f"(the online updates' comparison needs --steps >= {COMPARE_STEPS}: skipped)")
     write_json(out / "predictor.json", results)
     return results
 
@@ -394,7 +398,7 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
     return out
 
 
-def report_methods(results: dict, log: Callable[[str], None] = log_line) -> None:
+def _report_methods(results: dict, log: Callable[[str], None] = _log_line) -> None:
     """The comparison as a table: max error [mm] at lead 1 and at the last lead."""
     cases = [k for k, v in results.items() if isinstance(v, dict)]
     rows = list(results[cases[0]])
@@ -406,11 +410,11 @@ def report_methods(results: dict, log: Callable[[str], None] = log_line) -> None
                                   for c in cases))
 
 
-def report_predictor(results: dict, log: Callable[[str], None] = log_line) -> None:
+def report_predictor(results: dict, log: Callable[[str], None] = _log_line) -> None:
     """The predictor study's main figure per motion and method, one line each."""
     for motion, rows in results.items():
         if motion == "methods":
-            report_methods(rows, log)
+            _report_methods(rows, log)
             continue
         log(f"\n{motion}: max 5-step error after k = 40")
         for name, r in rows.items():

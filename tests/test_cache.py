@@ -108,6 +108,27 @@ def test_no_cache_turns_it_off(argv, tmp_path, monkeypatch, ran):
     assert ran == [str(tmp_path / "cache"), None]
 
 
+def test_compiled_builds_once_per_key_until_cleared():
+    """The process's one program store: a key is built once, another key builds its own, and
+    `clear_compiled` makes the next call build again."""
+    builds = []
+
+    def build(tag):
+        builds.append(tag)
+        return object()
+
+    key = ("test_compiled", 1)
+    cache.clear_compiled()
+    first, built = cache.compiled(key, lambda: build("a"))
+    again, built_again = cache.compiled(key, lambda: build("b"))
+    other, built_other = cache.compiled(("test_compiled", 2), lambda: build("c"))
+    assert (built, built_again, built_other) == (True, False, True)
+    assert again is first and other is not first and builds == ["a", "c"]
+    cache.clear_compiled()
+    fresh, built = cache.compiled(key, lambda: build("d"))
+    assert built and fresh is not first and builds == ["a", "c", "d"]
+
+
 def test_watch_tells_a_compile_from_a_reuse():
     f = jax.jit(lambda x: x * 2.0 + 1.0)
     with cache.watch() as first:
@@ -227,9 +248,9 @@ def test_functions_from_elsewhere_and_the_switch_are_traced(lowered_on, monkeypa
 
     from jaxnmpc import kinematics, sensitivity
 
-    assert cache._origin_name(kinematics.jacobian) == "jaxnmpc.kinematics.jacobian"
-    assert cache._origin_name(sensitivity.VALUE["tracking"]) is not None
-    assert cache._origin_name(functools.partial(kinematics.jacobian, jax.numpy.ones(3))) is None
+    assert cache.origin_name(kinematics.jacobian) == "jaxnmpc.kinematics.jacobian"
+    assert cache.origin_name(sensitivity.VALUE["tracking"]) is not None
+    assert cache.origin_name(functools.partial(kinematics.jacobian, jax.numpy.ones(3))) is None
     plain = cache.lower(lambda x: x * 2.0, (jax.numpy.ones(3),))
     np.testing.assert_array_equal(plain.compile()(jax.numpy.ones(3)), 2.0 * np.ones(3))
     monkeypatch.setenv(cache.LOWERED_ENV, "0")

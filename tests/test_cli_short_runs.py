@@ -7,7 +7,7 @@ from helpers import finite_or_null, strict
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxnmpc import cli, paper
+from jaxnmpc import cache, cli, paper
 from jaxnmpc.nmpc import NMPCConfig
 
 TOO_SHORT = [["simulate", "--duration", "0.4"], ["sweep", "weights", "--duration", "0.2"],
@@ -35,12 +35,11 @@ def quick_solver():
     both sides, so no program of the stand-in outlives this module."""
     import jax
 
-    from jaxnmpc import batching, solver
+    from jaxnmpc import solver
 
     def clear():
         jax.clear_caches()
-        batching.clear_compiled()
-        paper.clear_compiled()
+        cache.clear_compiled()
 
     mp = pytest.MonkeyPatch()
     clear()
