@@ -46,27 +46,27 @@ def split(config, params, x0, desired, obstacles):
     linearisation, the acceptance test, a QP)."""
     dtype = x0.dtype
     rows = nmpc.constraint_rows(obstacles)  # 8 + P per horizon step
-    scales = solver._scales(config, dtype, rows)
+    scales = solver.problem_scales(config, dtype, rows)
     U = jnp.zeros((config.Nc, 4), dtype)
     lam = jnp.zeros(config.Np * rows, dtype)
     problem = solver.Problem
 
     def hessian(x0, d, o):
-        p = problem(x0, d, o)
-        return solver.pair_derivatives(params, solver._predict(config, params, U, p).states, p)
+        states = nmpc.predict(config, params, U, x0, d, o).states
+        return solver.pair_derivatives(params, states, problem(x0, d, o))
 
     def linearise(x0, d, o):
-        return solver._linearise(config, params, U, problem(x0, d, o), scales, lam)
+        return solver.linearise(config, params, U, problem(x0, d, o), scales, lam)
 
     def qp(lin):
-        return solver._solve_qp(config, U, lin, scales, 0.0, scales.penalty)
+        return solver.qp_step(config, U, lin, scales, 0.0, scales.penalty)
 
     def init(x0, d, o):
-        return solver._iterate(config, params, problem(x0, d, o), scales,
-                               solver._start(scales, U, lam))
+        return solver.sqp_iteration(config, params, problem(x0, d, o), scales,
+                               solver.initial_context(scales, U, lam))
 
     def iterate(x0, d, o, ctx):
-        return solver._iterate(config, params, problem(x0, d, o), scales, ctx)
+        return solver.sqp_iteration(config, params, problem(x0, d, o), scales, ctx)
 
     B = x0.shape[0]
     lin = jax.vmap(linearise)(x0, desired, obstacles)

@@ -81,12 +81,12 @@ def capture(B: int) -> dict:
     x0, desired, obstacles = jax.tree.map(
         lambda a: a.astype(dtype) if a.dtype == jnp.float32 else a,
         problems(ArmParams.paper().astype(jnp.float32), B))
-    scales = solver._scales(config, dtype, nmpc.constraint_rows(obstacles))
+    scales = solver.problem_scales(config, dtype, nmpc.constraint_rows(obstacles))
     result = compiler.jit(jax.vmap(solver.solve, in_axes=(None, None, 0, 0, 0)))(
         config, params, x0, desired, obstacles)
 
     def at(x0, desired, obstacles, U, lam):
-        lin = solver._linearise(config, params, U, solver.Problem(x0, desired, obstacles),
+        lin = solver.linearise(config, params, U, solver.Problem(x0, desired, obstacles),
                                 scales, lam)
         return dict(zip(FIELDS, solver.qp_data(U, lin, scales, 0.0, scales.penalty),
                         strict=True))

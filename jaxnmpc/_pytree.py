@@ -23,6 +23,9 @@ import jax.numpy as jnp
 
 from jaxnmpc._validate import as_array, check, check_int
 
+__all__ = ["all_finite", "LEAF", "leaf", "LEAF_ANNOTATIONS", "leaf_fields", "pytree_dataclass",
+           "STATIC", "static", "STATIC_ANNOTATIONS", "static_fields"]
+
 STATIC, LEAF = "static", "leaf"
 STATIC_ANNOTATIONS = ("int", "bool", "str")
 LEAF_ANNOTATIONS = ("jax.Array",)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["as_array", "check", "check_int", "concrete"]
+
 
 def concrete(value) -> np.ndarray | None:
     """`value` as a NumPy array when it holds concrete numbers, else None (a tracer, a sentinel)."""

@@ -27,6 +27,10 @@ from jaxnmpc.kinematics import forward_kinematics, manipulability
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
+__all__ = ["desired_horizon", "foresight", "initial_state", "LoopState", "measure",
+           "MeasurementNoise", "pad", "Padded", "PLANT_SUBSTEPS", "record", "REMAT_POLICY",
+           "sample", "simulate", "simulate_padded", "Trace"]
+
 PLANT_SUBSTEPS = 4  # docs/model.md: 4e-7 m tip error over 20 s
 # what a checkpointed step keeps for its backward pass: the implicit solves' iterates (a few
 # hundred numbers per step), everything else recomputed
@@ -196,7 +200,7 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
     return ctl, key, V, record(scenario, params, plant, k, x, one_step, ctl, V, info, tracked)
 
 
-def check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
+def _check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
     """The controller's model must advance by the scene's sampling period (where both are
     concrete; a traced T, swept or differentiated, is the caller's to keep equal)."""
     scene_T, model_T = concrete(scenario.T), concrete(config.T)
@@ -210,7 +214,7 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
                   key: jax.Array, predictor_config: predictor.PredictorConfig | None = None
                   ) -> LoopState:
     """The loop's state at t = 0: the scenario's initial pose, a fresh controller."""
-    check_period(scenario, config)
+    _check_period(scenario, config)
     dtype = jnp.result_type(scenario.desired)
     k_init, k_loop = jax.random.split(key)
     return LoopState(

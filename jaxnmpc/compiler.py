@@ -24,12 +24,14 @@ import os
 
 import jax
 
+__all__ = ["accepted_options", "CPU_OPTIONS", "ENV", "jit", "options"]
+
 ENV = "JAXNMPC_XLA_DEFAULTS"  # set (to anything but "" or "0"): compile with XLA's defaults
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 @functools.cache
-def _accepted() -> tuple:
+def accepted_options() -> tuple:
     if os.environ.get(ENV, "") not in ("", "0") or jax.default_backend() != "cpu":
         return ()
     flags = os.environ.get("XLA_FLAGS", "")
@@ -45,7 +47,7 @@ def _accepted() -> tuple:
 
 def options() -> dict:
     """The XLA compile options of the library's programs on this backend (a new dict)."""
-    return dict(_accepted())
+    return dict(accepted_options())
 
 
 def jit(fn, **kwargs):

@@ -27,6 +27,9 @@ from jaxnmpc.geometry import MOVING_LINKS, Box, Obstacles
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
+__all__ = ["ControllerState", "decide", "Foresight", "horizon_obstacles", "init", "Measurements",
+           "one_step_predictions", "perceive", "step", "StepInfo", "World"]
+
 
 class ControllerState(NamedTuple):
     """What the controller carries from one sample to the next.

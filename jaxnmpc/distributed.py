@@ -26,6 +26,9 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
 
+__all__ = ["barrier", "BARRIER_TIMEOUT", "DistributedError", "ENV", "initialize", "is_worker",
+           "process", "run_worker", "Settings", "settings", "supervise"]
+
 ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES",
        "process_id": "JAX_PROCESS_ID", "init_timeout": "JAXNMPC_INIT_TIMEOUT",
        "heartbeat_timeout": "JAXNMPC_HEARTBEAT_TIMEOUT",
@@ -159,11 +162,6 @@ def process() -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
-def writes_output() -> bool:
-    """True in the one process that writes a run's files (process 0)."""
-    return process()[0] == 0
-
-
 # --- supervision: one line for a failure ----------------------------------------------------------
 
 def is_worker() -> bool:
@@ -198,7 +196,7 @@ _CAUSES = (
 _NOISE = re.compile(r"^\s*@\s+0x|^\*\*\* Check failure stack trace")
 
 
-def diagnose(log: Sequence[str], s: Settings, returncode: int) -> str:
+def _diagnose(log: Sequence[str], s: Settings, returncode: int) -> str:
     """The cause of a failed worker, from the end of its stderr."""
     text = "\n".join(log)
     missing = ("the other processes never reached this process's coordinator "
@@ -249,6 +247,6 @@ def supervise(argv: Sequence[str], s: Settings, command: Sequence[str] | None = 
     child.stderr.close()
     if rc == 0:
         return 0
-    print(f"jaxnmpc: error: {s.describe()}: {diagnose(list(tail), s, rc)}", file=sys.stderr,
+    print(f"jaxnmpc: error: {s.describe()}: {_diagnose(list(tail), s, rc)}", file=sys.stderr,
           flush=True)
     return 1

@@ -21,6 +21,10 @@ import jax.numpy as jnp
 from jaxnmpc.kinematics import joint_positions
 from jaxnmpc.params import ArmParams
 
+__all__ = ["bias_forces", "coriolis_matrix", "discrete_step", "effective_inertia", "friction",
+           "gravity", "JAX_MATH", "joint_acceleration", "kinetic_energy", "mass_matrix", "Math",
+           "Method", "potential_energy", "rollout", "state_derivative"]
+
 
 class _Model(NamedTuple):
     """Constants of the closed-form model, derived from ArmParams once per step (docs/model.md).
@@ -230,7 +234,7 @@ def effective_inertia(params: ArmParams, q: jax.Array) -> jax.Array:
     return mass_matrix(params, q) + jnp.diag(params.J_m / params.gear**2)
 
 
-def joint_acceleration(params: ArmParams, q, qd, V) -> jax.Array:
+def joint_acceleration(params: ArmParams, q, qd, V, math: Math = JAX_MATH) -> jax.Array:
     """Joint accelerations from eq. (2), (4,) [rad/s^2].
 
     Args:
@@ -238,8 +242,10 @@ def joint_acceleration(params: ArmParams, q, qd, V) -> jax.Array:
       q: (4,) joint angles [rad].
       qd: (4,) joint velocities [rad/s].
       V: (4,) armature voltages [V].
+      math: the library whose functions the formulas use (`Math`): JAX's, or with NumPy
+        params another's symbols (the CasADi mirror's).
     """
-    return _acceleration(params, _model(params), q, qd, V)
+    return _acceleration(params, _model(params), q, qd, V, math)
 
 
 def _acceleration(params: ArmParams, model: _Model, q, qd, V, math: Math = JAX_MATH):

@@ -18,6 +18,11 @@ from jaxnmpc._validate import as_array, check, concrete
 from jaxnmpc.kinematics import link_segments
 from jaxnmpc.params import ArmParams
 
+__all__ = ["Box", "box_signed_distance", "capsule_box_distance", "capsule_sphere_distance",
+           "clearance", "FAR", "link_distances", "MOVING_LINKS", "NEWTON_MAX_STEP",
+           "NEWTON_MIN_CURVATURE_ULPS", "Obstacles", "safe_norm", "segment_box_distance",
+           "segment_point_distance", "soft_clearance", "soft_min", "Sphere"]
+
 # Distance given to an empty (masked) obstacle slot: far beyond any workspace distance, finite so
 # that soft-min and gradients stay finite.
 FAR = 1e3

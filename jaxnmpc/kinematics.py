@@ -12,6 +12,8 @@ import jax.numpy as jnp
 
 from jaxnmpc.params import ArmParams
 
+__all__ = ["forward_kinematics", "jacobian", "joint_positions", "link_segments", "manipulability"]
+
 
 def joint_positions(params: ArmParams, q: jax.Array) -> jax.Array:
     """Shoulder, elbow, wrist and tip positions.

@@ -10,6 +10,10 @@ from jaxnmpc import solver
 from jaxnmpc.closed_loop import Trace
 from jaxnmpc.nmpc import NMPCConfig
 
+__all__ = ["CAPTURE_HOLD", "CAPTURE_RADIUS", "capture_time", "finite_or_none",
+           "HORIZON_ERROR_FROM_STEP", "margin_misses", "summary", "unsafe_steps",
+           "UNSAFE_VIOLATION"]
+
 CAPTURE_RADIUS = 0.02  # [m]
 CAPTURE_HOLD = 5.0  # [s]
 HORIZON_ERROR_FROM_STEP = 41  # the predictors' error is judged after k = 40 (the paper's Fig. 8)

@@ -25,6 +25,10 @@ from jaxnmpc import closed_loop, compiler, nmpc, predictor
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
+__all__ = ["ARM_ASSET", "AXIAL_FRACTION", "compile_sample", "full_mass_matrix", "get_state",
+           "load", "mjcf", "move_obstacles", "set_state", "simulate", "timed", "TIMESTEP",
+           "write_arm_asset"]
+
 ARM_ASSET = Path(__file__).parent / "assets" / "arm.xml"
 TIMESTEP = 0.002  # [s] MuJoCo's step: 250 per sampling period of 0.5 s
 # A thin rod has no inertia about its own axis, which MuJoCo does not accept for a moving body:

@@ -19,6 +19,12 @@ from jaxnmpc.geometry import MOVING_LINKS, Obstacles, link_distances, soft_min
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
+__all__ = ["avoid_term", "avoid_weights", "constraint_rows", "constraint_scale", "constraints",
+           "cost", "DIFFERENTIATION", "JOINT_VECTORS", "MARGIN_RULES", "move_cost", "move_mask",
+           "moves", "NMPCConfig", "obstacles_at", "padded", "pair_count", "predict", "Prediction",
+           "prediction_cost", "SCALARS", "SOFT_ONLY", "STATIC", "step_mask", "step_weights",
+           "track_term", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_scale"]
+
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)

@@ -22,6 +22,9 @@ from jaxnmpc import sweep
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.scenarios import Scenario
 
+__all__ = ["COLUMNS", "CONVERGED_ITERATIONS", "CONVERGED_QP_ITERATIONS", "NAMES", "run", "Rung",
+           "rung_config", "rung_rows", "RUNGS", "select", "summary"]
+
 CONVERGED_ITERATIONS = 100  # SQP steps of the last rung (the preset's 12 stop some solves short)
 CONVERGED_QP_ITERATIONS = 20  # interior-point steps per QP there (the preset's 12)
 

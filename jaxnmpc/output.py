@@ -15,6 +15,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+__all__ = ["write_csv", "write_json"]
+
 _UMASK_LOCK = threading.Lock()
 
 

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 
 from jaxnmpc._pytree import leaf, pytree_dataclass
 
+__all__ = ["ArmParams", "JOINTS", "SAMPLING_PERIOD"]
+
 SAMPLING_PERIOD = 0.5  # [s] T of the paper's experiments (Sec. 5)
 JOINTS = (4,)  # the shape of a per-joint (per-link) parameter
 

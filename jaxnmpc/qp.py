@@ -26,6 +26,8 @@ import jax.numpy as jnp
 from jaxnmpc._pytree import all_finite
 from jaxnmpc.geometry import safe_norm
 
+__all__ = ["HOLD_GAP", "hold_gap", "QPSolution", "row_norms", "solve", "STEP_TO_BOUNDARY"]
+
 STEP_TO_BOUNDARY = 0.99  # fraction of the step to the nearest bound that an iteration takes
 # duality measure of the normalised problem at which a float64 iterate is held: float64's
 # resolution (eps 2.2e-16), below which a step changes nothing that matters and its

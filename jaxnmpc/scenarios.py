@@ -22,6 +22,15 @@ from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
+__all__ = ["ADVERSARIAL", "adversarial_scenes", "APPROACH", "EQ9", "eq9_family", "EQ9_NAMES",
+           "LOOKAHEAD", "MODES", "motion_scenes", "MOTIONS", "moving_target",
+           "paper_cube_rectangle", "paper_cube_target", "paper_obstacle", "paper_target",
+           "PROBLEM_BOX_CENTRE", "PROBLEM_BOX_HALF", "PROBLEM_SPHERE_CENTRE",
+           "PROBLEM_SPHERE_RADIUS", "random_problem", "random_scenes", "REACH", "RECT_AZIMUTH",
+           "RECT_CENTER_Z", "RECT_HEIGHT", "RECT_RADIUS", "RECT_WIDTH", "rectangle",
+           "rectangle_path", "RECTANGLE_Q0", "sample_times", "Scenario", "SPHERE_RADIUS",
+           "START_CLEARANCE", "TARGET_Q0", "time_scaled_spheres", "UNUSED_SPHERE_CENTRE", "UP"]
+
 REACH = 1.2  # l2 + l3 + l4 [m]
 LOOKAHEAD = 40  # samples beyond the run kept for the prediction horizon (N_p <= 40)
 MODES = ("path", "target")

@@ -29,6 +29,12 @@ from jaxnmpc.batching import batch_size, map_batched
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
 
+__all__ = ["check", "CHECK_ATOL", "CHECK_RTOL", "CHECK_STEPS", "check_summary",
+           "closed_loop_objective", "derivative_rows", "Diagnostics", "effort", "evaluate",
+           "FORWARD_MAX", "GROUPS", "items", "LOCAL", "MODES", "nonfinite", "OBJECTIVES",
+           "safe_tracking", "Sensitivity", "sensitivity", "shared_theta", "soft_min_clearance",
+           "tracking", "VALUE", "VALUE_AND_GRAD", "value_and_grad", "VALUE_AND_JVP"]
+
 GROUPS = ("Q", "R", "plant", "model", "q0", "obstacle")
 
 

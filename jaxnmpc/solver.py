@@ -2,9 +2,10 @@
 forward sensitivities, an interior-point QP (`jaxnmpc.qp`) and Levenberg-Marquardt control of
 the step.
 
-`solve` is `_start`, one loop of `_iterate`, `_finish` (the shape of MuJoCo MJX's solver): one
-pure function of arrays that jits, vmaps across scenarios and differentiates (by the
-implicit-function theorem at the KKT point, or through the unrolled iterations). Design and
+`solve` is `initial_context`, one loop of `sqp_iteration`, `_finish` (the shape of MuJoCo
+MJX's solver): one pure function of arrays that jits, vmaps across scenarios and
+differentiates (by the implicit-function theorem at the KKT point, or through the unrolled
+iterations). Design and
 measured choices: docs/nmpc.md.
 """
 
@@ -23,6 +24,15 @@ from jaxnmpc._pytree import all_finite
 from jaxnmpc.geometry import Obstacles, link_distances
 from jaxnmpc.nmpc import NMPCConfig, Prediction
 from jaxnmpc.params import ArmParams
+
+__all__ = ["ACTIVE_MULTIPLIER", "ARMIJO", "Context", "CONVERGED", "DAMPING_GROWTH", "DAMPING_MIN",
+           "DAMPING_SHRINK", "DAMPING_TRUSTED", "DECREASE_ULPS", "FALLBACK", "GOOD_MODEL",
+           "INFEASIBLE", "initial_context", "initial_guess", "kkt_matrix", "LANE_SHARE", "lanes",
+           "Linearisation", "linearise", "MERIT_ULPS", "merit_value", "MIN_LANES", "NO_TEST",
+           "pair_derivatives", "PENALTY_GROWTH", "PENALTY_MAX", "POOR_MODEL", "Problem",
+           "problem_scales", "qp_data", "qp_step", "RIDGE", "RUNNING", "Scales", "SHIFTED",
+           "SINGULAR_KKT", "SMALL_DECREASE", "SMALL_STEP", "SNAP", "SOLUTION", "solve",
+           "SolveResult", "sqp_iteration", "STALLED", "STATUS", "TESTS"]
 
 # Each iteration tries the last QP's step: one forward pass with forward sensitivities in the 8
 # voltages at the trial point gives both its merit (accept or reject) and, if accepted, the next
@@ -112,7 +122,7 @@ class Problem(NamedTuple):
     obstacles: Obstacles  # sphere centres (Np, S, 3), radii (S,) or (Np, S)
 
 
-class _Scales(NamedTuple):
+class Scales(NamedTuple):
     """Loop-invariant units and bounds, tiled to the flat decision vector once per solve."""
 
     voltage: jax.Array  # (n,) half the voltage range [V]: u = U / voltage
@@ -123,7 +133,7 @@ class _Scales(NamedTuple):
     forgiven: jax.Array  # () scaled violation per row the merit does not price (merit_slack tol)
 
 
-class _Linearisation(NamedTuple):
+class Linearisation(NamedTuple):
     cost: jax.Array  # () cost at U
     c: jax.Array  # (m,) constraints at U, m = Np * (8 + P)
     grad: jax.Array  # (n,) gradient of the cost, n = Nc * 4, in scaled voltages
@@ -149,9 +159,9 @@ class _Best(NamedTuple):
     warm: jax.Array  # () bool: it is the shifted warm start
 
 
-class _Context(NamedTuple):
+class Context(NamedTuple):
     U: jax.Array  # (Nc, 4) iterate [V]
-    lin: _Linearisation  # the model at U
+    lin: Linearisation  # the model at U
     step: _Step  # the QP at U under `damping` and `penalty`
     damping: jax.Array  # () Levenberg damping of the QP, relative to its diagonal
     penalty: jax.Array  # () l1 price of one unit of scaled violation (merit and elastic QP)
@@ -162,9 +172,9 @@ class _Context(NamedTuple):
     warm_violation: jax.Array  # () max violation of the shifted warm start (rad/s or m)
 
 
-def _scales(config: NMPCConfig, dtype, rows: int) -> _Scales:
+def problem_scales(config: NMPCConfig, dtype, rows: int) -> Scales:
     """The scales of a problem with `rows` constraint rows per horizon step."""
-    return _Scales(
+    return Scales(
         voltage=jnp.tile(nmpc.voltage_scale(config), config.Nc).astype(dtype),
         constraint=jnp.tile(nmpc.constraint_scale(config, rows - nmpc.VELOCITY_ROWS),
                             config.Np).astype(dtype),
@@ -182,17 +192,17 @@ def _predict(config: NMPCConfig, params: ArmParams, U, problem: Problem) -> Pred
                         obstacles=problem.obstacles)
 
 
-def _violation(lin: _Linearisation, scales: _Scales) -> jax.Array:
+def _violation(lin: Linearisation, scales: Scales) -> jax.Array:
     """(m,) the scaled violation of each constraint, >= 0."""
     return jnp.maximum(lin.c / scales.constraint, 0.0)
 
 
-def _priced_violation(c, scales: _Scales) -> jax.Array:
+def _priced_violation(c, scales: Scales) -> jax.Array:
     """() the violation the merit prices: each row's scaled violation beyond `forgiven`."""
     return jnp.sum(jnp.maximum(c / scales.constraint - scales.forgiven, 0.0))
 
 
-def _merit(lin: _Linearisation, scales: _Scales, penalty) -> jax.Array:
+def merit_value(lin: Linearisation, scales: Scales, penalty) -> jax.Array:
     """The l1 merit: cost plus the penalty times the priced constraint violation."""
     return lin.cost + penalty * _priced_violation(lin.c, scales)
 
@@ -260,8 +270,8 @@ def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction
     hq = coef[:, None, None] * h_do - jnp.einsum("jp,jpab->jab", lam_pairs, h)
     return jnp.einsum("kja,jab,ljb->kl", d_q, hq, d_q)
 
-def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
-               scales: _Scales, lam) -> _Linearisation:
+def linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
+               scales: Scales, lam) -> Linearisation:
     """One forward pass with forward sensitivities in all n voltages, and the model: the GGN
     Hessian of the cost plus the curvature of the clearance in the joints, weighted by its
     coefficient in the Lagrangian with the multipliers lam (m,) of the last QP.
@@ -293,11 +303,11 @@ def _linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
     full = hess + _clearance_curvature(config, params, pred, d_q, problem, lam)
     ridge = RIDGE * jnp.max(jnp.diag(hess)) * jnp.eye(n, dtype=hess.dtype)
     hess = jnp.where(all_finite(jnp.linalg.cholesky(full + ridge)), full, hess)
-    return _Linearisation(cost=nmpc.prediction_cost(config, pred, U), c=c.reshape(-1),
+    return Linearisation(cost=nmpc.prediction_cost(config, pred, U), c=c.reshape(-1),
                           grad=grad, hess=0.5 * (hess + hess.T), jac_c=d_c.reshape(n, -1).T)
 
 
-def qp_data(U, lin: _Linearisation, scales: _Scales, damping, penalty) -> tuple:
+def qp_data(U, lin: Linearisation, scales: Scales, damping, penalty) -> tuple:
     """The arguments (H, g, G, h, lo, hi, nu) of `qp.solve` for the SQP step at U (Nc, 4):
     the model under Levenberg `damping` and a ridge, the linearised constraints elastic at the
     l1 `penalty`, the box (7) as bounds on the step, all in scaled voltages."""
@@ -308,7 +318,7 @@ def qp_data(U, lin: _Linearisation, scales: _Scales, damping, penalty) -> tuple:
             (scales.hi.reshape(-1) - u) / scales.voltage, penalty / scales.constraint)
 
 
-def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, damping,
+def qp_step(config: NMPCConfig, U, lin: Linearisation, scales: Scales, damping,
               penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
@@ -323,7 +333,7 @@ def _solve_qp(config: NMPCConfig, U, lin: _Linearisation, scales: _Scales, dampi
                  elastic=jnp.max(sol.t / scales.constraint) > config.tol)
 
 
-def _status(config: NMPCConfig, lin: _Linearisation, step: _Step, scales: _Scales, damping,
+def _status(config: NMPCConfig, lin: Linearisation, step: _Step, scales: Scales, damping,
             penalty) -> tuple[jax.Array, jax.Array]:
     """(status, test) of the iterate: CONVERGED when its scaled violation is at most tol and,
     under a trusted damping, the QP's step moves no voltage by more than tol (SMALL_STEP) or
@@ -331,7 +341,7 @@ def _status(config: NMPCConfig, lin: _Linearisation, step: _Step, scales: _Scale
     problem, the same in either precision. INFEASIBLE when so (or nothing resolvable is left)
     but violated at the largest penalty; STALLED when the predicted decrease is below the
     merit's resolution but nothing is certified; else RUNNING."""
-    merit = _merit(lin, scales, penalty)
+    merit = merit_value(lin, scales, penalty)
     trusted = damping <= DAMPING_TRUSTED
     small_step = trusted & (jnp.max(jnp.abs(step.x)) <= config.tol)
     small_decrease = trusted & (step.decrease <= config.decrease_tol * jnp.abs(merit))
@@ -346,7 +356,7 @@ def _status(config: NMPCConfig, lin: _Linearisation, step: _Step, scales: _Scale
     return status.astype(jnp.int32), test.astype(jnp.int32)
 
 
-def _damped(ctx: _Context, ratio) -> jax.Array:
+def _damped(ctx: Context, ratio) -> jax.Array:
     """Levenberg-Marquardt control of the model's trust by the step's actual over predicted
     merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U)."""
     return jnp.where(ratio > GOOD_MODEL, ctx.damping / DAMPING_SHRINK,
@@ -355,14 +365,14 @@ def _damped(ctx: _Context, ratio) -> jax.Array:
                                ctx.damping))
 
 
-def _priced(ctx: _Context, scales: _Scales) -> jax.Array:
+def _priced(ctx: Context, scales: Scales) -> jax.Array:
     """The l1 price, raised when the QP kept a violation it could have removed at a higher
     one (capped: an infeasible problem would raise it for ever)."""
     return jnp.where(ctx.step.elastic, jnp.minimum(PENALTY_GROWTH * ctx.penalty,
                                                    PENALTY_MAX * scales.penalty), ctx.penalty)
 
 
-def _excess(config: NMPCConfig, lin: _Linearisation, scales: _Scales) -> jax.Array:
+def _excess(config: NMPCConfig, lin: Linearisation, scales: Scales) -> jax.Array:
     """() the scaled violation above tol, >= 0; inf where the model is not finite."""
     excess = jnp.maximum(jnp.max(_violation(lin, scales)) - config.tol, 0.0)
     return jnp.where(jnp.isfinite(excess) & jnp.isfinite(lin.cost), excess, jnp.inf)
@@ -374,19 +384,19 @@ def _better(excess, cost, best: _Best) -> jax.Array:
     return (excess < best.excess) | ((excess == best.excess) & (cost < best.cost))
 
 
-def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _Scales,
-             ctx: _Context) -> _Context:
+def sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem, scales: Scales,
+             ctx: Context) -> Context:
     """Try the QP's step (one linearisation at the trial point), accept or reject it on the l1
-    merit, then solve the QP at the resulting iterate. The first pass (`_start`'s context, a
+    merit, then solve the QP at the resulting iterate. The first pass (`initial_context`, a
     zero step from the warm start) is always accepted: it is the model and QP at the warm
     start, in the loop's one copy of the linearisation and the QP rather than a second.
     Every trial, accepted or not, is a candidate for the best plan."""
     first = ctx.iterations < 0
-    merit = _merit(ctx.lin, scales, ctx.penalty)
+    merit = merit_value(ctx.lin, scales, ctx.penalty)
     trial = jnp.clip(ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape),
                      scales.lo, scales.hi)
-    lin = _linearise(config, params, trial, problem, scales, ctx.step.z)
-    actual = merit - _merit(lin, scales, ctx.penalty)
+    lin = linearise(config, params, trial, problem, scales, ctx.step.z)
+    actual = merit - merit_value(lin, scales, ctx.penalty)
     noise = MERIT_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
     accept = first | (jnp.isfinite(actual) & (actual >= ARMIJO * ctx.step.decrease - noise))
     # a decrease below the merit's resolution says nothing of the model: trust it
@@ -402,26 +412,26 @@ def _iterate(config: NMPCConfig, params: ArmParams, problem: Problem, scales: _S
     warm_violation = jnp.where(first, jnp.max(jnp.maximum(lin.c, 0.0)), ctx.warm_violation)
     U = jnp.where(accept, trial, ctx.U)
     lin = jax.tree.map(lambda new, old: jnp.where(accept, new, old), lin, ctx.lin)
-    step = _solve_qp(config, U, lin, scales, damping, penalty)
+    step = qp_step(config, U, lin, scales, damping, penalty)
     status, test = _status(config, lin, step, scales, damping, penalty)
-    return _Context(U=U, lin=lin, step=step, damping=damping, penalty=penalty,
+    return Context(U=U, lin=lin, step=step, damping=damping, penalty=penalty,
                     iterations=ctx.iterations + 1, status=status, test=test, best=best,
                     warm_violation=warm_violation)
 
 
-def _start(scales: _Scales, U0, lam0) -> _Context:
+def initial_context(scales: Scales, U0, lam0) -> Context:
     """The loop's first context: at the warm start (moves U0 (Nc, 4), multipliers lam0
-    (Np, 8 + P)) with a zero step, no model yet (zeros, never used: `_iterate` accepts its
+    (Np, 8 + P)) with a zero step, no model yet (zeros, never used: `sqp_iteration` accepts its
     first pass) and `iterations` -1, so that the first pass is the model and QP at U0 and
     counts no SQP step."""
     n, m = U0.size, lam0.size
     zero = jnp.zeros((), U0.dtype)
     inf = jnp.full((), jnp.inf, U0.dtype)
-    lin = _Linearisation(cost=zero, c=jnp.zeros(m, U0.dtype), grad=jnp.zeros(n, U0.dtype),
+    lin = Linearisation(cost=zero, c=jnp.zeros(m, U0.dtype), grad=jnp.zeros(n, U0.dtype),
                          hess=jnp.zeros((n, n), U0.dtype), jac_c=jnp.zeros((m, n), U0.dtype))
     step = _Step(x=jnp.zeros(n, U0.dtype), z=lam0.reshape(-1), decrease=zero,
                  elastic=jnp.zeros((), bool))
-    return _Context(U=U0, lin=lin, step=step, damping=zero, penalty=scales.penalty,
+    return Context(U=U0, lin=lin, step=step, damping=zero, penalty=scales.penalty,
                     iterations=jnp.full((), -1, jnp.int32),
                     status=jnp.asarray(RUNNING, jnp.int32), test=jnp.asarray(NO_TEST, jnp.int32),
                     best=_Best(U=U0, excess=inf, cost=inf, warm=jnp.ones((), bool)),
@@ -474,7 +484,7 @@ def _at_solution_jvp(primals, tangents):
     _, (dg, dc) = jax.jvp(lambda data: grad_and_c(data, U), (data,), (ddata,))
     H, J = jax.jacfwd(lambda U: grad_and_c(data, U))(U)
     H, J = H.reshape(n, n), J.reshape(m, n)
-    scales = _scales(data.config, U.dtype, lam.shape[-1])
+    scales = problem_scales(data.config, U.dtype, lam.shape[-1])
     u = U.reshape(-1)
     free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
     if nmpc.padded(data.config):  # the moves past N_c are not decided: identity rows
@@ -536,19 +546,19 @@ def _kept(config: NMPCConfig, rows: int):
             jnp.repeat(nmpc.step_mask(config), rows))
 
 
-def _running(config: NMPCConfig, ctx: _Context) -> jax.Array:
+def _running(config: NMPCConfig, ctx: Context) -> jax.Array:
     """() bool: the solve goes on (no stationary point recognised, budget left)."""
     return (ctx.status == RUNNING) & (ctx.iterations < config.iterations)
 
 
-def _pass(data: _Data, ctx: _Context) -> _Context:
-    """One SQP iteration of one instance (`_iterate` on the data it sees)."""
-    scales = _scales(data.config, ctx.U.dtype, ctx.step.z.size // data.config.Np)
-    return _iterate(data.config, data.params, data.problem, scales, ctx)
+def _pass(data: _Data, ctx: Context) -> Context:
+    """One SQP iteration of one instance (`sqp_iteration` on the data it sees)."""
+    scales = problem_scales(data.config, ctx.U.dtype, ctx.step.z.size // data.config.Np)
+    return sqp_iteration(data.config, data.params, data.problem, scales, ctx)
 
 
 @jax.custom_batching.custom_vmap
-def _converge(data: _Data, ctx: _Context) -> _Context:
+def _converge(data: _Data, ctx: Context) -> Context:
     """Iterate one instance until it stops (`_running`). Under `vmap` see `_converge_batched`:
     each instance takes the same steps, but a batch no longer runs every instance to its
     slowest one's count."""
@@ -563,7 +573,7 @@ def lanes(batch: int) -> int:
 
 
 @_converge.def_vmap
-def _converge_batched(axis_size, in_batched, data: _Data, ctx: _Context):
+def _converge_batched(axis_size, in_batched, data: _Data, ctx: Context):
     """The batch's loop: each pass gathers up to `lanes(axis_size)` instances still running,
     takes one SQP iteration of each, and scatters them back, until none runs.
 
@@ -580,7 +590,7 @@ def _converge_batched(axis_size, in_batched, data: _Data, ctx: _Context):
     running = jax.vmap(functools.partial(_running, data.config))
     step = jax.vmap(_pass)
 
-    def body(ctx: _Context) -> _Context:
+    def body(ctx: Context) -> Context:
         # the first `width` running instances; past them, an index the scatter drops
         index = jnp.nonzero(running(ctx), size=width, fill_value=axis_size)[0]
         take = lambda x: x[jnp.minimum(index, axis_size - 1)]  # noqa: E731
@@ -591,7 +601,7 @@ def _converge_batched(axis_size, in_batched, data: _Data, ctx: _Context):
     return out, jax.tree.map(lambda _: True, out)
 
 
-def _loop(data: _Data, ctx: _Context) -> _Context:
+def _loop(data: _Data, ctx: Context) -> Context:
     """Iterate until a stationary point is recognised or `config.iterations` steps are tried.
     A `while_loop` when nothing differentiates through it (`_converge`); a fixed-length loop
     of skipped no-ops for reverse mode (under vmap it computes every pass for every instance)."""
@@ -631,7 +641,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     if jnp.shape(warm.multipliers) != (config.Np, rows):
         raise ValueError(f"warm.multipliers: expected shape {(config.Np, rows)} (Np, 8 + P for "
                          f"{obstacles.count} obstacle slots), got {jnp.shape(warm.multipliers)}")
-    scales = _scales(config, dtype, rows)
+    scales = problem_scales(config, dtype, rows)
     U0 = jnp.clip(_shift(warm.U, config.moves_used), scales.lo, scales.hi)
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)),
@@ -649,13 +659,13 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     # tangent may enter the while_loop, which reverse mode cannot pass)
     seen, seen_U0, seen_lam0 = (jax.lax.stop_gradient((data, U0, lam0)) if implicit
                                 else (data, U0, lam0))  # what the iterations see
-    ctx = _loop(seen, _start(_scales(seen.config, dtype, rows), seen_U0, seen_lam0))
+    ctx = _loop(seen, initial_context(problem_scales(seen.config, dtype, rows), seen_U0, seen_lam0))
     if implicit:  # a constant of the derivative: a checkpointed caller saves it, never solves twice
         ctx = jax.tree.map(lambda x: checkpoint_name(x, SOLUTION), ctx)
     return _finish(data, ctx, U0, lam0, inputs_ok)
 
 
-def _finish(data: _Data, ctx: _Context, U0, lam0, inputs_ok) -> SolveResult:
+def _finish(data: _Data, ctx: Context, U0, lam0, inputs_ok) -> SolveResult:
     """The result: the certified iterate, else the best plan seen; snapped onto the box,
     implicitly differentiable, and the shifted warm start where anything is not finite."""
     config = data.config

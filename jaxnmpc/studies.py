@@ -21,6 +21,10 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
+__all__ = ["horizons_study", "margin_config", "MARGINS", "MC_TRANSIENT", "monte_carlo_study",
+           "oracle_study", "PAPER_TRANSIENT", "scene", "sensitivity_study", "tune_study",
+           "weights_study"]
+
 
 def scene(name: str, duration: float | None = None):
     if name == "rectangle":
@@ -364,13 +368,13 @@ def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
             "written_by_process": jax.process_index()}
     if _writes(log, "oracle"):
         sweep.write_table(rows, out / "oracle", meta)
-    for line in oracle_report(summaries):
+    for line in _oracle_report(summaries):
         log(f"[oracle] {line}")
     log(f"[oracle] wrote {out}/oracle.csv, oracle.json in {meta['total_s']:.0f} s")
     return {"rows": rows, "meta": meta}
 
 
-def oracle_report(summaries: dict) -> list[str]:
+def _oracle_report(summaries: dict) -> list[str]:
     """The ladder as text: per rung and scene set, the median RMS tracking [mm], its ratio to
     oracle (a)'s, and the minimum clearance [mm]."""
     key = "median_rms_over_true_positions"

@@ -27,6 +27,10 @@ from jaxnmpc.params import ArmParams
 from jaxnmpc.predictor import PredictorConfig
 from jaxnmpc.scenarios import Scenario, time_scaled_spheres
 
+__all__ = ["AXES", "check_grid", "grid", "horizons", "MEASUREMENT_AXES", "metric_rows",
+           "monte_carlo", "pareto_front", "SCALAR_METRICS", "SCENE_AXES", "sweep", "UNSWEPT",
+           "write_table"]
+
 MEASUREMENT_AXES = ("noise", "dropout", "outlier")
 SCENE_AXES = ("obstacle_speed", "mass_scale")
 AXES = nmpc.SCALARS + MEASUREMENT_AXES + SCENE_AXES
@@ -72,7 +76,7 @@ def _check_horizons(config: nmpc.NMPCConfig, points: Mapping[str, np.ndarray]) -
         config.replace(**{k: float(points[k][i]) for k in given})
 
 
-def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
+def _apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
                 measurement: closed_loop.MeasurementNoise, point: Mapping[str, jax.Array]):
     """Set one grid point's values.
 
@@ -95,9 +99,9 @@ def apply_point(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,
 
 
 def _item_point(config, params, measurement, item):
-    """apply_point for one batch item: its scene and every other key as the point."""
+    """_apply_point for one batch item: its scene and every other key as the point."""
     point = {k: v for k, v in item.items() if k != "scene"}
-    return apply_point(item["scene"], config, params, measurement, point)
+    return _apply_point(item["scene"], config, params, measurement, point)
 
 
 def _run(shared, item, oracle: bool = False) -> closed_loop.Trace:

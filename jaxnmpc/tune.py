@@ -18,6 +18,8 @@ from jaxnmpc._validate import concrete
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
+__all__ = ["GRID_POINTS", "GRID_SPAN", "REJECT_SHRINK", "tune"]
+
 REJECT_SHRINK = 0.5  # the next step's length after a rejected one
 
 

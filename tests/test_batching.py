@@ -16,7 +16,7 @@ def branchy(scale, row):
 
 def lowered(rows) -> str:
     mesh = Mesh(np.asarray(jax.local_devices()[:1]), ("batch",))
-    return jax.jit(batching._local_map(branchy, mesh)).lower(2.0, rows).as_text()
+    return jax.jit(batching.local_map(branchy, mesh)).lower(2.0, rows).as_text()
 
 
 def test_a_batch_of_one_runs_unbatched_and_equals_its_row_in_a_batch():

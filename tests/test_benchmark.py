@@ -103,7 +103,7 @@ def test_acados_problems_are_the_sphere_only_ones():
     only = acados.sphere_only(problems)
     assert not np.any(np.asarray(only.obstacles.box_mask))
     assert np.all(np.asarray(problems.obstacles.box_mask))
-    arrays = acados._export({"random": only})
+    arrays = acados.export_problems({"random": only})
     assert arrays["random/x0"].shape == (3, 8) and arrays["random/spheres"].shape == (3, 5, 3)
     np.testing.assert_array_equal(arrays["random/spheres"],
                                   np.asarray(only.obstacles.spheres.center[:, :, 0]))
@@ -113,7 +113,7 @@ def test_acados_problems_are_the_sphere_only_ones():
             radius=jnp.concatenate([only.obstacles.spheres.radius] * 2, axis=-1)),
         sphere_mask=jnp.ones((3, 2), bool))
     with pytest.raises(ValueError, match="exactly one live sphere"):
-        acados._export({"random": acados.Problems(only.x0, only.desired, two)})
+        acados.export_problems({"random": acados.Problems(only.x0, only.desired, two)})
 
 
 # read at collection, before the session's fixtures point the cache directory at a temporary one

@@ -116,18 +116,18 @@ def test_unrolled_derivatives_keep_the_cache_only_with_the_librarys_compile_opti
     on = str(cache.default_dir())
     try:
         monkeypatch.setenv(compiler.ENV, "1")  # XLA's defaults
-        compiler._accepted.cache_clear()
+        compiler.accepted_options.cache_clear()
         assert cli.main(["sensitivity"]) == 0
         assert "[cache] off" in capsys.readouterr().out
         assert cli.main(["sensitivity", "--differentiation", "implicit"]) == 0
         monkeypatch.delenv(compiler.ENV)
-        compiler._accepted.cache_clear()
+        compiler.accepted_options.cache_clear()
         with_options = bool(compiler.options())
         assert cli.main(["sensitivity"]) == 0
         assert ("[cache] off" in capsys.readouterr().out) is not with_options
         assert seen == [None, on, on if with_options else None]
     finally:
-        compiler._accepted.cache_clear()
+        compiler.accepted_options.cache_clear()
         cache.enable_compilation_cache()  # the session's, as before
 
 

@@ -14,9 +14,9 @@ from jaxnmpc.params import ArmParams
 @pytest.fixture
 def fresh(monkeypatch):
     """options() decided anew under this test's environment, and again after it."""
-    compiler._accepted.cache_clear()
+    compiler.accepted_options.cache_clear()
     yield monkeypatch
-    compiler._accepted.cache_clear()
+    compiler.accepted_options.cache_clear()
 
 
 def _accepts(opts) -> bool:

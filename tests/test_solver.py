@@ -323,17 +323,17 @@ def test_merit_slack_prices_only_what_the_certificate_refuses(batched_solve):
     assert float(exact.merit_slack) == 0.0
     tol = float(exact.tol)
     rows = nmpc.VELOCITY_ROWS + 1
-    scales = solver._scales(slack, jnp.float64, rows)
+    scales = solver.problem_scales(slack, jnp.float64, rows)
     scaled = np.zeros(exact.Np * rows)
     scaled[:3], scaled[3:5] = 0.5 * tol, 3.0 * tol  # within tol, and beyond it
     n = exact.Nc * 4
-    lin = solver._Linearisation(cost=jnp.asarray(1.0), c=jnp.asarray(scaled) * scales.constraint,
+    lin = solver.Linearisation(cost=jnp.asarray(1.0), c=jnp.asarray(scaled) * scales.constraint,
                                 grad=jnp.zeros(n), hess=jnp.zeros((n, n)),
                                 jac_c=jnp.zeros((scaled.size, n)))
-    np.testing.assert_allclose(solver._merit(lin, scales, 10.0), 1.0 + 10.0 * 2 * 2.0 * tol,
+    np.testing.assert_allclose(solver.merit_value(lin, scales, 10.0), 1.0 + 10.0 * 2 * 2.0 * tol,
                                rtol=1e-12)
     np.testing.assert_allclose(
-        solver._merit(lin, solver._scales(exact, jnp.float64, rows), 10.0),
+        solver.merit_value(lin, solver.problem_scales(exact, jnp.float64, rows), 10.0),
         1.0 + 10.0 * (3 * 0.5 + 2 * 3.0) * tol, rtol=1e-12)
 
     problems = [instance(seed) for seed in range(N_TEST)]
@@ -354,11 +354,11 @@ def test_the_linearisation_is_the_cost_s_gradient():
     x0, d, o = instance(4)
     U = jnp.asarray(np.random.default_rng(0).uniform(-6.0, 6.0, (3, 4)))
     rows = nmpc.constraint_rows(o)
-    scales = solver._scales(config, U.dtype, rows)
+    scales = solver.problem_scales(config, U.dtype, rows)
 
     @compiler.jit  # one program: eagerly, each of the prediction's many ops compiles alone
     def both(U):
-        lin = solver._linearise(config, P, U, solver.Problem(x0, d, o), scales,
+        lin = solver.linearise(config, P, U, solver.Problem(x0, d, o), scales,
                                 jnp.zeros(config.Np * rows))
         return lin, jax.grad(lambda U: nmpc.cost(config, P, U, x0, d, o))(U)
 

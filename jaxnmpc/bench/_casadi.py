@@ -6,6 +6,8 @@ from __future__ import annotations
 from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import casadi_problem
 
+__all__ = ["compiled_path", "peer"]
+
 
 def _model(config, problems, sym):
     from jaxnmpc.bench import casadi_reference

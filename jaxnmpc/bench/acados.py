@@ -30,6 +30,9 @@ import numpy as np
 from jaxnmpc.bench import compare, own
 from jaxnmpc.bench.problems import Problems, casadi_problem
 
+__all__ = ["env_dir", "export_problems", "install", "MAX_ITER", "missing_line", "PACKAGE", "python",
+           "PYTHON_VARIABLE", "section", "sphere_only", "STATUS_OK", "TOL", "VARIANTS"]
+
 PACKAGE = "comma-deps-acados"
 PYTHON_VARIABLE = "JAXNMPC_ACADOS_PYTHON"
 # SQP to acados's KKT tolerance TOL (merit backtracking, at most MAX_ITER iterations), and the
@@ -84,7 +87,7 @@ def sphere_only(problems: Problems) -> Problems:
                     o.replace_stacked(box_mask=jnp.zeros_like(o.box_mask)))
 
 
-def _export(sets: dict[str, Problems]) -> dict:
+def export_problems(sets: dict[str, Problems]) -> dict:
     arrays = {}
     for name, problems in sets.items():
         rows = [casadi_problem(problems, i) for i in range(len(problems))]
@@ -97,14 +100,14 @@ def _export(sets: dict[str, Problems]) -> dict:
     return arrays
 
 
-def solve_in_worker(exe: str, overrides: dict, sets: dict[str, Problems], runs: list[dict],
+def _solve_in_worker(exe: str, overrides: dict, sets: dict[str, Problems], runs: list[dict],
                     variants=VARIANTS, log=print) -> dict:
     """Run `acados_worker` on the problem sets in acados's environment: {key: array}."""
     root = Path(__file__).resolve().parents[2]  # jaxnmpc's parent: importable there too
     spec = {"config": overrides, "variants": list(variants), "runs": runs}
     with tempfile.TemporaryDirectory() as tmp:
         inp, out = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
-        np.savez(inp, spec=json.dumps(spec), **_export(sets))
+        np.savez(inp, spec=json.dumps(spec), **export_problems(sets))
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [str(root), os.environ.get("PYTHONPATH", "")]))
         t0 = time.perf_counter()
@@ -131,7 +134,7 @@ def section(config, sets: dict[str, Problems], batches, exe: str, log=print) -> 
     sets = {name: sphere_only(p) for name, p in sets.items()}
     runs = [{"set": name, "count": len(p), "warm": start == "warm"} for name, p in sets.items()
             for start in compare.starts(name)]
-    results = solve_in_worker(exe, {"Nc": int(cfg.Nc)}, sets, runs, log=log)
+    results = _solve_in_worker(exe, {"Nc": int(cfg.Nc)}, sets, runs, log=log)
     first = next(iter(sets.values()))
     peers = [own.make(cfg, first, log=log), own.make(cfg, first, rti=True, log=log)]
     out = {"Nc": int(cfg.Nc), "Np": int(cfg.Np), "tol": TOL, "max_iter": MAX_ITER}

@@ -33,6 +33,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+__all__ = ["main", "ocp", "P", "PAIRS", "SOFT_L1", "SOFT_L2", "Solver", "Stage", "stage",
+           "stage_parameters", "UNBOUNDED"]
+
 # l1 price per unit of violation of a softened bound [per rad/s, per m]: above any multiplier of
 # these problems (the cost is O(1) per stage), so the penalty is exact; 1e3 converged no better
 SOFT_L1 = 1e2
@@ -82,7 +85,7 @@ def stage(config, params) -> Stage:
 
     from jaxnmpc.bench import casadi_reference as ref
 
-    c = ref._scalars(config)
+    c = ref.scalars(config)
     moves = c["move_weight"] > 0
     x, u = ca.SX.sym("x", 8), ca.SX.sym("u", 4)
     u_prev = ca.SX.sym("u_prev", 4 if moves else 0)
@@ -128,7 +131,7 @@ def ocp(config, params, variant: dict):
     from jaxnmpc.bench import casadi_reference as ref
 
     N = config.Np
-    c = ref._scalars(config)
+    c = ref.scalars(config)
     st = stage(config, params)
     model = AcadosModel()
     model.name = variant["name"]

@@ -34,6 +34,11 @@ from jaxnmpc import dynamics
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
+__all__ = ["C_FLAGS", "CASADI_MATH", "closed_form_state_derivative", "compiled_path", "DYNAMICS",
+           "joint_positions", "Model", "model", "normalised", "pair_count", "parameters", "Problem",
+           "rk4", "scalars", "segment_box_distance", "segment_point_distance", "Solver",
+           "SQRT_FLOOR", "stage", "state_derivative", "tip_terms", "voltage_scale", "Warm"]
+
 
 def _np(x):
     return np.asarray(x, float)
@@ -84,7 +89,7 @@ def closed_form_state_derivative(p: ArmParams) -> ca.Function:
     `state_derivative` stays the independent derivation that the tests hold it to."""
     q, qd, V = ca.SX.sym("q", 4), ca.SX.sym("qd", 4), ca.SX.sym("V", 4)
     numbers = jax.tree.map(np.asarray, p)  # NumPy, not JAX, beside CasADi's symbols
-    qdd = dynamics._acceleration(numbers, dynamics._model(numbers), q, qd, V, CASADI_MATH)
+    qdd = dynamics.joint_acceleration(numbers, q, qd, V, CASADI_MATH)
     return ca.Function("f", [ca.vertcat(q, qd), V], [ca.vertcat(qd, qdd)])
 
 
@@ -134,7 +139,7 @@ def _ratio(num, den):
     return ca.if_else(ok, num / ca.if_else(ok, den, 1.0), 0.0)
 
 
-def box_candidates(a, d, h) -> list:
+def _box_candidates(a, d, h) -> list:
     """The 51 points of [0, 1] where the box's signed distance along a + s d can be smallest,
     in box coordinates (a, d, h: 3-vectors): as `geometry._box_candidates`, whose docstring
     derives them (ends, breakpoints, the stationary point of the quadratic piece after each
@@ -164,7 +169,7 @@ def segment_box_distance(a, b, center, half, rot):
     is itself a closed form of the segment: exact first and second derivatives."""
     la = rot.T @ (a - center)
     ld = rot.T @ (b - center) - la
-    values = [_local_sdf(la + s * ld, half) for s in box_candidates(la, ld, half)]
+    values = [_local_sdf(la + s * ld, half) for s in _box_candidates(la, ld, half)]
     return ca.mmin(ca.vertcat(*values))
 
 
@@ -202,7 +207,7 @@ class Model(NamedTuple):
     ubx: np.ndarray
 
 
-def _scalars(config: NMPCConfig) -> dict:
+def scalars(config: NMPCConfig) -> dict:
     return {k: float(np.asarray(getattr(config, k))) for k in (
         "T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "move_weight",
         "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
@@ -229,7 +234,7 @@ def tip_terms(config: NMPCConfig, params: ArmParams, S: int, K: int) -> ca.Funct
     q, des = ca.SX.sym("q", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
     bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
-    c = _scalars(config)
+    c = scalars(config)
     radii = _np(params.radii)
     pts = joint_positions(params, q)
     e = pts[3] - des
@@ -260,7 +265,7 @@ def stage(config: NMPCConfig, params: ArmParams, S: int, K: int,
     x, V, des = ca.SX.sym("x", 8), ca.SX.sym("V", 4), ca.SX.sym("desired", 3)
     sph, rad = ca.SX.sym("spheres", 3 * S), ca.SX.sym("radius", S)
     bc, bh, br = ca.SX.sym("box_c", 3 * K), ca.SX.sym("box_h", 3 * K), ca.SX.sym("box_R", 9 * K)
-    x1 = rk4(f, x, V, _scalars(config)["T"], config.substeps)
+    x1 = rk4(f, x, V, scalars(config)["T"], config.substeps)
     dp, do, pairs = terms(x1[:4], des, sph, rad, bc, bh, br)
     return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br], [x1, dp, do, pairs])
 
@@ -268,7 +273,7 @@ def stage(config: NMPCConfig, params: ArmParams, S: int, K: int,
 def normalised(config: NMPCConfig, dp, do):
     """Eq. (5)'s tracking and avoidance terms of D_p and D_o, each normalised to [0, 1] over
     its range."""
-    c = _scalars(config)
+    c = scalars(config)
     track = (ca.exp(dp) - np.exp(c["dp_min"])) / (np.exp(c["dp_max"]) - np.exp(c["dp_min"]))
     avoid = (ca.exp(-do) - np.exp(-c["do_max"])) / (np.exp(-c["do_min"]) - np.exp(-c["do_max"]))
     return track, avoid
@@ -292,7 +297,7 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX,
     x0, des = sym.sym("x0", 8), sym.sym("desired", 3 * Np)
     sph, rad = sym.sym("spheres", 3 * Np * S), sym.sym("radius", S)
     bc, bh, br = sym.sym("box_c", 3 * K), sym.sym("box_h", 3 * K), sym.sym("box_R", 9 * K)
-    c = _scalars(config)
+    c = scalars(config)
     qd_lo, qd_hi = _np(config.qd_min), _np(config.qd_max)
     clearance_on = c["clearance_constraint"] > 0
     P = pair_count(S, K)
@@ -352,7 +357,7 @@ class Solver:
         self.cost = ca.Function("cost", [m.U, m.p], [m.cost])
         if compiled:
             self.solver, self.cached = _build_c(m, plugin, options, name, cache_dir)
-            self.first_build_s = build_seconds(compiled_path(m, plugin, options, name,
+            self.first_build_s = _build_seconds(compiled_path(m, plugin, options, name,
                                                              cache_dir or "."))
         else:
             self.solver = ca.nlpsol(name, plugin, _nlp(m), options)
@@ -443,7 +448,7 @@ def _wait_for_other_build(lib: Path, poll_s: float = 5.0) -> None:
         time.sleep(poll_s)
 
 
-def build_seconds(lib: Path) -> float | None:
+def _build_seconds(lib: Path) -> float | None:
     """The seconds the cached shared object took to generate and compile, where recorded."""
     path = Path(lib).with_suffix(".build_s")
     return float(path.read_text()) if path.exists() else None

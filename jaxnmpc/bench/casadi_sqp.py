@@ -7,6 +7,9 @@ from __future__ import annotations
 
 from jaxnmpc.bench import _casadi
 
+__all__ = ["COMPILED", "compiled_is_cached", "make_compiled", "make_qpoases", "make_qrqp",
+           "QPOASES", "QRQP", "SQP"]
+
 # Past the defaults (which fail on most of these problems: three line-search trials, and a step
 # taken even when they all fail), the settings tried: a longer, halving line search and a
 # looser dual tolerance (the cost is O(0.1-1), its gradient in V O(1e-2)). Elastic mode was

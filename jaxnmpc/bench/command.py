@@ -12,6 +12,8 @@ from jaxnmpc.bench.problems import f32, random_problems
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 
+__all__ = ["FULL", "PEERS", "QUICK", "run", "SECTIONS", "SLOW"]
+
 SECTIONS = ("compare", "acados", "loop", "throughput", "predictor", "growth", "scaleout")
 PEERS = ("jaxnmpc", "jaxnmpc_rti", "slsqp", "ipopt", "sqp_qpoases", "sqp_qrqp", "sqp_c")
 # The interpreted CasADi peers take 0.03-0.4 s per solve here (the exact Hessian of the

@@ -11,6 +11,8 @@ from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import FEASIBLE, Problems, f64, referee
 from jaxnmpc.bench.timing import timed
 
+__all__ = ["compare", "judge", "starts", "summarise", "sweep", "WITHIN"]
+
 WITHIN = 1e-3  # relative cost gap to the best that counts as equal quality
 
 

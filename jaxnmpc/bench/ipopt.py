@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from jaxnmpc.bench import _casadi
 
+__all__ = ["make", "OPTIONS"]
+
 OPTIONS = {"expand": True, "print_time": False, "error_on_fail": False,
            "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-8, "ipopt.max_iter": 200,
            # a warm start keeps the previous multipliers and pushes the point into the

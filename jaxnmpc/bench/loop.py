@@ -17,6 +17,8 @@ from jaxnmpc.geometry import clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
+__all__ = ["run", "TRANSIENT"]
+
 TRANSIENT = 10.0  # [s] excluded from the tracking error, as in `metrics.summary`
 
 

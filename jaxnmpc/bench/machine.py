@@ -10,6 +10,8 @@ import subprocess
 import jax
 import numpy as np
 
+__all__ = ["load", "machine"]
+
 
 def _cpu() -> str:
     cpu = platform.processor() or platform.machine()

@@ -13,6 +13,8 @@ from jaxnmpc.bench.problems import Problems, f32
 from jaxnmpc.bench.timing import executable, timed
 from jaxnmpc.params import ArmParams
 
+__all__ = ["amortised", "make"]
+
 
 def make(config: nmpc.NMPCConfig, problems: Problems, rti: bool = False, log=print) -> Peer:
     """The B = 1 solve compiled once (float32), as a Peer."""

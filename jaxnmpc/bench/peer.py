@@ -6,6 +6,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+__all__ = ["Peer"]
+
 
 class Peer(NamedTuple):
     """A solver driven one problem at a time on the host.

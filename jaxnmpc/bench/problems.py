@@ -1,7 +1,7 @@
 """The benchmark's problems and their referee.
 
 Two sets of the closed-loop kind (1 sphere, 1 box, the paper's horizons): the problems a
-closed-loop rectangle run posed (harvested from its Trace), and random ones from the generator
+closed-loop rectangle run posed (`loop.run` collects them), and random ones from the generator
 the tests use (`scenarios.random_problem`). The referee judges every solver's answer in float64 by
 `nmpc.py`'s own cost and constraints.
 """
@@ -14,9 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnmpc import closed_loop, compiler, geometry, nmpc, scenarios
-from jaxnmpc.bench.timing import timed
+from jaxnmpc import compiler, geometry, nmpc, scenarios
 from jaxnmpc.params import ArmParams
+
+__all__ = ["casadi_problem", "f32", "f64", "FEASIBLE", "Problems", "random_problems", "referee"]
 
 FEASIBLE = 1e-3  # [rad/s or m] largest violation that counts as feasible
 
@@ -53,30 +54,6 @@ def random_problems(n: int, seed0: int = 10_000) -> Problems:
     """n random problems (seeds seed0 ...: apart from the tests' seeds), float32."""
     items = [scenarios.random_problem(seed0 + i) for i in range(n)]
     return f32(Problems(*jax.tree.map(lambda *x: jnp.stack(x), *items)))
-
-
-def from_trace(scene: scenarios.Scenario, trace: closed_loop.Trace, Np: int) -> Problems:
-    """The problems a closed-loop run posed: its states, the path ahead and the predicted
-    spheres, one per sampling instant."""
-    n = trace.q.shape[0]
-    idx = np.arange(n)[:, None] + 1 + np.arange(Np)[None, :]
-    centres = jnp.swapaxes(trace.predicted_spheres, 1, 2)  # (n, Np, S, 3)
-    obstacles = jax.vmap(lambda c: geometry.Obstacles.over_horizon(
-        c, scene.sphere_radius, scene.sphere_mask, scene.boxes, scene.box_mask))(centres)
-    return Problems(jnp.concatenate([trace.q, trace.qd], axis=1),
-                    jnp.asarray(np.asarray(scene.desired)[idx]), obstacles)
-
-
-def harvest(n: int, config: nmpc.NMPCConfig, log=print) -> tuple[Problems, dict]:
-    """n problems from the first n steps of a rectangle run at `config` (the jitted closed loop),
-    and that run's timing {"compile_s", "step_s"}, float32."""
-    scene = f32(scenarios.rectangle(duration=n * float(config.T)))
-    params = f32(ArmParams.paper())
-    compile_s, run_s, trace = timed(compiler.jit(closed_loop.simulate), scene, config, params,
-                                    jax.random.PRNGKey(0))
-    log(f"[bench] closed-loop run for the problems: compiled in {compile_s:.1f} s, "
-        f"{1e3 * run_s / n:.1f} ms per step")
-    return from_trace(scene, trace, config.Np), {"compile_s": compile_s, "step_s": run_s / n}
 
 
 def casadi_problem(problems: Problems, i):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+__all__ = ["ACADOS_MISSING", "FATROP", "ratios", "report"]
+
 ACADOS_MISSING = ("acados is compared in section 1b when its environment exists (`jaxnmpc bench "
                   "--install-acados`).")
 FATROP = ("fatrop is left out: it exploits the stage structure of a multiple-shooting optimal "
@@ -25,7 +27,7 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
 
-def best_batched(c: dict) -> tuple[str, float] | None:
+def _best_batched(c: dict) -> tuple[str, float] | None:
     """(B, seconds per solve) of jaxnmpc's fastest batch."""
     rows = c.get("amortised", {})
     if not rows:
@@ -40,7 +42,7 @@ def ratios(c: dict, name: str = "closed_loop") -> list[dict]:
     s = c[name]["summary"]
     own = s["jaxnmpc/warm"]["median_s"]
     rti = s.get("jaxnmpc_rti/warm", {}).get("median_s")
-    best = best_batched(c)
+    best = _best_batched(c)
     rows = []
     for key in c["peers"]:
         if key.startswith("jaxnmpc"):
@@ -98,7 +100,7 @@ def _compare(c: dict) -> list[str]:
         f = lambda x: "-" if x is None else f"{x:.3g}x"  # noqa: E731
         lines.append(f"| {c['peers'][r['peer']]['label']} | {_ms(r['median_s'])} | "
                      f"{f(r['over_B1'])} | {f(r['over_rti'])} | {f(r['over_batched'])} |")
-    best = best_batched(c)
+    best = _best_batched(c)
     if best:
         lines += ["", f"Best batch: B = {best[0]}, {_ms(best[1])} ms per solve."]
     lines += ["", "![time per solve](results/solvers.png)", "", FATROP, ""]
@@ -134,11 +136,11 @@ def _spheres(c: dict) -> list[str]:
     return lines + [""]
 
 
-def acados_ratios(a: dict) -> dict:
+def _acados_ratios(a: dict) -> dict:
     """acados SQP's median time per solve over jaxnmpc's (closed-loop problems: warm; random:
     cold), at B = 1 and batched (best B)."""
     out = {}
-    best = best_batched(a)
+    best = _best_batched(a)
     for name, start in (("closed_loop", "warm"), ("random", "cold")):
         if name not in a:
             continue
@@ -188,7 +190,7 @@ def _acados(a: dict) -> list[str]:
     lines += ["", "acados SQP's median time over jaxnmpc's:", "",
               "| problems | start | / jaxnmpc B = 1 | / jaxnmpc batched (best B) |",
               "|---|---|---|---|"]
-    for name, r in acados_ratios(a).items():
+    for name, r in _acados_ratios(a).items():
         f = lambda x: "-" if x is None else f"{x:.3g}x"  # noqa: E731
         lines.append(f"| {name} | {r['start']} | {f(r['over_B1'])} | {f(r['over_batched'])} |")
     return lines + [""]

@@ -12,6 +12,8 @@ import sys
 from jaxnmpc import scenarios, sweep
 from jaxnmpc.nmpc import NMPCConfig
 
+__all__ = ["main"]
+
 
 def main(argv: list[str]) -> None:
     batch, duration = int(argv[0]), float(argv[1])

@@ -18,6 +18,8 @@ from jaxnmpc.geometry import Obstacles
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
+__all__ = ["closed_loop_throughput", "growth", "predictor_scaling", "scale_out"]
+
 
 def closed_loop_throughput(batches: dict, steps=10, log=print) -> list[dict]:
     """Scenario-steps per second of `simulate` on random scenes against batch size,
@@ -85,14 +87,14 @@ def growth(pairs, log=print) -> list[dict]:
     rows = []
     for Np, Nc in pairs:
         config = f32(NMPCConfig.paper(Np=Np, Nc=Nc))
-        compile_s, run_s, _ = timed(solve, config, params, *rectangle_start(Np), repeats=10)
+        compile_s, run_s, _ = timed(solve, config, params, *_rectangle_start(Np), repeats=10)
         rows.append({"Np": Np, "Nc": Nc, "compile_s": compile_s, "median_ms": 1e3 * run_s})
         log(f"[bench] growth Np={Np} Nc={Nc}: compile {compile_s:.1f} s, "
             f"{rows[-1]['median_ms']:.2f} ms per solve")
     return rows
 
 
-def rectangle_start(Np: int):
+def _rectangle_start(Np: int):
     """The rectangle's start: its first state, the path ahead, the sphere of eq. (9) ahead."""
     scene = f32(scenarios.rectangle(duration=(Np + 1) * SAMPLING_PERIOD))
     x0 = jnp.concatenate([scene.q0, scene.qd0])

@@ -14,6 +14,8 @@ from jaxnmpc.bench.peer import Peer
 from jaxnmpc.bench.problems import f64
 from jaxnmpc.params import ArmParams
 
+__all__ = ["box", "FTOL", "Functions", "functions", "make", "MAX_ITER", "minimize"]
+
 MAX_ITER = 200
 FTOL = 1e-10
 

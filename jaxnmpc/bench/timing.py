@@ -7,6 +7,8 @@ import time
 
 import jax
 
+__all__ = ["executable", "timed"]
+
 
 def timed(fn, *args, repeats: int = 1, number: int = 1, clock=time.perf_counter):
     """(compile_s, run_s, out) of fn(*args).

@@ -36,6 +36,8 @@ from jaxnmpc.cli.arguments import (
     sections,
 )
 
+__all__ = ["build_parser", "main"]
+
 
 def _add_paper(sub) -> None:
     paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")

@@ -14,6 +14,10 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD
 from jaxnmpc.sensitivity import MODES
 
+__all__ = ["derivative_flags", "distributed_flags", "duration", "floats", "ints", "iterations_flag",
+           "NO_CACHE_HELP", "nonneg_float", "nonneg_int", "out_dir", "pairs", "PAPER_DEFAULTS",
+           "Parser", "positive", "precision_flag", "PREDICTOR_HELP", "probability", "sections"]
+
 # The defaults of NMPCConfig.paper(), read without building arrays (jax must not start before a
 # multi-process run has initialised it).
 PAPER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(NMPCConfig)}

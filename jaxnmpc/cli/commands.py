@@ -8,6 +8,10 @@ import sys
 
 from jaxnmpc.nmpc import NMPCConfig
 
+__all__ = ["BENCH_EXTRAS", "cmd_bench", "cmd_monte_carlo", "cmd_oracle", "cmd_paper",
+           "cmd_predictor", "cmd_sensitivity", "cmd_simulate", "cmd_sweep", "cmd_tune",
+           "distributed_settings", "log", "predictor_config", "run"]
+
 
 def predictor_config(args):
     """The predictor settings of `--predictor` (docs/predictor.md)."""
@@ -97,7 +101,7 @@ def distributed_settings(args):
                                 args.init_timeout, args.heartbeat_timeout, args.shutdown_timeout)
 
 
-def join_distributed(args):
+def _join_distributed(args):
     if getattr(args, "distributed", False):
         import jax
 
@@ -115,7 +119,7 @@ def join_distributed(args):
 def cmd_sweep(args):
     from jaxnmpc import studies
 
-    join_distributed(args)
+    _join_distributed(args)
     if args.kind == "weights":
         studies.weights_study(args.out, args.scenario, args.Q, args.R, args.duration, args.chunk,
                               iterations=args.iterations, log=log)
@@ -135,7 +139,7 @@ def cmd_sensitivity(args):
 def cmd_monte_carlo(args):
     from jaxnmpc import studies
 
-    join_distributed(args)
+    _join_distributed(args)
     studies.monte_carlo_study(args.out, args.scenes, args.duration, args.seed, args.chunk,
                               predictor_config=predictor_config(args),
                               iterations=args.iterations, motions=args.motions,
@@ -145,7 +149,7 @@ def cmd_monte_carlo(args):
 def cmd_tune(args):
     from jaxnmpc import studies
 
-    join_distributed(args)
+    _join_distributed(args)
     studies.tune_study(args.out, args.train, args.held_out, args.duration, args.steps,
                        args.learning_rate, args.differentiation, args.mode,
                        iterations=args.iterations, log=log)
@@ -159,7 +163,7 @@ def cmd_oracle(args):
     except ValueError as e:
         print(f"jaxnmpc: error: --{e}", file=sys.stderr)
         return 2
-    join_distributed(args)
+    _join_distributed(args)
     studies.oracle_study(args.out, args.scenes, args.duration, args.seed, args.duration_rectangle,
                          args.duration_target, rungs, args.chunk, iterations=args.iterations,
                          log=log)

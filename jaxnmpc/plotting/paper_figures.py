@@ -12,6 +12,9 @@ from PIL import Image
 from jaxnmpc.kinematics import link_segments
 from jaxnmpc.plotting.style import finish
 
+__all__ = ["animate", "avoidance", "coordinates", "GIF_COLORS", "joints", "manipulability",
+           "predictions", "predictor_accuracy", "scene", "tip_paths", "tracking", "training_time"]
+
 GIF_COLORS = 64  # palette of each animation frame: lines and markers on white
 
 

@@ -9,6 +9,9 @@ import numpy as np
 
 from jaxnmpc.plotting.style import finish
 
+__all__ = ["benchmark", "clearance_runs", "distribution", "elasticities", "error_estimate",
+           "heatmap", "horizons", "pareto", "tuning"]
+
 
 def _values(rows, key, scale=1.0) -> np.ndarray:
     """A column of table rows as floats, NaN where the row has none (None: an empty window)."""

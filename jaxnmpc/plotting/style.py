@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import matplotlib
 
+__all__ = ["finish"]
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 

@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 
+__all__ = ["decode", "features", "MLP", "mlp", "output_jacobian", "OUTPUTS", "target"]
+
 if TYPE_CHECKING:
     from jaxnmpc.predictor import PredictorConfig
 

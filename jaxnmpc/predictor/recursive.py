@@ -12,6 +12,8 @@ import jax.numpy as jnp
 from jaxnmpc._pytree import all_finite
 from jaxnmpc.predictor.network import MLP, OUTPUTS, output_jacobian
 
+__all__ = ["rls_step", "TINY"]
+
 if TYPE_CHECKING:
     from jaxnmpc.predictor import PredictorState
 

@@ -12,6 +12,10 @@ import jax.numpy as jnp
 from jaxnmpc._pytree import all_finite
 from jaxnmpc.predictor.network import MLP
 
+__all__ = ["DAMPING_DECREASE", "DAMPING_INCREASE", "DAMPING_MAX", "DAMPING_MIN", "Fit",
+           "lm_increment", "lm_iteration", "lm_step", "start_fit", "window_loss",
+           "window_residuals"]
+
 if TYPE_CHECKING:
     from jaxnmpc.predictor import PredictorState
 
