@@ -6,6 +6,7 @@ over the horizon, cost (5) and constraints (7)-(8) over the N_c voltage moves.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -19,11 +20,14 @@ from jaxnmpc.geometry import MOVING_LINKS, Obstacles, link_distances, soft_min
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
-__all__ = ["avoid_term", "avoid_weights", "constraint_rows", "constraint_scale", "constraints",
-           "cost", "DIFFERENTIATION", "JOINT_VECTORS", "MARGIN_RULES", "move_cost", "move_mask",
-           "moves", "NMPCConfig", "obstacles_at", "padded", "pair_count", "predict", "Prediction",
-           "prediction_cost", "SCALARS", "SOFT_ONLY", "STATIC", "step_mask", "step_weights",
-           "track_term", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_scale"]
+__all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "constraint_rows",
+           "constraint_scale", "constraints", "cost", "COST_TERMS", "CostTerm", "DIFFERENTIATION",
+           "every_step", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask", "moves",
+           "NMPCConfig", "obstacles_at", "padded", "pair_count", "predict", "Prediction",
+           "prediction_cost", "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
+           "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
+           "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
+           "WEIGHTS"]
 
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
@@ -169,6 +173,7 @@ SCALARS = leaf_fields(NMPCConfig, shape=())
 class Prediction(NamedTuple):
     states: jax.Array  # (Np, 8) predicted (q, qd)
     tip: jax.Array  # (Np, 3) predicted end-effector
+    tip_error: jax.Array  # (Np, 3) tip - desired [m]
     dp: jax.Array  # (Np,) D_p
     do: jax.Array  # (Np,) smooth D_o (the soft minimum of `pairs`), the cost's clearance
     pairs: jax.Array  # (Np, P) each link-obstacle distance [m], P = `pair_count`; FAR if empty
@@ -235,11 +240,17 @@ def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) ->
     states = dynamics.rollout(params, x0, moves(config, U), config.T, config.substeps)
     tip = jax.vmap(forward_kinematics, (None, 0))(params, states[:, :4])
     e = tip - desired
-    eps = config.dp_smoothing
-    dp = jnp.sqrt(jnp.sum(e * e, axis=1) + eps**2) - eps
     pairs = jax.vmap(lambda q, j: link_distances(params, q, obstacles_at(obstacles, j)).reshape(
         -1))(states[:, :4], jnp.arange(config.Np))
-    return Prediction(states, tip, dp, soft_min(pairs, config.clearance_temperature), pairs)
+    dp = jax.vmap(lambda e: smoothed_distance(config, e))(e)
+    return Prediction(states=states, tip=tip, tip_error=e, dp=dp,
+                      do=soft_min(pairs, config.clearance_temperature), pairs=pairs)
+
+
+def smoothed_distance(config: NMPCConfig, e) -> jax.Array:
+    """D_p = sqrt(|e|^2 + eps^2) - eps of one tip error e (3,) [m]: |e|, differentiable at 0."""
+    eps = config.dp_smoothing
+    return jnp.sqrt(jnp.sum(e * e) + eps**2) - eps
 
 
 def track_term(config: NMPCConfig, dp):
@@ -254,42 +265,120 @@ def avoid_term(config: NMPCConfig, do):
         jnp.exp(-config.do_min) - jnp.exp(-config.do_max))
 
 
-def step_weights(config: NMPCConfig, dtype) -> jax.Array:
-    """(Np,) the tracking weight of each horizon step: Q, plus the terminal weight on the last
-    (0 past N_p in a padded problem)."""
-    if padded(config):
-        j = jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used))
-        last = (j == config.steps_used - 1).astype(dtype)
-        return jnp.where(step_mask(config), config.Q + config.terminal_weight * last, 0.0)
-    last = (jnp.arange(config.Np) == config.Np - 1).astype(dtype)
-    return config.Q + config.terminal_weight * last
-
-
-def avoid_weights(config: NMPCConfig, dtype) -> jax.Array:
-    """(Np,) the obstacle term's weight of each horizon step: R (0 past N_p when padded)."""
-    R = jnp.broadcast_to(config.R, (config.Np,)).astype(dtype)
-    return jnp.where(step_mask(config), R, 0.0) if padded(config) else R
-
-
 def voltage_scale(config: NMPCConfig) -> jax.Array:
     """(4,) half the voltage range [V]: the unit of the move term and of the solver's steps."""
     return 0.5 * (config.v_max - config.v_min)
 
 
-def move_cost(config: NMPCConfig, U) -> jax.Array:
-    dU = jnp.diff(U, axis=0) / voltage_scale(config)[None, :]
-    if padded(config):  # only between the moves decided
-        dU = jnp.where(move_mask(config)[1:, None], dU, 0.0)
-    return config.move_weight * jnp.sum(dU * dU)
+# --- the cost: a list of weighted terms ---------------------------------------------------------
+
+class CostTerm(NamedTuple):
+    """One weighted term of the cost: `weight * sum_i value(r_i)` over the rows r_i of a
+    residual of the prediction that `rows` keeps. Everything that must know the cost's terms
+    reads them off `COST_TERMS`: the cost itself, the solver's gradient and Gauss-Newton model
+    (`solver.linearise`), the merit's price and the tuner's invariance (docs/nmpc.md).
+
+    Fields:
+      weight: the NMPCConfig field that scales the term (a traced scalar >= 0, so sweeps,
+        sensitivities and tuning reach it).
+      residual(config, pred, U) -> (rows, d): what the term penalises, smooth in U (Nc, 4).
+      value(config, r) -> (): the penalty of one row r (d,).
+      rows(config) -> (rows,) bool: the rows that count (a padded problem's used steps, the
+        last step, ...).
+      curvature(config, r) -> (d, d): the Gauss-Newton model of value's Hessian in r, positive
+        semi-definite; None: value's exact Hessian (then value must be convex).
+    """
+
+    weight: str
+    residual: Callable
+    value: Callable
+    rows: Callable
+    curvature: Callable | None = None
+
+
+def tip_error(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
+    """(Np, 3) the tip's error from the desired path [m]."""
+    return pred.tip_error
+
+
+def clearance(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
+    """(Np, 1) the smooth clearance D_o [m]."""
+    return pred.do[:, None]
+
+
+def voltage_change(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
+    """(Nc - 1, 4) each move's change from the last, in half voltage ranges."""
+    return jnp.diff(U, axis=0) / voltage_scale(config)[None, :]
+
+
+def tracking_value(config: NMPCConfig, e) -> jax.Array:
+    return track_term(config, smoothed_distance(config, e))
+
+
+def tracking_curvature(config: NMPCConfig, e) -> jax.Array:
+    """(3, 3) the model of the tracking term's curvature in the tip error e (3,). The term is a
+    cone in e: its exact curvature along e is tiny, so a Newton step overshoots by ~1 m. The
+    model majorises rho = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively
+    reweighted least squares does), curvature tau'/rho on every axis plus tau'' along e: a step
+    then lands on the target. It exceeds the exact Hessian by tau' e e^T / rho^3 >= 0."""
+    dp = smoothed_distance(config, e)
+    rho = dp + config.dp_smoothing
+    d1 = jax.grad(lambda dp: track_term(config, dp))(dp)
+    d2 = jax.grad(jax.grad(lambda dp: track_term(config, dp)))(dp)
+    return (d1 / rho) * jnp.eye(3, dtype=e.dtype) + (d2 / rho**2) * jnp.outer(e, e)
+
+
+def avoidance_value(config: NMPCConfig, r) -> jax.Array:
+    return avoid_term(config, r[0])
+
+
+def squared(config: NMPCConfig, r) -> jax.Array:
+    return jnp.sum(r * r)
+
+
+def every_step(config: NMPCConfig) -> jax.Array:
+    """(Np,) the horizon steps the problem uses (all but those past N_p when padded)."""
+    mask = step_mask(config)
+    return jnp.ones(config.Np, bool) if mask is None else mask
+
+
+def last_step(config: NMPCConfig) -> jax.Array:
+    """(Np,) the last step the problem uses."""
+    if not padded(config):
+        return jnp.arange(config.Np) == config.Np - 1
+    return jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used)) == config.steps_used - 1
+
+
+def between_moves(config: NMPCConfig) -> jax.Array:
+    """(Nc - 1,) the changes between moves the problem decides."""
+    mask = move_mask(config)
+    return jnp.ones(config.Nc - 1, bool) if mask is None else mask[1:]
+
+
+COST_TERMS = (
+    CostTerm("Q", tip_error, tracking_value, every_step, tracking_curvature),  # eq. (5)
+    CostTerm("terminal_weight", tip_error, tracking_value, last_step, tracking_curvature),
+    CostTerm("R", clearance, avoidance_value, every_step),  # eq. (5)
+    CostTerm("move_weight", voltage_change, squared, between_moves),  # move suppression
+)
+WEIGHTS = tuple(term.weight for term in COST_TERMS)  # the weights' NMPCConfig fields
+
+
+def term_weights(config: NMPCConfig, term: CostTerm, dtype) -> jax.Array:
+    """(rows,) each row's weight in the cost: the term's weight where `rows` keeps it, else 0."""
+    w = jnp.asarray(getattr(config, term.weight), dtype)
+    return jnp.where(term.rows(config), w, jnp.zeros((), dtype))
 
 
 def prediction_cost(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
-    """Eq. (5) (plus the optional move-suppression and terminal terms) of a prediction made with
-    the moves U (Nc, 4); scalar."""
-    dtype = pred.dp.dtype
-    return (jnp.sum(step_weights(config, dtype) * track_term(config, pred.dp)
-                    + avoid_weights(config, dtype) * avoid_term(config, pred.do))
-            + move_cost(config, U))
+    """The cost of a prediction made with the moves U (Nc, 4): the sum of `COST_TERMS` (eq. (5),
+    plus the optional move-suppression and terminal terms); scalar."""
+    total = jnp.zeros((), pred.dp.dtype)
+    for term in COST_TERMS:
+        r = term.residual(config, pred, U)
+        values = jax.vmap(lambda row, term=term: term.value(config, row))(r)
+        total = total + jnp.sum(term_weights(config, term, r.dtype) * values)
+    return total
 
 
 def constraints(config: NMPCConfig, pred: Prediction) -> jax.Array:

@@ -32,7 +32,7 @@ __all__ = ["ACTIVE_MULTIPLIER", "ARMIJO", "Context", "CONVERGED", "DAMPING_GROWT
            "pair_derivatives", "PENALTY_GROWTH", "PENALTY_MAX", "POOR_MODEL", "Problem",
            "problem_scales", "qp_data", "qp_step", "RIDGE", "RUNNING", "Scales", "SHIFTED",
            "SINGULAR_KKT", "SMALL_DECREASE", "SMALL_STEP", "SNAP", "SOLUTION", "solve",
-           "SolveResult", "sqp_iteration", "STALLED", "STATUS", "TESTS"]
+           "SolveResult", "sqp_iteration", "STALLED", "STATUS", "term_model", "TESTS"]
 
 # Each iteration tries the last QP's step: one forward pass with forward sensitivities in the 8
 # voltages at the trial point gives both its merit (accept or reject) and, if accepted, the next
@@ -182,8 +182,8 @@ def problem_scales(config: NMPCConfig, dtype, rows: int) -> Scales:
         hi=jnp.broadcast_to(config.v_max, (config.Nc, 4)).astype(dtype),
         # merit_penalty times the sum of the cost's weights: the price then follows the
         # multipliers when the weights are swept
-        penalty=(config.merit_penalty * (config.Q + config.R + config.terminal_weight
-                                         + config.move_weight)).astype(dtype),
+        penalty=(config.merit_penalty * sum(getattr(config, w) for w in nmpc.WEIGHTS)
+                 ).astype(dtype),
         forgiven=(config.merit_slack * config.tol).astype(dtype))
 
 
@@ -207,32 +207,28 @@ def merit_value(lin: Linearisation, scales: Scales, penalty) -> jax.Array:
     return lin.cost + penalty * _priced_violation(lin.c, scales)
 
 
-def _outer_curvature(config: NMPCConfig, pred: Prediction, desired):
-    """Gradient and GGN curvature of the cost in the tip (Np, 3) and D_o (Np,) spaces, from the
-    derivatives of eq. (5)'s elementwise terms (`nmpc.track_term`, `nmpc.avoid_term`).
+def term_model(config: NMPCConfig, term: nmpc.CostTerm, r, J, w=None
+               ) -> tuple[jax.Array, jax.Array]:
+    """One cost term's gradient (n,) and Gauss-Newton model (n, n) in the decision variables,
+    from its residual r (rows, d) and the residual's Jacobian J (n, rows, d): J^T grad value
+    and J^T curvature J, each row by its weight w (rows,) (default `nmpc.term_weights`)."""
+    w = nmpc.term_weights(config, term, r.dtype) if w is None else w
+    value = lambda r: term.value(config, r)  # noqa: E731
+    curvature = jax.hessian(value) if term.curvature is None else (
+        lambda r: term.curvature(config, r))
+    g = w[:, None] * jax.vmap(jax.grad(value))(r)
+    h = w[:, None, None] * jax.vmap(curvature)(r)
+    return jnp.einsum("krd,rd->k", J, g), jnp.einsum("krd,rde,lre->kl", J, h, J)
 
-    The tracking term tau(D_p) of each step is a cone in the tip error e: its exact curvature
-    along e is tiny, so a Newton step overshoots by ~1 m. Its model instead majorises
-    rho = sqrt(|e|^2 + eps^2) by its tangent paraboloid (as iteratively reweighted least
-    squares does), curvature tau'/rho on every axis plus tau'' along e: a step then lands on
-    the target.
-    The obstacle term is convex in D_o: its curvature is exact.
-    """
-    weights = nmpc.step_weights(config, pred.dp.dtype)
-    track = lambda dp: nmpc.track_term(config, dp)  # noqa: E731
-    avoid = lambda do: nmpc.avoid_term(config, do)  # noqa: E731
-    d1 = jax.vmap(jax.grad(track))(pred.dp) * weights
-    d2 = jax.vmap(jax.grad(jax.grad(track)))(pred.dp) * weights
-    e = pred.tip - desired
-    rho = jnp.sqrt(jnp.sum(e * e, axis=1) + config.dp_smoothing**2)  # (Np,) smoothed |e|
-    g_tip = (d1 / rho)[:, None] * e
-    eye = jnp.eye(3, dtype=e.dtype)[None]
-    h_tip = (d1 / rho)[:, None, None] * eye + (d2 / rho**2)[:, None, None] * (
-        e[:, :, None] * e[:, None, :])  # (Np, 3, 3), positive definite
-    R = nmpc.avoid_weights(config, e.dtype)
-    g_do = R * jax.vmap(jax.grad(avoid))(pred.do)
-    h_do = R * jax.vmap(jax.grad(jax.grad(avoid)))(pred.do)
-    return g_tip, h_tip, g_do, h_do
+
+def _shared(terms) -> dict:
+    """The cost's terms grouped by (residual, value, curvature): those differ only in their
+    rows' weights (Q and the terminal weight on the tracking term), so each group is one
+    residual's Jacobian and one model with the summed row weights."""
+    groups = {}
+    for t in terms:
+        groups.setdefault((t.residual, t.value, t.curvature), []).append(t)
+    return groups
 
 
 def pair_derivatives(params: ArmParams, states, problem: Problem):
@@ -253,16 +249,18 @@ def pair_derivatives(params: ArmParams, states, problem: Problem):
 def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction, d_q,
                          problem: Problem, lam) -> jax.Array:
     """(n, n) the curvature of the clearance in the joints that the GGN model omits, weighted by
-    its coefficient in the Lagrangian: R avoid'(D_o) times the Hessian of the soft minimum D_o
-    (the cost), and -lam_p times each pair's distance Hessian (the pair bounds)."""
+    its coefficient in the Lagrangian: the cost's slope in D_o (the terms on `nmpc.clearance`,
+    R avoid'(D_o)) times the Hessian of the soft minimum D_o, and -lam_p times each pair's
+    distance Hessian (the pair bounds)."""
     g, h = pair_derivatives(params, pred.states, problem)
     tau = config.clearance_temperature
     w = jax.nn.softmax(-pred.pairs / tau, axis=-1)  # (Np, P) d D_o / d pair
     g_do = jnp.einsum("jp,jpa->ja", w, g)
     h_do = (jnp.einsum("jp,jpab->jab", w, h)
             - (jnp.einsum("jp,jpa,jpb->jab", w, g, g) - g_do[:, :, None] * g_do[:, None, :]) / tau)
-    coef = (nmpc.avoid_weights(config, pred.do.dtype)
-            * jax.vmap(jax.grad(lambda do: nmpc.avoid_term(config, do)))(pred.do))
+    coef = sum(nmpc.term_weights(config, t, pred.do.dtype)
+               * jax.vmap(jax.grad(lambda do, t=t: t.value(config, do[None])))(pred.do)
+               for t in nmpc.COST_TERMS if t.residual is nmpc.clearance)
     bound = config.clearance_constraint > 0
     if nmpc.padded(config):  # past N_p the bound is off
         bound = bound & nmpc.step_mask(config)[:, None]
@@ -282,23 +280,25 @@ def linearise(config: NMPCConfig, params: ArmParams, U, problem: Problem,
     values instead: no better in the closed loop, worse from cold starts; docs/nmpc.md)."""
     n = U.size
 
+    groups = list(_shared(nmpc.COST_TERMS).values())
+
     def outputs(U):
         pred = _predict(config, params, U, problem)
         c = nmpc.constraints(config, pred)
-        return (pred.tip, pred.do, c, pred.states[:, :4]), (pred, c)
+        residuals = tuple(terms[0].residual(config, pred, U) for terms in groups)
+        return (residuals, c, pred.states[:, :4]), (pred, c, residuals)
 
     # jacfwd, not a hand-written vmap of jvp: measured 2x faster here at B = 1
-    (d_tip, d_do, d_c, d_q), (pred, c) = jax.jacfwd(outputs, has_aux=True)(U)
+    (d_res, d_c, d_q), (pred, c, residuals) = jax.jacfwd(outputs, has_aux=True)(U)
     # (n, ...) sensitivities to the scaled voltages u = U / voltage
     to_scaled = lambda d: jnp.moveaxis(  # noqa: E731
         d.reshape(*d.shape[:-2], n) * scales.voltage.reshape((1,) * (d.ndim - 2) + (n,)), -1, 0)
-    d_tip, d_do, d_c, d_q = to_scaled(d_tip), to_scaled(d_do), to_scaled(d_c), to_scaled(d_q)
-    g_tip, h_tip, g_do, h_do = _outer_curvature(config, pred, problem.desired)
-    move = lambda u: nmpc.move_cost(config, (u * scales.voltage).reshape(U.shape))  # noqa: E731
-    u0 = U.reshape(-1) / scales.voltage
-    grad = (jnp.einsum("kjd,jd->k", d_tip, g_tip) + d_do @ g_do + jax.grad(move)(u0))
-    hess = (jnp.einsum("kjd,jde,lje->kl", d_tip, h_tip, d_tip)
-            + jnp.einsum("kj,j,lj->kl", d_do, h_do, d_do) + jax.hessian(move)(u0))
+    d_c, d_q = to_scaled(d_c), to_scaled(d_q)
+    models = [term_model(config, terms[0], r, to_scaled(d),
+                         sum(nmpc.term_weights(config, t, r.dtype) for t in terms))
+              for terms, r, d in zip(groups, residuals, d_res, strict=True)]
+    grad = sum(g for g, _ in models)
+    hess = sum(h for _, h in models)
     # with the clearance's own curvature where that keeps the model positive definite
     full = hess + _clearance_curvature(config, params, pred, d_q, problem, lam)
     ridge = RIDGE * jnp.max(jnp.diag(hess)) * jnp.eye(n, dtype=hess.dtype)
@@ -319,7 +319,7 @@ def qp_data(U, lin: Linearisation, scales: Scales, damping, penalty) -> tuple:
 
 
 def qp_step(config: NMPCConfig, U, lin: Linearisation, scales: Scales, damping,
-              penalty) -> _Step:
+            penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
     # the implicit derivative never passes the QP's loop, so it may stop once held

@@ -18,8 +18,9 @@ from jaxnmpc._validate import concrete
 from jaxnmpc.params import ArmParams
 from jaxnmpc.scenarios import Scenario
 
-__all__ = ["GRID_POINTS", "GRID_SPAN", "REJECT_SHRINK", "tune"]
+__all__ = ["GRID_POINTS", "GRID_SPAN", "REJECT_SHRINK", "TUNED", "tune"]
 
+TUNED = ("Q", "R")  # the weights tuned, in log space
 REJECT_SHRINK = 0.5  # the next step's length after a rejected one
 
 
@@ -46,12 +47,12 @@ def _default_grid(config: nmpc.NMPCConfig, homogeneous: bool):
 
 
 def _scale_invariant(config: nmpc.NMPCConfig) -> bool:
-    """Whether the closed loop depends on (Q, R) only through Q / R: with no move or terminal
-    weight, scaling Q and R together scales the cost (and the merit's penalty, which follows
-    the weights) and leaves every solve's minimiser where it was. Measured bit-for-bit on the
-    tuner's scenes (docs/sensitivity.md)."""
-    weights = [concrete(config.move_weight), concrete(config.terminal_weight)]
-    return all(w is not None and np.all(w == 0) for w in weights)
+    """Whether the closed loop depends on (Q, R) only through Q / R: with every other weight of
+    the cost (`nmpc.WEIGHTS`) at 0, scaling Q and R together scales the cost (and the merit's
+    penalty, which follows the weights) and leaves every solve's minimiser where it was.
+    Measured bit-for-bit on the tuner's scenes (docs/sensitivity.md)."""
+    others = [concrete(getattr(config, w)) for w in nmpc.WEIGHTS if w not in TUNED]
+    return all(w is not None and np.all(w == 0) for w in others)
 
 
 def _finite_mean(J, g):

@@ -91,7 +91,8 @@ def problem(seed):
 
 CONFIGS = {"paper": nmpc.NMPCConfig.paper(),
            "soft_only": nmpc.NMPCConfig.soft_only(),
-           "extras": nmpc.NMPCConfig.paper(move_weight=0.3, terminal_weight=2.0,
+           # every weight of the cost non-zero: a term the mirror lacks shows in its cost
+           "extras": nmpc.NMPCConfig.paper(**{w: 0.3 + 0.5 * i for i, w in enumerate(nmpc.WEIGHTS)},
                                            v_min=(-12.0,) * 4, Nc=3)}
 
 

@@ -347,10 +347,14 @@ def test_merit_slack_prices_only_what_the_certificate_refuses(batched_solve):
             np.testing.assert_allclose(ours.cost[i], ref.cost[i], rtol=1e-4, err_msg=str(i))
 
 
+# every weight of the cost non-zero, each its own value (a term a new weight adds is included)
+EVERY_TERM = nmpc.NMPCConfig.paper(Nc=3, **{w: 0.4 + 0.3 * i for i, w in enumerate(nmpc.WEIGHTS)})
+
+
 def test_the_linearisation_is_the_cost_s_gradient():
     """The solver's gradient of the cost (in scaled voltages) equals `jax.grad` of `nmpc.cost`
     with every weight non-zero, and its model is symmetric positive semi-definite."""
-    config = nmpc.NMPCConfig.paper(Nc=3, move_weight=0.3, terminal_weight=2.0, R=0.4)
+    config = EVERY_TERM
     x0, d, o = instance(4)
     U = jnp.asarray(np.random.default_rng(0).uniform(-6.0, 6.0, (3, 4)))
     rows = nmpc.constraint_rows(o)
@@ -366,3 +370,74 @@ def test_the_linearisation_is_the_cost_s_gradient():
     np.testing.assert_allclose(lin.grad, grad.reshape(-1) * scales.voltage, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(lin.hess, lin.hess.T, rtol=0, atol=1e-14)
     assert float(jnp.min(jnp.linalg.eigvalsh(lin.hess))) >= -1e-12
+
+
+@pytest.mark.parametrize("term", nmpc.COST_TERMS, ids=lambda t: t.weight)
+def test_each_cost_term_s_model_is_its_gauss_newton_model(term):
+    """Each term of `nmpc.COST_TERMS` alone (its weight non-zero, every other 0): the solver's
+    gradient of it (`solver.term_model`, scaled voltages) is `jax.grad` of `nmpc.cost`, and its
+    model is `jax.hessian` of the cost with the term's residual linearised (the Gauss-Newton
+    Hessian): exactly where the term declares no curvature of its own, and from above (a
+    positive semi-definite excess) where it does."""
+    config = EVERY_TERM.replace(**{w: 0.0 for w in nmpc.WEIGHTS if w != term.weight})
+    x0, d, o = instance(4)
+    shape = (config.Nc, 4)
+    scale = jnp.tile(nmpc.voltage_scale(config), config.Nc)
+    u0 = jnp.asarray(np.random.default_rng(1).uniform(-6.0, 6.0, shape)).reshape(-1) / scale
+
+    def voltages(u):
+        return (u * scale).reshape(shape)
+
+    def residual(u):
+        pred = nmpc.predict(config, P, voltages(u), x0, d, o)
+        return term.residual(config, pred, voltages(u))
+
+    @compiler.jit
+    def models(u0):
+        r0, J = residual(u0), jax.jacfwd(residual)(u0)  # (rows, d), (rows, d, n)
+        g, h = solver.term_model(config, term, r0, jnp.moveaxis(J, -1, 0))
+        w = nmpc.term_weights(config, term, r0.dtype)
+
+        def linearised(u):
+            r = r0 + J @ (u - u0)
+            return jnp.sum(w * jax.vmap(lambda row: term.value(config, row))(r))
+
+        cost = lambda u: nmpc.cost(config, P, voltages(u), x0, d, o)  # noqa: E731
+        return g, h, jax.grad(cost)(u0), jax.hessian(linearised)(u0)
+
+    g, h, grad, ggn = models(u0)
+    assert float(jnp.max(jnp.abs(grad))) > 0.0  # the term is live at this point
+    np.testing.assert_allclose(g, grad, rtol=1e-9, atol=1e-14)
+    if term.curvature is None:
+        np.testing.assert_allclose(h, ggn, rtol=1e-9, atol=1e-12)
+    else:
+        excess = np.linalg.eigvalsh(np.asarray(h - ggn))
+        assert excess.min() >= -1e-10 * max(1.0, float(jnp.max(jnp.abs(ggn)))), excess
+
+
+def test_a_term_added_to_the_list_alone_reaches_the_cost_and_the_solver(monkeypatch):
+    """docs/architecture.md's recipe: a penalty on joint accelerations appended to
+    `nmpc.COST_TERMS` (weighted here by an existing field), and nothing else changed, is in
+    `nmpc.cost` and in the solver's linearisation, whose gradient is still `jax.grad`'s."""
+    acceleration = nmpc.CostTerm(
+        "terminal_weight", lambda config, pred, U: jnp.diff(pred.states[:, 4:], axis=0) / config.T,
+        nmpc.squared, lambda config: jnp.ones(config.Np - 1, bool))
+    config = EVERY_TERM
+    x0, d, o = instance(4)
+    U = jnp.asarray(np.random.default_rng(0).uniform(-6.0, 6.0, (config.Nc, 4)))
+    rows = nmpc.constraint_rows(o)
+    scales = solver.problem_scales(config, U.dtype, rows)
+
+    def program():  # a new function each time: the list is read when it is traced
+        def both(U):
+            lin = solver.linearise(config, P, U, solver.Problem(x0, d, o), scales,
+                                   jnp.zeros(config.Np * rows))
+            return lin, jax.grad(lambda U: nmpc.cost(config, P, U, x0, d, o))(U)
+        return compiler.jit(both)
+
+    before = program()(U)
+    monkeypatch.setattr(nmpc, "COST_TERMS", nmpc.COST_TERMS + (acceleration,))
+    lin, grad = program()(U)
+    assert float(lin.cost) > float(before[0].cost)
+    np.testing.assert_allclose(lin.grad, grad.reshape(-1) * scales.voltage, rtol=1e-9, atol=1e-14)
+    assert not np.allclose(lin.grad, before[0].grad, rtol=1e-6)
