@@ -5,8 +5,7 @@ the step.
 `solve` is `initial_context`, one loop of `sqp_iteration`, `_finish` (the shape of MuJoCo
 MJX's solver): one pure function of arrays that jits, vmaps across scenarios and
 differentiates (by the implicit-function theorem at the KKT point, or through the unrolled
-iterations). Design and
-measured choices: docs/nmpc.md.
+iterations). Design and measured choices: docs/nmpc.md.
 """
 
 from __future__ import annotations
