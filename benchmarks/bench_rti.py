@@ -48,7 +48,7 @@ def closed_loop_row(scene, config, params, key) -> dict:
     trace = jax.block_until_ready(run(scene, config, params, key))
     run_s = time.perf_counter() - t0
     trace = jax.tree.map(np.asarray, trace)
-    m = metrics.summary(trace, config, scene.mode, T=float(scene.T))
+    m = metrics.summary(trace, config, scene.mode, T=scene.T)
     return {"compile_s": compile_s, "ms_per_step": 1e3 * run_s / scene.steps,
             "rms_mm": 1e3 * m["rms_tracking_error_m"], "min_clearance_mm":
             1e3 * m["min_clearance_m"], "capture_s": m.get("capture_time_s"),

@@ -25,7 +25,7 @@ def main(out="sweep_weights.png"):
     traces, timing = jn.sweep.sweep(scene, config, points)
     transient = min(10.0, SECONDS / 2)
     rows = jn.sweep.metric_rows(traces, config, "path", points, transient=transient,
-                                T=float(scene.T))
+                                T=scene.T)
     rms = np.array([r["rms_tracking_error_m"] for r in rows], float)
     clearance = np.array([r["min_clearance_m"] for r in rows], float)
     print(f"{len(rows)} points: compiled in {timing.compile_s:.1f} s, run {timing.run_s:.1f} s; "

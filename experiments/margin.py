@@ -67,7 +67,7 @@ def paper_scenes(log):
         for label, on in RUNS.items():
             cfg = base.replace(prediction_margin=jnp.float32(on))
             trace = jax.tree.map(np.asarray, run(scene, cfg, params, key, measurement=meas))
-            m = metrics.summary(trace, cfg, scene.mode, transient=TRANSIENT, T=float(scene.T))
+            m = metrics.summary(trace, cfg, scene.mode, transient=TRANSIENT, T=scene.T)
             d_safe = float(cfg.d_safe)
             forecasts = trace.predicted_spheres[:, 0]
             est, actual = estimate_from_trace(forecasts, trace.spheres[:, 0],
@@ -104,7 +104,7 @@ def monte_carlo(n, duration, log):
     for label, on in RUNS.items():
         cfg = NMPCConfig.paper(prediction_margin=on)
         traces, timing = sweep.monte_carlo(scenes, cfg)
-        rows = sweep.metric_rows(traces, cfg, "path", transient=TRANSIENT, T=float(scenes.T[0]))
+        rows = sweep.metric_rows(traces, cfg, "path", transient=TRANSIENT, T=scenes.T)
         clear = np.asarray(traces.clearance)  # (n, K)
         rms = np.array([np.nan if r["rms_tracking_error_m"] is None else r["rms_tracking_error_m"]
                         for r in rows])

@@ -65,7 +65,7 @@ def main() -> None:
     args.data.mkdir(parents=True, exist_ok=True)
     precision = "float64" if args.x64 else "float32"
     scene = scenarios.rectangle(duration=args.duration)
-    T = float(scene.T)
+    T = scene.T
     params = ArmParams.paper()
     key = jax.random.PRNGKey(0)
     report = {}

@@ -23,7 +23,7 @@ if __name__ == "__main__":
     config = NMPCConfig.paper()
     traces, timing = sweep.sweep(scene, config, {"Q": np.asarray(Q_POINTS)})
     rms = [metrics.summary(jax.tree.map(lambda x, i=i: x[i], traces), config, "path",
-                           T=float(scene.T))["rms_tracking_error_m"] for i in range(len(Q_POINTS))]
+                           T=scene.T)["rms_tracking_error_m"] for i in range(len(Q_POINTS))]
     print(f"devices {timing.devices}: RMS [mm] {np.round(1e3 * np.asarray(rms), 2).tolist()}, "
           f"run {timing.run_s:.1f} s, compile {timing.compile_s:.1f} s")
     np.savez(sys.argv[1], tip=np.asarray(traces.tip), rms=np.asarray(rms))

@@ -21,7 +21,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxnmpc._validate import as_array, check, check_int
+from jaxnmpc._validate import as_array, check, check_int, positive_float
 
 __all__ = ["all_finite", "LEAF", "leaf", "LEAF_ANNOTATIONS", "leaf_fields", "pytree_dataclass",
            "STATIC", "static", "STATIC_ANNOTATIONS", "static_fields"]
@@ -33,10 +33,12 @@ _PYTREE_CLASSES: set[str] = set()  # names of the classes built here: leaves whe
 
 
 def static(default=dataclasses.MISSING, *, choices: tuple | None = None,
-           minimum: int | None = None):
-    """A static field: one of `choices` (a str) or an int >= `minimum`."""
+           minimum: int | None = None, positive: bool = False):
+    """A static field: one of `choices` (a str), an int >= `minimum`, or (`positive`) a finite
+    float > 0, for a number the program's structure depends on (a sampling period, which the
+    scene's samples are made at): it recompiles when changed and cannot be traced."""
     return dataclasses.field(default=default, metadata=dict(kind=STATIC, choices=choices,
-                                                            minimum=minimum))
+                                                            minimum=minimum, positive=positive))
 
 
 def leaf(default=dataclasses.MISSING, *, shape: tuple | None = None, positive: bool = False,
@@ -88,6 +90,8 @@ def _check_declared(obj) -> None:
                                  f"got {value!r}")
             if rules["minimum"] is not None:
                 check_int(f"{name}.{f.name}", value, rules["minimum"])
+            if rules["positive"]:
+                object.__setattr__(obj, f.name, positive_float(f"{name}.{f.name}", value))
         elif rules.get("kind") == LEAF and rules["shape"] is not None:
             value = as_array(value)
             object.__setattr__(obj, f.name, value)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_array", "check", "check_int", "concrete"]
+__all__ = ["as_array", "check", "check_int", "concrete", "positive_float"]
 
 
 def concrete(value) -> np.ndarray | None:
@@ -58,3 +58,14 @@ def check_int(name: str, value, minimum: int) -> None:
     """Raise ValueError naming `name` unless `value` is an int >= minimum (a static field)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+
+
+def positive_float(name: str, value) -> float:
+    """`value` as a Python float, or ValueError naming `name` unless it is one concrete, finite
+    number > 0 (a static field: a traced value cannot be one)."""
+    arr = None if isinstance(value, bool) else concrete(value)
+    if arr is None or arr.shape != () or not np.isfinite(arr) or not arr > 0:
+        raise ValueError(f"{name}: expected one concrete number > 0 (a static field: it cannot "
+                         f"be traced, swept or differentiated; make one instance per value), "
+                         f"got {value!r}")
+    return float(arr)

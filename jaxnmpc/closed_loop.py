@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnmpc import controller, dynamics, nmpc, predictor, solver
-from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import clearance, safe_norm
 from jaxnmpc.kinematics import forward_kinematics, manipulability
 from jaxnmpc.params import ArmParams
@@ -151,7 +150,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve
-    t = jnp.asarray(k, jnp.result_type(scenario.T)) * scenario.T
+    t = jnp.asarray(k, scenario.desired.dtype) * scenario.T
     return Trace(
         t=t, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
@@ -201,13 +200,11 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
 
 
 def _check_period(scenario: Scenario, config: nmpc.NMPCConfig) -> None:
-    """The controller's model must advance by the scene's sampling period (where both are
-    concrete; a traced T, swept or differentiated, is the caller's to keep equal)."""
-    scene_T, model_T = concrete(scenario.T), concrete(config.T)
-    if scene_T is not None and model_T is not None and not np.allclose(scene_T, model_T,
-                                                                       rtol=1e-6):
+    """The controller's model must advance by the scene's sampling period (both static, so
+    never traced: a sweep of T is one scene and one config per period)."""
+    if not np.isclose(scenario.T, config.T, rtol=1e-6, atol=0.0):
         raise ValueError(f"NMPCConfig.T: the controller's sampling period must equal the "
-                         f"scenario's T = {scene_T.tolist()} s, got {model_T.tolist()}")
+                         f"scenario's T = {scenario.T} s, got {config.T}")
 
 
 def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,

@@ -235,7 +235,7 @@ def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key
     """
     import mujoco
 
-    T = float(scenario.T)
+    T = scenario.T
     n_sub = int(round(T / timestep))
     if n_sub < 1 or abs(n_sub * timestep - T) > 1e-9 * T:
         raise ValueError(f"timestep: the sampling period T = {T} s must be a whole number of "

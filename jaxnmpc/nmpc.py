@@ -51,7 +51,8 @@ class NMPCConfig:
       differentiation: how derivatives pass through `solve`: "implicit" (the implicit-function
         theorem at the returned solution; cheap to compile and to store) or "unrolled" (through
         every iteration). docs/nmpc.md.
-      T: sampling period [s].
+      T: sampling period [s]; static, as the scene it must equal is sampled at it (one config
+        per period; a change recompiles, and it is never traced, swept or differentiated).
       Q, R: weights of the tracking and obstacle terms of eq. (5).
       dp_min, dp_max, do_min, do_max: normalisation ranges of eq. (5) [m].
       v_min, v_max: (4,) voltage bounds of eq. (7) [V].
@@ -100,7 +101,7 @@ class NMPCConfig:
     substeps: int = static(1, minimum=1)
     differentiation: str = static("implicit", choices=DIFFERENTIATION)
     margin_rule: str = static("max", choices=MARGIN_RULES)
-    T: jax.Array = leaf(SAMPLING_PERIOD, shape=(), positive=True)
+    T: float = static(SAMPLING_PERIOD, positive=True)
     Q: jax.Array = leaf(1.0, shape=(), nonnegative=True)
     R: jax.Array = leaf(0.05, shape=(), nonnegative=True)
     dp_min: jax.Array = leaf(0.0, shape=(), nonnegative=True)

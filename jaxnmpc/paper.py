@@ -132,7 +132,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     wall = {"plant": plant, "precision": str(jnp.result_type(float)), "compile_s": compile_s,
             "trace_s": trace_s, "loaded_from_cache": loaded, "run_s": run_s,
             "wall_ms_per_closed_loop_step": 1e3 * run_s / scenario.steps}
-    m = metrics.summary(trace, config, scenario.mode, wall=wall, T=float(scenario.T))
+    m = metrics.summary(trace, config, scenario.mode, wall=wall, T=scenario.T)
     write_json(out / f"{name}_metrics.json", m)
     if not figures:
         return m

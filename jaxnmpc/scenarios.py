@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxnmpc import compiler
 from jaxnmpc._pytree import leaf, pytree_dataclass, static
-from jaxnmpc._validate import check, concrete
+from jaxnmpc._validate import check, concrete, positive_float
 from jaxnmpc.geometry import Box, Obstacles, Sphere, clearance
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
@@ -46,9 +46,9 @@ EQ9_NAMES = ("a", "w1", "b", "c", "w2", "w3", "z0")
 EQ9 = (0.1, 0.06 * np.pi, 0.5, 0.2, 0.01 * np.pi, 0.05 * np.pi, -0.1)
 
 
-def sample_times(n: int, T) -> jax.Array:
-    """(n,) the sampling instants k T, k = 0..n-1 [s], in T's floating dtype."""
-    return jnp.arange(n, dtype=jnp.result_type(T)) * T
+def sample_times(n: int, T: float, dtype=None) -> jax.Array:
+    """(n,) the sampling instants k T, k = 0..n-1 [s], in `dtype` (default: JAX's float)."""
+    return jnp.arange(n, dtype=jnp.result_type(float) if dtype is None else dtype) * T
 
 
 def eq9_family(t, p=EQ9, phase=0.0):
@@ -83,7 +83,7 @@ class Scenario:
       sphere_centers: (L, S, 3) moving sphere obstacles [m].
       sphere_radius: (S,) [m]. sphere_mask: (S,) bool.
       boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
-      T: sampling period [s].
+      T: sampling period [s] (static: the samples are made at it).
       steps: number of control steps.
       mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
       sphere_seen: (L, S) bool, whether each sphere is measured at each instant (a sensor's
@@ -98,7 +98,7 @@ class Scenario:
     sphere_mask: jax.Array = leaf()
     boxes: Box = leaf()
     box_mask: jax.Array = leaf()
-    T: jax.Array = leaf(shape=(), positive=True)
+    T: float = static(positive=True)
     steps: int = static(minimum=1)
     mode: str = static("path", choices=MODES)
     sphere_seen: jax.Array | None = leaf(None)
@@ -133,7 +133,7 @@ class Scenario:
           spheres: sequence of (center function t -> (3,), radius).
           boxes: sequence of Box (static).
         """
-        check("Scenario.T", T, shape=(), positive=True)
+        T = positive_float("Scenario.T", T)
         check("Scenario.duration", duration, shape=(), positive=True)
         steps = int(round(duration / T))
         t = sample_times(steps + 1 + LOOKAHEAD, T)
@@ -146,7 +146,7 @@ class Scenario:
         return cls(q0=jnp.asarray(q0, float), qd0=jnp.zeros(4) if qd0 is None else qd0,
                    desired=jax.vmap(desired)(t), sphere_centers=centers,
                    sphere_radius=obs.spheres.radius, sphere_mask=obs.sphere_mask,
-                   boxes=obs.boxes, box_mask=obs.box_mask, T=jnp.asarray(T, float), mode=mode,
+                   boxes=obs.boxes, box_mask=obs.box_mask, T=T, mode=mode,
                    steps=steps)
 
     def obstacles(self, k) -> Obstacles:
@@ -219,7 +219,7 @@ def moving_target(duration: float = 60.0, T: float = SAMPLING_PERIOD) -> Scenari
 def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
     """The same scene with the spheres moving `speed` times as fast: centres c(speed * t),
     linearly interpolated between samples and held at the last one beyond the arrays' end."""
-    t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
+    t = sample_times(scenario.sphere_centers.shape[0], scenario.T, scenario.sphere_centers.dtype)
     flat = scenario.sphere_centers.reshape(t.shape[0], -1)
     scaled = jax.vmap(lambda col: jnp.interp(speed * t, t, col), in_axes=1, out_axes=1)(flat)
     return scenario.replace(sphere_centers=scaled.reshape(scenario.sphere_centers.shape))
@@ -260,7 +260,7 @@ def _scene(q0, path, centers, radius, cube, T, steps, seen=None) -> Scenario:
         q0=jnp.asarray(q0), qd0=jnp.zeros(4), desired=jnp.asarray(path),
         sphere_centers=jnp.asarray(centers[:, None, :]), sphere_radius=obs.spheres.radius,
         sphere_mask=obs.sphere_mask, boxes=obs.boxes, box_mask=obs.box_mask,
-        T=jnp.asarray(T, float), mode="path", steps=steps,
+        T=T, mode="path", steps=steps,
         sphere_seen=None if seen is None else jnp.asarray(seen[:, None]))
 
 

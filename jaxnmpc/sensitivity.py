@@ -96,7 +96,8 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
     if "q0" in theta:
         scenario = scenario.replace(q0=theta["q0"])
     if "obstacle" in theta:
-        t = sample_times(scenario.sphere_centers.shape[0], scenario.T)
+        t = sample_times(scenario.sphere_centers.shape[0], scenario.T,
+                         scenario.sphere_centers.dtype)
         path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
         scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
     trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=remat,

@@ -228,7 +228,7 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
         traces, timing = sweep.monte_carlo(scenes, config, chunk=chunk,
                                            predictor_config=predictor_config)
     rows = sweep.metric_rows(traces, config, "path", transient=MC_TRANSIENT,
-                             T=float(scenes.T[0]))
+                             T=scenes.T)
     for r, family in zip(rows, families, strict=True):
         r["motion"] = family
     if motions == "adversarial":
@@ -345,7 +345,7 @@ def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
     for name, scene in papers.items():
         runs = oracle.run(scene, config, rungs, length=length, chunk=chunk,
                           progress=lambda m, name=name: log(f"[oracle] {name}: {m}"))
-        mine = oracle.rung_rows(runs, scene.mode, float(scene.T), PAPER_TRANSIENT, [name])
+        mine = oracle.rung_rows(runs, scene.mode, scene.T, PAPER_TRANSIENT, [name])
         rows += mine
         summaries[name] = oracle.summary(mine)
         if _writes(log, "oracle"):
@@ -356,7 +356,7 @@ def oracle_study(out: Path, n: int = 64, duration: float = 30.0, seed: int = 0,
         scenes, _, _ = scenarios.random_scenes(seed, n, duration)
         runs = oracle.run(scenes, config, rungs, chunk=chunk,
                           progress=lambda m: log(f"[oracle] {n} random scenes: {m}"))
-        mine = oracle.rung_rows(runs, "path", float(scenes.T[0]), MC_TRANSIENT,
+        mine = oracle.rung_rows(runs, "path", scenes.T, MC_TRANSIENT,
                                 [f"random_{i}" for i in range(n)])
         rows += mine
         summaries["random"] = oracle.summary(mine)

@@ -232,7 +232,7 @@ def horizons(scenario: Scenario, config: nmpc.NMPCConfig,
                 for i in range(len(pairs))]
     rows = []
     for (Np, Nc), cfg, (trace, timing) in zip(pairs, configs, runs, strict=True):
-        for row in metric_rows(trace, cfg, scenario.mode, points, T=float(scenario.T)):
+        for row in metric_rows(trace, cfg, scenario.mode, points, T=scenario.T):
             rows.append({"Np": Np, "Nc": Nc, **row, "compile_s": timing.compile_s,
                          "run_s": timing.run_s, "shared_program": not separate})
     return rows

@@ -108,7 +108,7 @@ def test_adversarial_scenes_are_seeded_and_of_each_family(adversarial):
     for a, b in zip(jax.tree.leaves(scenes), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)
     c = np.asarray(scenes.sphere_centers)[:, :, 0]  # (8, L, 3)
-    velocity = np.diff(c, axis=1) / float(scenes.T[0])
+    velocity = np.diff(c, axis=1) / scenes.T
     speed = np.linalg.norm(velocity, axis=-1)
     assert np.all(speed < 0.15)  # [m/s] fast for this scene, not beyond the arm
     turn = np.linalg.norm(np.diff(velocity, axis=1), axis=-1).max(axis=1)

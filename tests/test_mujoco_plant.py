@@ -111,7 +111,7 @@ def rectangle_runs():
     the same method (RK4 at MuJoCo's 2 ms step, `plant_substeps` = 250)."""
     scene = scenarios.rectangle(duration=DURATION)
     key = jax.random.PRNGKey(0)
-    n = int(round(float(scene.T) / mujoco_plant.TIMESTEP))
+    n = int(round(scene.T / mujoco_plant.TIMESTEP))
     ref = compiler.jit(lambda s: closed_loop.simulate(s, CONFIG, P, key, predictor_config=PCFG,
                                                       plant_substeps=n))(scene)
     run = mujoco_plant.simulate(scene, CONFIG, P, key, predictor_config=PCFG)
@@ -172,7 +172,7 @@ def test_in_float64_the_loop_does_not_amplify_the_plants_difference():
     run = mujoco_plant.simulate(scene, CONFIG, P, key)
     assert ref.tip.dtype == np.float64
     assert float(np.max(np.linalg.norm(run.tip - ref.tip, axis=1))) < 1e-6
-    rms = [metrics.summary(t, CONFIG, "path", T=float(scene.T))["rms_tracking_error_m"]
+    rms = [metrics.summary(t, CONFIG, "path", T=scene.T)["rms_tracking_error_m"]
            for t in (ref, run)]
     np.testing.assert_allclose(rms[1], rms[0], rtol=1e-4)
 

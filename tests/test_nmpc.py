@@ -1,6 +1,7 @@
 """The NMPC problem (jaxnmpc/nmpc.py): cost (5) computed by hand, the move horizon, and the
 settings' validation."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -39,3 +40,18 @@ def test_cost_is_eq5():
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         nmpc.NMPCConfig.soft_only(**kwargs)
+
+
+def test_the_sampling_period_is_static_and_never_traced():
+    """The scene is sampled at its own period, so the model's must not be varied apart from it:
+    T is no leaf (vmap, grad and sweeps cannot reach it), a traced value is refused by name, and
+    a concrete one of any numeric type is kept as a Python float."""
+    config = nmpc.NMPCConfig.paper(T=np.float32(0.25))
+    assert type(config.T) is float and config.T == 0.25
+    assert "T" in nmpc.STATIC and "T" not in nmpc.SCALARS
+    assert len(jax.tree.leaves(config)) == len(jax.tree.leaves(config.replace(T=1.0)))
+    assert jax.tree.structure(config) != jax.tree.structure(config.replace(T=1.0))
+    with pytest.raises(ValueError, match=r"NMPCConfig\.T: .*cannot be traced"):
+        jax.vmap(lambda T: nmpc.NMPCConfig.paper(T=T).Q)(jnp.array([0.25, 0.5]))
+    with pytest.raises(ValueError, match=r"NMPCConfig\.T: .*cannot be traced"):
+        jax.grad(lambda T: nmpc.NMPCConfig.paper().replace(T=T).Q)(0.5)

@@ -23,7 +23,8 @@ OFFSETS = (0.0, 0.03, 0.15, -0.15)  # the sphere on the line first, then above o
 def sinking_scene():
     """The line with the sphere sinking onto it from 25 cm above (a motion to predict)."""
     scene = line_scene(0.25)
-    t = scenarios.sample_times(scene.sphere_centers.shape[0], scene.T)
+    t = scenarios.sample_times(scene.sphere_centers.shape[0], scene.T,
+                               scene.sphere_centers.dtype)
     drop = jnp.asarray(t)[:, None] * jnp.array([[0.0, 0.0, -0.02]])
     return scene.replace(sphere_centers=scene.sphere_centers + drop[:, None, :])
 
@@ -111,7 +112,7 @@ def test_table_and_summary(ladder):
     trace, timing, cfg = ladder["true_positions"]
     doubled = trace._replace(tracking_error=2 * np.asarray(trace.tracking_error))
     runs = {**ladder, "controller": (doubled, timing, cfg)}
-    rows = oracle.rung_rows(runs, "path", float(SCENES.T[0]), 5.0, NAMES)
+    rows = oracle.rung_rows(runs, "path", SCENES.T, 5.0, NAMES)
     assert len(rows) == len(NAMES) * 2
     assert {r["rung"] for r in rows} == {"true_positions", "controller"}
     s = oracle.summary(rows)

@@ -45,6 +45,10 @@ def test_shapes_and_static_fields():
     assert s.steps == 20 and s.mode == "path"
     assert s.desired.shape == (21 + scenarios.LOOKAHEAD, 3)
     assert s.sphere_centers.shape == (21 + scenarios.LOOKAHEAD, 1, 3)
+    # the period is static: kept by a change of dtype, and no leaf of a batch of scenes
+    assert jax.tree.map(lambda x: x.astype(jnp.float32), s).T == s.T == 0.5
+    with pytest.raises(ValueError, match=r"Scenario\.T: .*cannot be traced"):
+        jax.jit(lambda T: s.replace(T=T).q0)(0.5)
 
 
 def test_path_out_of_reach_warns_with_the_time():

@@ -112,7 +112,7 @@ def run(out: Path, quick: bool = False, problems: int | None = None, batches=Non
         # like the peers' (loop.py): its B = 1 solve is compiled once for every section
         seed = random_problems(1)
         base = own.make(config, seed, log=log)
-        _, harvested = loop.run(base, config, plan["problems"] * float(config.T), log,
+        _, harvested = loop.run(base, config, plan["problems"] * config.T, log,
                                 keep_problems=True)
         if {"compare", "loop"} & set(plan["sections"]):
             peers = _peers(config, harvested, plan, cache_dir, base, log)

@@ -72,7 +72,7 @@ def run(peer: Peer, config, duration: float = 60.0, log=print,
         fails += ok is False
         if keep_problems:
             posed.append(problem)
-    t = np.arange(len(dp)) * float(scene.T)
+    t = np.arange(len(dp)) * scene.T
     dp, after = np.asarray(dp), t >= TRANSIENT
     late = dp[after]  # empty for a run within the transient: those figures are None
     out = {"steps": len(dp),

@@ -128,7 +128,7 @@ def avoidance(path, trace, d_safe, title):
 def predictions(path, trace, scenario, obj, title, steps=(4, 40)):
     """Fig. 8: the predictor's horizon at two instants against the truth, and the max error."""
     t = _np(trace.t)
-    T = float(scenario.T)  # not t[1] - t[0]: a one-step run has a single instant
+    T = scenario.T  # not t[1] - t[0]: a one-step run has a single instant
     S = _np(scenario.sphere_radius).shape[0]
     pred_paths = _np(trace.predicted_spheres)[:, obj] if obj < S else _np(trace.predicted_target)
     truth = _np(scenario.sphere_centers)[:, obj] if obj < S else _np(scenario.desired)
