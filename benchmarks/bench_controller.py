@@ -62,19 +62,19 @@ def step_against_parts(calls: int, warm_samples: int = 40):
     world = controller.World.from_scenario(scene)
     Np = config.Np
     ctl = controller.init(config, params, spheres=1, key=jax.random.PRNGKey(0),
-                          boxes=scene.box_mask.shape[-1], dtype=jnp.float32)
+                          boxes=scene.obstacles.box_count, dtype=jnp.float32)
     x = jnp.concatenate([scene.q0, scene.qd0])
     t0 = time.perf_counter()
     step = compiler.jit(controller.step)
     plant = compiler.jit(lambda x, V: dynamics.discrete_step(params, x, V, scene.T, 4))
     for k in range(warm_samples):  # the built-in plant, by hand, to reach a trained state
-        z = controller.Measurements(spheres=scene.sphere_centers[k])
+        z = controller.Measurements(spheres=scene.obstacles.spheres.center[k])
         ctl, V, _ = step(ctl, x, z, world, scene.desired[k + 1: k + 1 + Np])
         x = plant(x, V)
     print(f"[controller.step] compile + {warm_samples} warm-up samples: "
           f"{time.perf_counter() - t0:.1f} s")
     k = warm_samples
-    z = controller.Measurements(spheres=scene.sphere_centers[k])
+    z = controller.Measurements(spheres=scene.obstacles.spheres.center[k])
     desired = scene.desired[k + 1: k + 1 + Np]
     # the parts on the same inputs: the updates, then the solve on what they predict
     updates = compiler.jit(jax.vmap(predictor.update))

@@ -37,7 +37,7 @@ def main():
     x = jnp.concatenate([scene.q0, scene.qd0])
     errors, certified = [], []
     for k in range(scene.steps):
-        z = scene.sphere_centers[k] + NOISE * rng.normal(size=(1, 3))
+        z = scene.obstacles.spheres.center[k] + NOISE * rng.normal(size=(1, 3))
         state, V, info = step(state, x, jn.controller.Measurements(spheres=z), world,
                               scene.desired[k + 1: k + 1 + config.Np])
         x = plant_step(x, V)

@@ -46,7 +46,7 @@ def family_rows(motions, n, duration, log, predictors=PREDICTORS, margins=MARGIN
             cfg = margin_config(base, margin)
             traces, timing = sweep.monte_carlo(scenes, cfg, predictor_config=predictor_config)
             clear = np.asarray(traces.clearance)
-            misses, counts = metrics.margin_misses(traces, scenes.sphere_mask)
+            misses, counts = metrics.margin_misses(traces, scenes.obstacles.sphere_mask)
             t = np.asarray(traces.t)[0]
             rms = np.sqrt(np.mean(np.asarray(traces.tracking_error)[:, t >= TRANSIENT] ** 2,
                                   axis=1))

@@ -20,7 +20,7 @@ def main():
     world, step = controller.World.from_scenario(scene), compiler.jit(controller.step)
     for k in range(scene.steps):
         x = jnp.concatenate([data.qpos, data.qvel])  # the plant's state (q, qd)
-        z = controller.Measurements(spheres=scene.sphere_centers[k])  # NaN where not seen
+        z = controller.Measurements(spheres=scene.obstacles.spheres.center[k])  # NaN where not seen
         ctl, V, info = step(ctl, x, z, world, scene.desired[k + 1: k + 1 + config.Np])
         data.ctrl[:] = V  # held over T = 0.5 s: 250 MuJoCo steps of 2 ms
         mujoco.mj_step(model, data, nstep=250)

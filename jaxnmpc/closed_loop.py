@@ -106,8 +106,8 @@ def _measure(key, truth, m: MeasurementNoise):
 
 def measure(key: jax.Array, scenario: Scenario, k, m: MeasurementNoise) -> controller.Measurements:
     """The spheres and the target of sample k as a sensor with noise and faults `m` sees them."""
-    S = scenario.sphere_radius.shape[0]
-    truth = jnp.concatenate([scenario.sphere_centers[k], scenario.desired[k][None]])
+    S = scenario.obstacles.sphere_count
+    truth = jnp.concatenate([scenario.obstacles.spheres.center[k], scenario.desired[k][None]])
     z = _measure(key, truth, m)
     spheres = z[:S]
     if scenario.sphere_seen is not None:
@@ -136,10 +136,11 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     tracked = scenario.mode == "target" if tracked is None else tracked
     q = x[:4]
     tip = forward_kinematics(params, q)
-    truth_s = scenario.sphere_centers[k]  # (S, 3)
+    obstacles = scenario.obstacles
+    truth_s = obstacles.spheres.center[k]  # (S, 3)
     truth_t = scenario.desired[k]
     spheres, target = state.spheres, state.target
-    truth_paths = jnp.concatenate([jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
+    truth_paths = jnp.concatenate([jnp.swapaxes(_horizon(obstacles.spheres.center, k, Np), 0, 1),
                                    _horizon(scenario.desired, k, Np)[None]])  # (S + 1, Np, 3)
     paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
     # safe norms: a random scene's path starts at the tip, so the first error is exactly 0
@@ -147,15 +148,15 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     if nmpc.padded(state.config):  # a padded problem's horizon is its first N_p steps
         err = jnp.where(nmpc.step_mask(state.config)[None], err, 0.0)
     h_err = jnp.max(err, axis=-1)
-    live = jnp.concatenate([scenario.sphere_mask & (spheres.samples > 0),
+    live = jnp.concatenate([obstacles.sphere_mask & (spheres.samples > 0),
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
     result = info.solve
     t = jnp.asarray(k, scenario.desired.dtype) * scenario.T
     return Trace(
         t=t, q=q, qd=x[4:], V=V, tip=tip, desired=truth_t,
         spheres=truth_s, predicted_spheres=info.sphere_paths, predicted_target=info.target_path,
-        margin=info.obstacles.spheres.radius.T - scenario.sphere_radius[:, None],
-        clearance=clearance(plant, q, scenario.obstacles(k)),
+        margin=info.obstacles.spheres.radius.T - obstacles.spheres.radius[:, None],
+        clearance=clearance(plant, q, obstacles.at(k)),
         tracking_error=safe_norm(tip - truth_t),
         horizon_error=jnp.where(live, h_err, 0.0),
         one_step_error=jnp.where(live & (k > 0), safe_norm(
@@ -171,7 +172,8 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
 def foresight(scenario: Scenario, k, Np: int) -> controller.Foresight:
     """The scene's true sphere centres and target over the horizon after sample k (an
     oracle's, `jaxnmpc.oracle`)."""
-    return controller.Foresight(jnp.swapaxes(_horizon(scenario.sphere_centers, k, Np), 0, 1),
+    centers = scenario.obstacles.spheres.center
+    return controller.Foresight(jnp.swapaxes(_horizon(centers, k, Np), 0, 1),
                                 _horizon(scenario.desired, k, Np))
 
 
@@ -217,8 +219,8 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
     return LoopState(
         x=jnp.concatenate([scenario.q0, scenario.qd0]).astype(dtype),
         controller=controller.init(config, params, predictor_config,
-                                   spheres=scenario.sphere_radius.shape[0], key=k_init,
-                                   boxes=scenario.box_mask.shape[-1], dtype=dtype),
+                                   spheres=scenario.obstacles.sphere_count, key=k_init,
+                                   boxes=scenario.obstacles.box_count, dtype=dtype),
         key=k_loop)
 
 
@@ -289,7 +291,8 @@ def pad(scenario: Scenario, steps: int) -> Padded:
 
     seen = None if scenario.sphere_seen is None else hold(scenario.sphere_seen)
     padded = scenario.replace(desired=hold(scenario.desired),
-                              sphere_centers=hold(scenario.sphere_centers), sphere_seen=seen,
+                              obstacles=scenario.obstacles.moved(
+                                  hold(scenario.obstacles.spheres.center)), sphere_seen=seen,
                               mode="path", steps=int(steps))
     # one type per leaf whatever built it: a scene sampled from Python floats holds weakly typed
     # arrays, which would key a program of their own

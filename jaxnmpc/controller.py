@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxnmpc import nmpc, predictor, solver
-from jaxnmpc.geometry import MOVING_LINKS, Box, Obstacles
+from jaxnmpc.geometry import MOVING_LINKS, Obstacles
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -74,20 +74,17 @@ class World(NamedTuple):
     """What the controller knows of the scene besides the measurements (constant or slowly
     changing; traced, so a new scene of the same shapes does not recompile).
 
-    sphere_radius: (S,) [m]. sphere_mask: (S,) bool, False for an empty slot.
-    boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
+    obstacles: the scene's `Obstacles` (S sphere slots, K boxes): the radii, the masks (False
+      for an empty slot) and the static boxes are read; the sphere centres are the
+      measurements' and predictions', so any (S, 3) or (L, S, 3) array there is left unread.
     """
 
-    sphere_radius: jax.Array
-    sphere_mask: jax.Array
-    boxes: Box
-    box_mask: jax.Array
+    obstacles: Obstacles
 
     @classmethod
     def from_scenario(cls, scenario) -> World:
-        """The radii, masks and boxes of a `scenarios.Scenario`."""
-        return cls(scenario.sphere_radius, scenario.sphere_mask, scenario.boxes,
-                   scenario.box_mask)
+        """The obstacles of a `scenarios.Scenario`."""
+        return cls(scenario.obstacles)
 
 
 class StepInfo(NamedTuple):
@@ -199,9 +196,10 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         seen = state.spheres.samples > 0
         bound = state.spheres.quantile if cfg.margin_rule == "conformal" else state.spheres.error
         margin = cfg.prediction_margin * jnp.minimum(bound[:, :Np], cfg.margin_cap)
-    obstacles = Obstacles.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
-                                       world.sphere_radius[None, :] + margin.T,
-                                       world.sphere_mask & seen, world.boxes, world.box_mask)
+    known = world.obstacles
+    obstacles = known.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
+                                   known.spheres.radius[None, :] + margin.T).replace_stacked(
+                                sphere_mask=known.sphere_mask & seen)
     return sphere_paths, target_path, obstacles
 
 
@@ -216,13 +214,13 @@ def _check(state: ControllerState, x, measurements: Measurements, world: World, 
     S = state.spheres.samples.shape[0]
     Np = state.config.Np
     pairs = state.solve.multipliers.shape[-1] - nmpc.VELOCITY_ROWS
-    K = world.box_mask.shape[-1]
-    if pairs != MOVING_LINKS * (S + K):
-        raise ValueError(f"World.box_mask: {K} box slots, but the state was built for "
-                         f"{pairs // MOVING_LINKS - S} (controller.init(boxes=...))")
+    known = world.obstacles
+    if pairs != nmpc.pair_count(known):
+        raise ValueError(f"World.obstacles.box_mask: {known.box_count} box slots, but the state "
+                         f"was built for {pairs // MOVING_LINKS - S} (controller.init(boxes=...))")
     shapes = [("x", x, (8,)), ("Measurements.spheres", measurements.spheres, (S, 3)),
-              ("World.sphere_radius", world.sphere_radius, (S,)),
-              ("World.sphere_mask", world.sphere_mask, (S,))]
+              ("World.obstacles.spheres.radius", known.spheres.radius, (S,)),
+              ("World.obstacles.sphere_mask", known.sphere_mask, (S,))]
     if track is not None:
         if desired is None:
             raise ValueError("desired: required with track (the path followed when track is "

@@ -81,11 +81,15 @@ class Box:
 @pytree_dataclass
 class Obstacles:
     """A fixed number of sphere and box slots with masks, so scenes with different counts vmap.
+    The one layout of the scene's obstacles: a `Scenario` holds one over time, the
+    controller's `World` one (its sphere centres are the measurements'), and a solve one over
+    its horizon.
 
     Attributes:
-      spheres: Sphere with center (S, 3), radius (S,) (or (T, S, 3) over time in a scenario).
+      spheres: Sphere with center (S, 3), radius (S,); over time (a scene's samples or a
+        horizon) center (L, S, 3) and radius (S,) or (L, S).
       sphere_mask: (S,) bool, True for a live slot.
-      boxes: Box with center (K, 3), half_extents (K, 3), rotation (K, 3, 3).
+      boxes: Box with center (K, 3), half_extents (K, 3), rotation (K, 3, 3) (static boxes).
       box_mask: (K,) bool.
     """
 
@@ -118,18 +122,36 @@ class Obstacles:
             box_mask=jnp.arange(K) < len(boxes),
         )
 
-    @classmethod
-    def over_horizon(cls, centers, radius, sphere_mask, boxes: Box, box_mask) -> Obstacles:
-        """The obstacles a solve sees over its horizon: sphere centres (Np, S, 3), radii (S,) or
-        (Np, S), held as (Np, S) (a radius per step: every horizon has the same structure, so
-        one compiled solve serves them all); static boxes. Not validated: may be traced."""
-        radius = jnp.broadcast_to(radius, jnp.shape(centers)[:-1])
-        return cls(spheres=Sphere.stacked(centers, radius), sphere_mask=sphere_mask,
-                   boxes=boxes, box_mask=box_mask)
+    def moved(self, centers, radius=None) -> Obstacles:
+        """The same obstacles with the spheres at `centers` (S, 3) or over time (L, S, 3), and
+        radii `radius` (S,) or (L, S) (default: unchanged). Not validated: may be traced."""
+        radius = self.spheres.radius if radius is None else radius
+        return self.replace_stacked(spheres=Sphere.stacked(centers, radius))
+
+    def over_horizon(self, centers, radius=None) -> Obstacles:
+        """These obstacles as a solve sees them over its horizon: sphere centres (Np, S, 3), radii
+        (S,) or (Np, S) (default: these), held as (Np, S) (a radius per step, margin or not: every
+        horizon has the same structure, so one compiled solve serves them all)."""
+        radius = self.spheres.radius if radius is None else radius
+        return self.moved(centers, jnp.broadcast_to(radius, jnp.shape(centers)[:-1]))
+
+    def at(self, j) -> Obstacles:
+        """The obstacles at step j of a set over time (sphere centres (L, S, 3), radii (S,) or
+        (L, S), a radius per step where a prediction margin grows them)."""
+        radius = self.spheres.radius
+        return self.moved(self.spheres.center[j], radius[j] if jnp.ndim(radius) == 2 else radius)
+
+    @property
+    def sphere_count(self) -> int:
+        return self.sphere_mask.shape[-1]
+
+    @property
+    def box_count(self) -> int:
+        return self.box_mask.shape[-1]
 
     @property
     def count(self) -> int:
-        return self.sphere_mask.shape[-1] + self.box_mask.shape[-1]
+        return self.sphere_count + self.box_count
 
 
 # The pair functions work on 3-vectors split into their components: under vmap each component is

@@ -134,14 +134,14 @@ def mjcf(params: ArmParams, scenario: Scenario | None = None, timestep: float = 
 def _obstacle_bodies(scenario: Scenario, ind: str) -> str:
     """One mocap body per sphere slot (at t = 0) and per box slot, hidden when masked."""
     obstacles = ""
-    centers = np.asarray(scenario.sphere_centers[0], np.float64)
-    for j, (c, r, live) in enumerate(zip(centers, np.asarray(scenario.sphere_radius),
-                                         np.asarray(scenario.sphere_mask), strict=True)):
+    centers = np.asarray(scenario.obstacles.spheres.center[0], np.float64)
+    for j, (c, r, live) in enumerate(zip(centers, np.asarray(scenario.obstacles.spheres.radius),
+                                         np.asarray(scenario.obstacles.sphere_mask), strict=True)):
         obstacles += (f'{ind * 2}<body name="sphere{j}" mocap="true" pos="{_vec(c)}">\n'
                       f'{ind * 3}<geom type="sphere" size="{_num(r)}" '
                       f'rgba="0.9 0.3 0.2 {1.0 if live else 0.0}"/>\n{ind * 2}</body>\n')
-    b = scenario.boxes
-    for j, live in enumerate(np.asarray(scenario.box_mask)):
+    b = scenario.obstacles.boxes
+    for j, live in enumerate(np.asarray(scenario.obstacles.box_mask)):
         rot = np.asarray(b.rotation[j], np.float64)
         obstacles += (f'{ind * 2}<body name="box{j}" mocap="true" '
                       f'pos="{_vec(b.center[j])}" xyaxes="{_vec(rot[:, 0])} '
@@ -200,8 +200,8 @@ def get_state(data) -> np.ndarray:
 
 def move_obstacles(data, scenario: Scenario, k: int) -> None:
     """Put the mocap spheres where the scenario has them at sample k (the boxes stay)."""
-    S = scenario.sphere_radius.shape[0]
-    data.mocap_pos[:S] = np.asarray(scenario.sphere_centers[k], np.float64)
+    S = scenario.obstacles.sphere_count
+    data.mocap_pos[:S] = np.asarray(scenario.obstacles.spheres.center[k], np.float64)
 
 
 def compile_sample(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams,

@@ -23,7 +23,7 @@ from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "constraint_rows",
            "constraint_scale", "constraints", "cost", "COST_TERMS", "CostTerm", "DIFFERENTIATION",
            "every_step", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask", "moves",
-           "NMPCConfig", "obstacles_at", "padded", "pair_count", "predict", "Prediction",
+           "NMPCConfig", "padded", "pair_count", "predict", "Prediction",
            "prediction_cost", "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
            "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
            "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
@@ -219,15 +219,6 @@ def moves(config: NMPCConfig, U: jax.Array) -> jax.Array:
     return U[idx]
 
 
-def obstacles_at(obstacles: Obstacles, j) -> Obstacles:
-    """The obstacles at horizon step j from a set whose sphere centres are (Np, S, 3) and whose
-    radii are (S,), or (Np, S) when they change over the horizon (a prediction margin)."""
-    sph = obstacles.spheres
-    radius = sph.radius[j] if jnp.ndim(sph.radius) == 2 else sph.radius
-    return obstacles.replace_stacked(spheres=sph.replace_stacked(center=sph.center[j],
-                                                                radius=radius))
-
-
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:
     """Roll the model over the horizon and evaluate the distances of eq. (5).
 
@@ -241,7 +232,7 @@ def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) ->
     states = dynamics.rollout(params, x0, moves(config, U), config.T, config.substeps)
     tip = jax.vmap(forward_kinematics, (None, 0))(params, states[:, :4])
     e = tip - desired
-    pairs = jax.vmap(lambda q, j: link_distances(params, q, obstacles_at(obstacles, j)).reshape(
+    pairs = jax.vmap(lambda q, j: link_distances(params, q, obstacles.at(j)).reshape(
         -1))(states[:, :4], jnp.arange(config.Np))
     dp = jax.vmap(lambda e: smoothed_distance(config, e))(e)
     return Prediction(states=states, tip=tip, tip_error=e, dp=dp,

@@ -157,7 +157,7 @@ def _figures(name, scenario, trace, config, params, out: Path, animate, progress
                          f"{label}: NN prediction of the moving obstacle")
     if scenario.mode == "target":
         plotting.predictions(out / f"{name}_nn_target.png", trace, scenario,
-                             scenario.sphere_radius.shape[0],
+                             scenario.obstacles.sphere_count,
                              f"{label}: NN prediction of the target")
     plotting.joints(out / f"{name}_joints.png", trace, config, f"{label}: joints")
     plotting.manipulability(out / f"{name}_manipulability.png", trace,

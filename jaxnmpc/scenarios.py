@@ -80,9 +80,8 @@ class Scenario:
     Attributes:
       q0, qd0: (4,) initial joint angles [rad] and velocities [rad/s].
       desired: (L, 3) the path point, or the true target, at each sampling instant [m].
-      sphere_centers: (L, S, 3) moving sphere obstacles [m].
-      sphere_radius: (S,) [m]. sphere_mask: (S,) bool.
-      boxes: Box with (K, ...) fields, static obstacles. box_mask: (K,) bool.
+      obstacles: `geometry.Obstacles` over time: sphere centres (L, S, 3) and radii (S,) [m],
+        sphere_mask (S,), static boxes (K, ...) and box_mask (K,).
       T: sampling period [s] (static: the samples are made at it).
       steps: number of control steps.
       mode: "path" (desired known ahead) or "target" (desired is measured and predicted).
@@ -93,11 +92,7 @@ class Scenario:
     q0: jax.Array = leaf(shape=JOINTS)
     qd0: jax.Array = leaf(shape=JOINTS)
     desired: jax.Array = leaf()  # shapes that depend on steps: checked below
-    sphere_centers: jax.Array = leaf()
-    sphere_radius: jax.Array = leaf()
-    sphere_mask: jax.Array = leaf()
-    boxes: Box = leaf()
-    box_mask: jax.Array = leaf()
+    obstacles: Obstacles = leaf()
     T: float = static(positive=True)
     steps: int = static(minimum=1)
     mode: str = static("path", choices=MODES)
@@ -105,13 +100,14 @@ class Scenario:
 
     def __post_init__(self):
         L = self.steps + 1 + LOOKAHEAD
-        S = np.shape(self.sphere_radius)[0] if np.ndim(self.sphere_radius) else None
+        sph = self.obstacles.spheres
+        S = np.shape(sph.radius)[0] if np.ndim(sph.radius) else None
         check("Scenario.desired", self.desired, shape=(L, 3))
-        check("Scenario.sphere_centers", self.sphere_centers, shape=(L, S, 3))
+        check("Scenario.obstacles.spheres.center", sph.center, shape=(L, S, 3))
         if self.sphere_seen is not None and np.shape(self.sphere_seen) != (L, S):
             raise ValueError(f"Scenario.sphere_seen: expected shape {(L, S)}, got "
                              f"{np.shape(self.sphere_seen)}")
-        check("Scenario.sphere_radius", self.sphere_radius, positive=True)
+        check("Scenario.obstacles.spheres.radius", sph.radius, positive=True)
         d = concrete(self.desired)
         if d is not None:
             far = np.linalg.norm(d[: self.steps + 1], axis=1) > REACH
@@ -144,15 +140,8 @@ class Scenario:
         centers += [jnp.full((t.shape[0], 3), UNUSED_SPHERE_CENTRE)] * (S - len(spheres))
         centers = jnp.stack(centers, axis=1) if centers else jnp.zeros((t.shape[0], 0, 3))
         return cls(q0=jnp.asarray(q0, float), qd0=jnp.zeros(4) if qd0 is None else qd0,
-                   desired=jax.vmap(desired)(t), sphere_centers=centers,
-                   sphere_radius=obs.spheres.radius, sphere_mask=obs.sphere_mask,
-                   boxes=obs.boxes, box_mask=obs.box_mask, T=T, mode=mode,
+                   desired=jax.vmap(desired)(t), obstacles=obs.moved(centers), T=T, mode=mode,
                    steps=steps)
-
-    def obstacles(self, k) -> Obstacles:
-        """The true obstacles at sample k."""
-        return Obstacles(spheres=Sphere.stacked(self.sphere_centers[k], self.sphere_radius),
-                         sphere_mask=self.sphere_mask, boxes=self.boxes, box_mask=self.box_mask)
 
     @property
     def duration(self) -> float:
@@ -219,10 +208,11 @@ def moving_target(duration: float = 60.0, T: float = SAMPLING_PERIOD) -> Scenari
 def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
     """The same scene with the spheres moving `speed` times as fast: centres c(speed * t),
     linearly interpolated between samples and held at the last one beyond the arrays' end."""
-    t = sample_times(scenario.sphere_centers.shape[0], scenario.T, scenario.sphere_centers.dtype)
-    flat = scenario.sphere_centers.reshape(t.shape[0], -1)
+    centers = scenario.obstacles.spheres.center
+    t = sample_times(centers.shape[0], scenario.T, centers.dtype)
+    flat = centers.reshape(t.shape[0], -1)
     scaled = jax.vmap(lambda col: jnp.interp(speed * t, t, col), in_axes=1, out_axes=1)(flat)
-    return scenario.replace(sphere_centers=scaled.reshape(scenario.sphere_centers.shape))
+    return scenario.replace(obstacles=scenario.obstacles.moved(scaled.reshape(centers.shape)))
 
 
 def _start_and_path(rng, fk, t: np.ndarray):
@@ -258,9 +248,7 @@ def _scene(q0, path, centers, radius, cube, T, steps, seen=None) -> Scenario:
     obs = Obstacles.create([Sphere(centers[0], radius)], [cube])
     return Scenario(
         q0=jnp.asarray(q0), qd0=jnp.zeros(4), desired=jnp.asarray(path),
-        sphere_centers=jnp.asarray(centers[:, None, :]), sphere_radius=obs.spheres.radius,
-        sphere_mask=obs.sphere_mask, boxes=obs.boxes, box_mask=obs.box_mask,
-        T=T, mode="path", steps=steps,
+        obstacles=obs.moved(jnp.asarray(centers[:, None, :])), T=T, mode="path", steps=steps,
         sphere_seen=None if seen is None else jnp.asarray(seen[:, None]))
 
 
@@ -301,7 +289,7 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
         centers = np.asarray(eq9_family(t, p, phase)).T
         cube = _side_cube(rng, tip, tangent, ax_u)
         scene = _scene(q0, path, centers, rng.uniform(0.06, 0.12), cube, T, steps)
-        if float(clear(params, jnp.asarray(q0), scene.obstacles(0))) < START_CLEARANCE:
+        if float(clear(params, jnp.asarray(q0), scene.obstacles.at(0))) < START_CLEARANCE:
             continue  # the arm would start in contact
         scenes.append(scene)
         eq9.append(p)
@@ -417,7 +405,7 @@ def adversarial_scenes(seed: int, n: int, duration: float = 30.0,
             seen = _gaps(rng, t, seen)
         cube = _side_cube(rng, tip, tangent, ax_u)
         scene = _scene(q0, path, centers, rng.uniform(0.06, 0.12), cube, T, steps, seen)
-        if float(clear(params, jnp.asarray(q0), scene.obstacles(0))) < START_CLEARANCE:
+        if float(clear(params, jnp.asarray(q0), scene.obstacles.at(0))) < START_CLEARANCE:
             continue
         scenes.append(scene)
         families.append(family)
@@ -461,7 +449,5 @@ def random_problem(seed: int, tight: bool = False, params: ArmParams | None = No
     centre = PROBLEM_SPHERE_CENTRE + r.normal(size=3) * 0.1
     base = Obstacles.create([Sphere(PROBLEM_SPHERE_CENTRE, PROBLEM_SPHERE_RADIUS)],
                             [Box(PROBLEM_BOX_CENTRE, PROBLEM_BOX_HALF)])
-    obstacles = Obstacles.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)),
-                                       base.spheres.radius, base.sphere_mask, base.boxes,
-                                       base.box_mask)
+    obstacles = base.over_horizon(jnp.broadcast_to(jnp.asarray(centre), (5, 1, 3)))
     return x0, desired, obstacles

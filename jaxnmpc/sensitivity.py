@@ -96,10 +96,10 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
     if "q0" in theta:
         scenario = scenario.replace(q0=theta["q0"])
     if "obstacle" in theta:
-        t = sample_times(scenario.sphere_centers.shape[0], scenario.T,
-                         scenario.sphere_centers.dtype)
+        centers = scenario.obstacles.spheres.center
+        t = sample_times(centers.shape[0], scenario.T, centers.dtype)
         path = jax.vmap(lambda t: eq9_family(t, theta["obstacle"], obstacle_phase))(t)
-        scenario = scenario.replace(sphere_centers=scenario.sphere_centers.at[:, 0].set(path))
+        scenario = scenario.replace(obstacles=scenario.obstacles.moved(centers.at[:, 0].set(path)))
     trace = closed_loop.simulate(scenario, config, model, key, plant_params=plant, remat=remat,
                                  **simulate_kwargs)
     return objective(trace), Diagnostics(

@@ -238,7 +238,7 @@ def pair_derivatives(params: ArmParams, states, problem: Problem):
     def at(q, j):
         def gradient(q):
             return jax.jacfwd(lambda q: link_distances(
-                params, q, nmpc.obstacles_at(problem.obstacles, j)).reshape(-1))(q)
+                params, q, problem.obstacles.at(j)).reshape(-1))(q)
         return jax.jacfwd(lambda q: (gradient(q), gradient(q)), has_aux=True)(q)
 
     hess, grad = jax.vmap(at)(states[:, :4], jnp.arange(Np))

@@ -237,7 +237,7 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
         oracle_clear = np.min(np.asarray(truth.clearance), axis=1)
         for r, c in zip(rows, oracle_clear, strict=True):
             r.update(oracle_min_clearance_m=float(c), oracle_collides=bool(c <= 0))
-    misses, forecasts = metrics.margin_misses(traces, scenes.sphere_mask)
+    misses, forecasts = metrics.margin_misses(traces, scenes.obstacles.sphere_mask)
     clear = np.asarray(traces.clearance)
     collided = np.array([r["collision_steps"] > 0 for r in rows])
     rms = [r["rms_tracking_error_m"] for r in rows]

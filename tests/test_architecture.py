@@ -186,3 +186,53 @@ def test_no_file_takes_another_modules_private_or_unlisted_names():
                 elif folder != "tests" and name not in PUBLIC[module]:
                     wrong.append(f"{where}: not in its __all__")
     assert wrong == []
+
+
+# the fields of geometry.Obstacles' layout (and the names a restatement of it would take)
+OBSTACLE_LAYOUT = {"spheres", "sphere_mask", "boxes", "box_mask", "sphere_centers",
+                   "sphere_radius", "box_center", "box_half", "box_rotation"}
+# classes whose `spheres` is something else: predictor states, measured or true positions
+NOT_A_LAYOUT = {"ControllerState", "Measurements", "Foresight", "Trace"}
+
+
+def test_the_obstacle_layout_is_declared_once():
+    """docs/architecture.md's recipe for a new obstacle kind rests on it: only
+    `geometry.Obstacles` declares obstacle slots and masks; a scene, the controller's world
+    and the CasADi mirror's problem hold an Obstacles."""
+    owners = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and node.name not in NOT_A_LAYOUT:
+                fields = {s.target.id for s in node.body
+                          if isinstance(s, ast.AnnAssign) and isinstance(s.target, ast.Name)}
+                if fields & OBSTACLE_LAYOUT:
+                    owners.append(f"{name}.{node.name}")
+    assert owners == ["jaxnmpc.geometry.Obstacles"]
+
+
+def test_the_recipes_name_what_exists():
+    """Every `module.name` (and `module.Class.attribute`) that docs/architecture.md's
+    "Changing things" gives, with module a module of the package, exists."""
+    import importlib
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    recipes = text[text.index("## Changing things"):]
+    short = {n.rsplit(".", 1)[-1]: n for n in MODULES}
+    # a class named alone (`Obstacles.moved`): the module whose __all__ has it
+    owner = {c: m for m, names in PUBLIC.items() for c in names or () if c[:1].isupper()}
+    missing, seen = [], 0
+    for ref in set(re.findall(r"`([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+)`", recipes)):
+        head, *rest = ref.split(".")
+        if rest == ["py"] or (head not in short and head not in owner):  # a file, or not ours
+            continue
+        seen += 1
+        if head in short:
+            obj = importlib.import_module(short[head])
+        else:
+            obj, rest = importlib.import_module(owner[head]), [head, *rest]
+        for part in rest:
+            if not hasattr(obj, part):
+                missing.append(ref)
+                break
+            obj = getattr(obj, part)
+    assert seen >= 10 and missing == []

@@ -83,10 +83,10 @@ def test_segment_point_distance_equals_geometry():
 
 def problem(seed):
     x0, d, o = random_problem(seed)
-    radius = o.spheres.radius[0]  # (Np, S), the same at every step: CasADi's model takes (S,)
-    return casadi_reference.Problem(*(np.asarray(v) for v in (x0, d, o.spheres.center, radius,
-                                                 o.boxes.center, o.boxes.half_extents,
-                                                 o.boxes.rotation))), (x0, d, o)
+    # radii (Np, S), the same at every step: CasADi's model takes (S,)
+    live = o.moved(o.spheres.center, o.spheres.radius[0])
+    return casadi_reference.Problem(np.asarray(x0), np.asarray(d), jax.tree.map(np.asarray, live)
+                                    ), (x0, d, o)
 
 
 CONFIGS = {"paper": nmpc.NMPCConfig.paper(),
@@ -149,7 +149,7 @@ def test_casadi_model_leaves_out_a_masked_slot():
         x0, d, o = random_problem(seed)
         o = o.replace(box_mask=jnp.zeros_like(o.box_mask))
         pr = casadi_problem(Problems(*jax.tree.map(lambda x: x[None], (x0, d, o))), 0)
-        assert pr.box_center.shape == (0, 3)
+        assert pr.obstacles.boxes.center.shape == (0, 3) and pr.obstacles.box_count == 0
         U = r.uniform(np.asarray(config.v_min), np.asarray(config.v_max), (config.Nc, 4))
         pred = nmpc.predict(config, P, jnp.asarray(U), x0, d, o)
         want = np.asarray(nmpc.constraints(config, pred))  # (Np, 8 + 3 (1 + 1))

@@ -37,7 +37,8 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
     """(~45 s under load: the first call of `helpers.simulate`, whose float64 closed loop this
     file's other tests and test_sweep.py's, run in this file's worker, reuse.)"""
     with_sphere = line_scene()
-    without = with_sphere.replace(sphere_mask=jnp.zeros(1, bool))
+    without = with_sphere.replace(
+        obstacles=with_sphere.obstacles.replace_stacked(sphere_mask=jnp.zeros(1, bool)))
     key = jax.random.PRNGKey(0)
     a, b = sim(with_sphere, LOOP_CONFIG, key, CLEAN), sim(without, LOOP_CONFIG, key, CLEAN)
     for tr in (a, b):
@@ -46,8 +47,8 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
         assert not bool(jnp.any(tr.fallback))
     # without the sphere the tip follows the line, straight through where the sphere would be
     assert float(jnp.max(b.tracking_error[2:])) < 0.01
-    through = jnp.min(jnp.linalg.norm(b.tip - jnp.asarray(with_sphere.sphere_centers[0, :]),
-                                      axis=1))
+    centre = with_sphere.obstacles.spheres.center[0, :]
+    through = jnp.min(jnp.linalg.norm(b.tip - jnp.asarray(centre), axis=1))
     assert float(through) < 0.05
     # with it the arm keeps clear, leaving the line by more than the sphere's radius
     assert float(jnp.min(a.clearance)) > 0.0

@@ -54,19 +54,20 @@ def test_controller_grows_each_sphere_by_its_conformal_bound():
     scene = scenarios.rectangle(duration=2.0)
     state = controller.init(config, ArmParams.paper(), spheres=2, boxes=1,
                             key=jax.random.PRNGKey(0))
-    z = jnp.stack([scene.sphere_centers[0, 0], scene.sphere_centers[0, 0] + 0.4])
+    first = scene.obstacles.spheres.center[0, 0]
+    z = jnp.stack([first, first + 0.4])
     state = controller.perceive(state, controller.Measurements(z), tracked=False)
     q = jnp.array([[0.001, 0.002, 0.01, 0.03, 0.2], [0.0, 0.1, 0.0, 0.0, 0.004]])
     state = state._replace(spheres=state.spheres._replace(quantile=q, error=2 * q + 0.01))
-    world = controller.World.from_scenario(scene)._replace(
-        sphere_radius=jnp.array([0.1, 0.05]), sphere_mask=jnp.ones(2, bool))
+    world = controller.World(scene.obstacles.moved(jnp.zeros((2, 3)), jnp.array([0.1, 0.05]))
+                             .replace_stacked(sphere_mask=jnp.ones(2, bool)))
     x = jnp.concatenate([scene.q0, scene.qd0])
     cap = 0.05
     on = config.replace(prediction_margin=1.0, margin_rule="conformal", margin_cap=cap)
     _, _, grown = controller.horizon_obstacles(state._replace(config=on), x, world,
                                                jnp.zeros((config.Np, 3)))
     np.testing.assert_allclose(grown.spheres.radius,
-                               world.sphere_radius[None, :] + np.minimum(q, cap).T, rtol=1e-12)
+                               jnp.array([[0.1, 0.05]]) + np.minimum(q, cap).T, rtol=1e-12)
     with pytest.raises(ValueError, match="margin_rule"):
         config.replace(margin_rule="quantile")
 
@@ -107,7 +108,7 @@ def test_adversarial_scenes_are_seeded_and_of_each_family(adversarial):
     again, _ = scenarios.adversarial_scenes(5, 8, 20.0)
     for a, b in zip(jax.tree.leaves(scenes), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)
-    c = np.asarray(scenes.sphere_centers)[:, :, 0]  # (8, L, 3)
+    c = np.asarray(scenes.obstacles.spheres.center)[:, :, 0]  # (8, L, 3)
     velocity = np.diff(c, axis=1) / scenes.T
     speed = np.linalg.norm(velocity, axis=-1)
     assert np.all(speed < 0.15)  # [m/s] fast for this scene, not beyond the arm
@@ -136,7 +137,7 @@ def test_an_unseen_sphere_is_a_missing_measurement(adversarial):
     key = jax.random.PRNGKey(0)
     assert np.all(np.isnan(closed_loop.measure(key, scene, k_gap, m).spheres))
     np.testing.assert_array_equal(closed_loop.measure(key, scene, k_seen, m).spheres,
-                                  scene.sphere_centers[k_seen])
+                                  scene.obstacles.spheres.center[k_seen])
     padded = closed_loop.pad(scene, scene.steps + 3).scenario
     assert padded.sphere_seen.shape == (scene.sphere_seen.shape[0] + 3, 1)
     with pytest.raises(ValueError, match="sphere_seen"):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jaxnmpc import controller, nmpc, predictor, scenarios
+from jaxnmpc.geometry import Obstacles, Sphere
 from jaxnmpc.kinematics import forward_kinematics
 from jaxnmpc.params import ArmParams
 
@@ -32,7 +33,7 @@ def test_init_shapes():
     with pytest.raises(ValueError, match="boxes"):
         controller.init(CONFIG, P, spheres=1, boxes=-1, key=jax.random.PRNGKey(0))
     # a state built for no box, stepped in a world of one: the solve's rows would not match
-    with pytest.raises(ValueError, match="World.box_mask"):
+    with pytest.raises(ValueError, match=r"World\.obstacles\.box_mask"):
         controller.step(fresh(boxes=0), X, controller.Measurements(spheres=jnp.zeros((1, 3))),
                         WORLD, desired=jnp.zeros((CONFIG.Np, 3)))
 
@@ -48,8 +49,9 @@ def test_bad_inputs_name_the_field():
         controller.step(s, X, good, WORLD, desired=jnp.zeros((CONFIG.Np + 1, 3)))
     with pytest.raises(ValueError, match="x: expected shape"):
         controller.step(s, X[:4], good, WORLD)
-    with pytest.raises(ValueError, match="World.sphere_radius"):
-        controller.step(s, X, good, WORLD._replace(sphere_radius=jnp.ones(2)))
+    with pytest.raises(ValueError, match=r"World\.obstacles\.spheres\.radius"):
+        controller.step(s, X, good, controller.World(WORLD.obstacles.moved(
+            WORLD.obstacles.spheres.center, jnp.ones(2))))
     path = jnp.zeros((CONFIG.Np, 3))
     with pytest.raises(ValueError, match="desired: required with track"):
         controller.step(s, X, good, WORLD, track=jnp.array(True))
@@ -71,7 +73,7 @@ def test_never_seen_sphere_is_left_out_and_never_seen_target_holds_the_tip():
     assert bool(jnp.all(jnp.isfinite(paths))) and bool(jnp.all(jnp.isfinite(target_path)))
 
     # once seen (one sample: the constant-velocity predictor holds it still), it is in
-    c, t = SCENE.sphere_centers[0], SCENE.desired[0]
+    c, t = SCENE.obstacles.spheres.center[0], SCENE.desired[0]
     s = controller.perceive(s, controller.Measurements(c, t), tracked=True)
     paths, target_path, obs = controller.horizon_obstacles(s, X, WORLD, None)
     assert bool(obs.sphere_mask[0])
@@ -87,7 +89,7 @@ def test_never_seen_sphere_is_left_out_and_never_seen_target_holds_the_tip():
 
 def test_path_mode_tracks_the_given_path_and_leaves_the_target_predictor_alone():
     s = fresh()
-    z = controller.Measurements(SCENE.sphere_centers[0], SCENE.desired[0])
+    z = controller.Measurements(SCENE.obstacles.spheres.center[0], SCENE.desired[0])
     s2 = controller.perceive(s, z, tracked=False)
     desired = SCENE.desired[1: 1 + CONFIG.Np]
     _, target_path, _ = controller.horizon_obstacles(s2, X, WORLD, desired)
@@ -102,22 +104,24 @@ def test_prediction_margin_grows_each_sphere_by_its_capped_error():
     clearance of the solve drops by exactly that (one sphere, no box: the soft-min shifts)."""
     s = fresh(2)
     assert s.spheres.error.shape == (2, CONFIG.Np)  # init raised error_horizon to N_p
-    c = jnp.stack([SCENE.sphere_centers[0, 0], SCENE.sphere_centers[0, 0] + 0.4])
+    first = SCENE.obstacles.spheres.center[0, 0]
+    c = jnp.stack([first, first + 0.4])
     s = controller.perceive(s, controller.Measurements(c, SCENE.desired[0]), tracked=False)
     e = jnp.array([[0.001, 0.002, 0.01, 0.03, 0.2], [0.0, 0.1, 0.0, 0.0, 0.004]])
     s = s._replace(spheres=s.spheres._replace(error=e))
-    world = WORLD._replace(sphere_radius=jnp.array([0.1, 0.05]), sphere_mask=jnp.ones(2, bool),
-                           box_mask=jnp.zeros_like(WORLD.box_mask))
+    # two spheres, and the state's one box slot left empty
+    world = controller.World(Obstacles.create([Sphere(np.zeros(3), 0.1),
+                                               Sphere(np.zeros(3), 0.05)], max_boxes=1))
     desired = jnp.zeros((CONFIG.Np, 3))
     cap = 0.05
     on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
                                           margin_cap=jnp.asarray(cap)))
     _, _, plain = controller.horizon_obstacles(s, X, world, desired)
     _, _, grown = controller.horizon_obstacles(on, X, world, desired)
-    np.testing.assert_array_equal(plain.spheres.radius, jnp.broadcast_to(world.sphere_radius,
-                                                                         (CONFIG.Np, 2)))
+    radius = world.obstacles.spheres.radius
+    np.testing.assert_array_equal(plain.spheres.radius, jnp.broadcast_to(radius, (CONFIG.Np, 2)))
     np.testing.assert_allclose(grown.spheres.radius,
-                               world.sphere_radius[None, :] + np.minimum(e, cap).T, rtol=1e-15)
+                               radius[None, :] + np.minimum(e, cap).T, rtol=1e-15)
     one = lambda o: o.replace(sphere_mask=jnp.array([True, False]))  # noqa: E731
     U = jnp.full((CONFIG.Nc, 4), 3.0)
     do = [nmpc.predict(CONFIG, P, U, X, desired, one(o)).do for o in (plain, grown)]

@@ -90,8 +90,9 @@ def test_scene_obstacles_are_mocap_bodies():
     model, data = mujoco_plant.load(P, scene)
     assert model.nmocap == 2  # one sphere, one box
     mujoco_plant.move_obstacles(data, scene, 3)
-    np.testing.assert_allclose(data.mocap_pos[0], scene.sphere_centers[3, 0], rtol=0, atol=0)
-    np.testing.assert_allclose(data.mocap_pos[1], scene.boxes.center[0], rtol=0, atol=1e-15)
+    obstacles = scene.obstacles
+    np.testing.assert_allclose(data.mocap_pos[0], obstacles.spheres.center[3, 0], rtol=0, atol=0)
+    np.testing.assert_allclose(data.mocap_pos[1], obstacles.boxes.center[0], rtol=0, atol=1e-15)
 
 
 def test_timestep_must_divide_the_period():

@@ -23,10 +23,11 @@ OFFSETS = (0.0, 0.03, 0.15, -0.15)  # the sphere on the line first, then above o
 def sinking_scene():
     """The line with the sphere sinking onto it from 25 cm above (a motion to predict)."""
     scene = line_scene(0.25)
-    t = scenarios.sample_times(scene.sphere_centers.shape[0], scene.T,
-                               scene.sphere_centers.dtype)
+    t = scenarios.sample_times(scene.obstacles.spheres.center.shape[0], scene.T,
+                               scene.obstacles.spheres.center.dtype)
     drop = jnp.asarray(t)[:, None] * jnp.array([[0.0, 0.0, -0.02]])
-    return scene.replace(sphere_centers=scene.sphere_centers + drop[:, None, :])
+    return scene.replace(obstacles=scene.obstacles.moved(scene.obstacles.spheres.center
+                                                         + drop[:, None, :]))
 
 
 SCENES = stack([line_scene(offset) for offset in OFFSETS] + [sinking_scene()])
@@ -70,7 +71,7 @@ def check_runs(ladder):
         assert not np.any(trace.fallback), name
         # what the solve saw: the predictions, or on an oracle rung the true future centres
         k = np.arange(SCENES.steps)[:, None] + 1 + np.arange(cfg.Np)[None, :]  # (K, Np)
-        truth = np.asarray(SCENES.sphere_centers)[:, k]  # (5, K, Np, S, 3)
+        truth = np.asarray(SCENES.obstacles.spheres.center)[:, k]  # (5, K, Np, S, 3)
         seen = np.swapaxes(np.asarray(trace.predicted_spheres), 2, 3)  # (5, K, Np, S, 3)
         err = np.max(np.abs(seen - truth))
         if name == "controller":  # the predictor learns the sinking sphere's motion online

@@ -33,10 +33,11 @@ def test_rectangle_path_is_a_closed_rectangle_at_constant_speed():
 def test_obstacles_stay_clear_of_the_column(make):
     """Link 1 does not count in D_o (docs/geometry.md): the scenes keep obstacles 10 cm away."""
     s = make()
-    centres = np.asarray(s.sphere_centers)[:, 0]
+    centres = np.asarray(s.obstacles.spheres.center)[:, 0]
     radial = np.linalg.norm(centres[:, :2], axis=1)
-    assert np.min(radial - float(s.sphere_radius[0])) - 0.05 >= 0.1
-    box_c, box_h = np.asarray(s.boxes.center[0]), np.asarray(s.boxes.half_extents[0])
+    assert np.min(radial - float(s.obstacles.spheres.radius[0])) - 0.05 >= 0.1
+    box = s.obstacles.boxes
+    box_c, box_h = np.asarray(box.center[0]), np.asarray(box.half_extents[0])
     assert np.linalg.norm(box_c[:2]) - np.linalg.norm(box_h[:2]) - 0.05 >= 0.1
 
 
@@ -44,7 +45,7 @@ def test_shapes_and_static_fields():
     s = scenarios.rectangle(duration=10.0)
     assert s.steps == 20 and s.mode == "path"
     assert s.desired.shape == (21 + scenarios.LOOKAHEAD, 3)
-    assert s.sphere_centers.shape == (21 + scenarios.LOOKAHEAD, 1, 3)
+    assert s.obstacles.spheres.center.shape == (21 + scenarios.LOOKAHEAD, 1, 3)
     # the period is static: kept by a change of dtype, and no leaf of a batch of scenes
     assert jax.tree.map(lambda x: x.astype(jnp.float32), s).T == s.T == 0.5
     with pytest.raises(ValueError, match=r"Scenario\.T: .*cannot be traced"):

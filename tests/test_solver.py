@@ -255,8 +255,7 @@ def test_a_padded_problem_solves_as_its_own(single_solve):
     for seed in range(3):
         x0, d, o = instance(seed)
         hold = lambda a: jnp.concatenate([a, a[-1:]])  # noqa: E731
-        o6 = geometry.Obstacles.over_horizon(hold(o.spheres.center), hold(o.spheres.radius),
-                                             o.sphere_mask, o.boxes, o.box_mask)
+        o6 = o.over_horizon(hold(o.spheres.center), hold(o.spheres.radius))
         own, pad = single_solve(config, P, x0, d, o), single_solve(padded, P, x0, hold(d), o6)
         for _ in range(2):  # cold, then warm from each one's own result
             np.testing.assert_allclose(pad.U[:2], own.U, rtol=0, atol=1e-9)
@@ -310,7 +309,7 @@ def test_the_clearance_bound_holds_on_every_pair(batched_solve):
     for i, (x0, d, o) in enumerate(problems):
         if bool(res.converged[i]):
             states = _predict(config, P, res.U[i], x0, d, o).states
-            exact = min(float(geometry.clearance(P, q, nmpc.obstacles_at(o, j)))
+            exact = min(float(geometry.clearance(P, q, o.at(j)))
                         for j, q in enumerate(states[:, :4]))
             assert exact >= float(config.d_safe - config.tol * config.do_max), (i, exact)
 

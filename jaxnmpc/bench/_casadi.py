@@ -14,8 +14,8 @@ def _model(config, problems, sym):
     from jaxnmpc.params import ArmParams
 
     first = casadi_problem(problems, 0)
-    return casadi_reference.model(config, ArmParams.paper(), first.radius.shape[0],
-                                  first.box_center.shape[0], sym=sym)
+    return casadi_reference.model(config, ArmParams.paper(), first.obstacles.sphere_count,
+                                  first.obstacles.box_count, sym=sym)
 
 
 def compiled_path(key, config, plugin, options, problems, cache_dir):

@@ -91,12 +91,13 @@ def export_problems(sets: dict[str, Problems]) -> dict:
     arrays = {}
     for name, problems in sets.items():
         rows = [casadi_problem(problems, i) for i in range(len(problems))]
-        if any(r.spheres.shape[1] != 1 for r in rows):
+        spheres = [r.obstacles.spheres for r in rows]
+        if any(sph.radius.shape[0] != 1 for sph in spheres):
             raise ValueError(f"{name}: the acados OCP takes exactly one live sphere per problem")
         arrays |= {f"{name}/x0": np.stack([r.x0 for r in rows]),
                    f"{name}/desired": np.stack([r.desired for r in rows]),
-                   f"{name}/spheres": np.stack([r.spheres[:, 0] for r in rows]),
-                   f"{name}/radius": np.array([r.radius[0] for r in rows])}
+                   f"{name}/spheres": np.stack([sph.center[:, 0] for sph in spheres]),
+                   f"{name}/radius": np.array([sph.radius[0] for sph in spheres])}
     return arrays
 
 

@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from jaxnmpc import dynamics
+from jaxnmpc.geometry import Obstacles
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import ArmParams
 
@@ -176,20 +177,21 @@ def segment_box_distance(a, b, center, half, rot):
 # --- the problem ---------------------------------------------------------------------------------
 
 class Problem(NamedTuple):
-    """One NMPC instance in NumPy float64."""
+    """One NMPC instance in NumPy float64: `solver.Problem`'s fields, with only the live
+    obstacle slots (the model is built for S spheres and K boxes, all of them live)."""
 
     x0: np.ndarray  # (8,)
     desired: np.ndarray  # (Np, 3)
-    spheres: np.ndarray  # (Np, S, 3) predicted centres
-    radius: np.ndarray  # (S,)
-    box_center: np.ndarray  # (K, 3)
-    box_half: np.ndarray  # (K, 3)
-    box_rotation: np.ndarray  # (K, 3, 3)
+    obstacles: Obstacles  # sphere centres (Np, S, 3) predicted, radii (S,); boxes (K, ...)
 
 
 def parameters(problem: Problem) -> np.ndarray:
-    """The problem's numbers in the order of `Model.p`."""
-    return np.concatenate([np.ravel(x) for x in problem])
+    """The problem's numbers in the order of `Model.p`: x0, desired, sphere centres, radii, box
+    centres, half extents, rotations (row-major)."""
+    o = problem.obstacles
+    return np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in (
+        problem.x0, problem.desired, o.spheres.center, o.spheres.radius, o.boxes.center,
+        o.boxes.half_extents, o.boxes.rotation)])
 
 
 class Model(NamedTuple):

@@ -61,16 +61,16 @@ def casadi_problem(problems: Problems, i):
     from jaxnmpc.bench.casadi_reference import Problem
 
     x0, desired, o = f64(problems.at(i))
-    s, k = o.sphere_mask, o.box_mask
+    s, k = np.asarray(o.sphere_mask), np.asarray(o.box_mask)
     radius = np.asarray(o.spheres.radius)
     if radius.ndim == 2:  # a radius per horizon step; the CasADi model holds one per sphere
         if not np.all(radius == radius[:1]):
             raise ValueError("obstacles.spheres.radius: varies over the horizon (a prediction "
                              "margin), which the CasADi model does not take")
         radius = radius[0]
-    return Problem(x0=x0, desired=desired, spheres=o.spheres.center[:, s],
-                   radius=radius[s], box_center=o.boxes.center[k],
-                   box_half=o.boxes.half_extents[k], box_rotation=o.boxes.rotation[k])
+    live = o.moved(np.asarray(o.spheres.center)[:, s], radius[s]).replace_stacked(
+        sphere_mask=s[s], boxes=jax.tree.map(lambda x: np.asarray(x)[k], o.boxes), box_mask=k[k])
+    return Problem(x0=x0, desired=desired, obstacles=live)
 
 
 def referee(config: nmpc.NMPCConfig):

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 from jaxnmpc import compiler, predictor, scenarios, solver
 from jaxnmpc.bench.problems import f32
 from jaxnmpc.bench.timing import executable, timed
-from jaxnmpc.geometry import Obstacles
 from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD, ArmParams
 
@@ -98,6 +97,5 @@ def _rectangle_start(Np: int):
     """The rectangle's start: its first state, the path ahead, the sphere of eq. (9) ahead."""
     scene = f32(scenarios.rectangle(duration=(Np + 1) * SAMPLING_PERIOD))
     x0 = jnp.concatenate([scene.q0, scene.qd0])
-    obstacles = Obstacles.over_horizon(scene.sphere_centers[1:Np + 1], scene.sphere_radius,
-                                       scene.sphere_mask, scene.boxes, scene.box_mask)
+    obstacles = scene.obstacles.over_horizon(scene.obstacles.spheres.center[1:Np + 1])
     return x0, scene.desired[1:Np + 1], obstacles

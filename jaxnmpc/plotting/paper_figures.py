@@ -46,12 +46,12 @@ def _arm(ax, params, q, **kw):
 
 
 def _boxes(scenario):
-    mask = _np(scenario.box_mask)
+    mask = _np(scenario.obstacles.box_mask)
     out = []
     for i in np.flatnonzero(mask):
-        out.append(type(scenario.boxes).stacked(_np(scenario.boxes.center)[i],
-                                                _np(scenario.boxes.half_extents)[i],
-                                                _np(scenario.boxes.rotation)[i]))
+        out.append(type(scenario.obstacles.boxes).stacked(_np(scenario.obstacles.boxes.center)[i],
+                                                _np(scenario.obstacles.boxes.half_extents)[i],
+                                                _np(scenario.obstacles.boxes.rotation)[i]))
     return out
 
 
@@ -71,11 +71,11 @@ def scene(path, scenario, trace, params, title):
     des = _np(scenario.desired)[:K]
     ax.plot(*des.T, "k--", label="desired" if scenario.mode == "path" else "target")
     ax.plot(*_np(trace.tip).T, "b-", label="end-effector")
-    live = np.flatnonzero(_np(scenario.sphere_mask))
+    live = np.flatnonzero(_np(scenario.obstacles.sphere_mask))
     for i in live:
         ax.plot(*_np(trace.spheres)[:, i].T, "r:", label="sphere centre")
-        _sphere_wire(ax, _np(trace.spheres)[K // 2, i], float(_np(scenario.sphere_radius)[i]),
-                     color="r", alpha=0.5)
+        _sphere_wire(ax, _np(trace.spheres)[K // 2, i],
+                     float(_np(scenario.obstacles.spheres.radius)[i]), color="r", alpha=0.5)
     for box in _boxes(scenario):
         for e in _cube_edges(box):
             ax.plot(*e.T, "g-", linewidth=1)
@@ -129,9 +129,9 @@ def predictions(path, trace, scenario, obj, title, steps=(4, 40)):
     """Fig. 8: the predictor's horizon at two instants against the truth, and the max error."""
     t = _np(trace.t)
     T = scenario.T  # not t[1] - t[0]: a one-step run has a single instant
-    S = _np(scenario.sphere_radius).shape[0]
+    S = _np(scenario.obstacles.spheres.radius).shape[0]
     pred_paths = _np(trace.predicted_spheres)[:, obj] if obj < S else _np(trace.predicted_target)
-    truth = _np(scenario.sphere_centers)[:, obj] if obj < S else _np(scenario.desired)
+    truth = _np(scenario.obstacles.spheres.center)[:, obj] if obj < S else _np(scenario.desired)
     Np = pred_paths.shape[1]
     K = pred_paths.shape[0]
     steps = tuple(min(k, K - 1) for k in steps)  # a short run shows its last instant
@@ -241,7 +241,7 @@ def animate(path: Path, scenario, trace, params, title, every: int = 2, fps: int
             ax.plot(*e.T, "g-", linewidth=1)
     tip_line, = ax.plot([], [], [], "b-", linewidth=1)
     arm_line, = ax.plot([], [], [], "-o", color="0.2", linewidth=3, markersize=3)
-    live = np.flatnonzero(_np(scenario.sphere_mask))
+    live = np.flatnonzero(_np(scenario.obstacles.sphere_mask))
     sph = [ax.plot([], [], [], "ro", markersize=12, alpha=0.6)[0] for _ in live]
     prd = [ax.plot([], [], [], "r.", markersize=3)[0] for _ in live]
     ax.set_xlim(-0.2, 1.0)
@@ -283,8 +283,8 @@ def tip_paths(path, scenario, tips: dict, title):
     K = max(np.shape(t)[0] for t in tips.values())
     ax.plot(*_np(scenario.desired)[:K].T, "k--",
             label="desired" if scenario.mode == "path" else "target")
-    for i in np.flatnonzero(_np(scenario.sphere_mask)):
-        ax.plot(*_np(scenario.sphere_centers)[:K, i].T, "r:", linewidth=1,
+    for i in np.flatnonzero(_np(scenario.obstacles.sphere_mask)):
+        ax.plot(*_np(scenario.obstacles.spheres.center)[:K, i].T, "r:", linewidth=1,
                 label="sphere centre" if i == 0 else None)
     for name, tip in tips.items():
         ax.plot(*_np(tip).T, "-", linewidth=1.2, label=name)
