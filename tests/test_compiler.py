@@ -66,7 +66,7 @@ def test_the_options_change_the_machine_code_not_the_arithmetic():
     params = ArmParams.paper()
     x0 = jnp.asarray([0.1, 0.4, -1.2, 0.3, 0.0, 0.0, 0.0, 0.0])
     V = jnp.asarray(np.random.default_rng(0).uniform(-24, 24, (20, 4)))
-    obstacles = scenarios.rectangle().obstacles(0)
+    obstacles = scenarios.rectangle().obstacles.at(0)
 
     def run(x0, V):
         xs = dynamics.rollout(params, x0, V, 0.5, 4)

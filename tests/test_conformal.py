@@ -122,7 +122,8 @@ def test_adversarial_scenes_are_seeded_and_of_each_family(adversarial):
     params = ArmParams.paper()
     for i in range(len(families)):
         scene = jax.tree.map(lambda x, i=i: x[i], scenes)
-        assert float(clearance(params, scene.q0, scene.obstacles(0))) >= scenarios.START_CLEARANCE
+        start = float(clearance(params, scene.q0, scene.obstacles.at(0)))
+        assert start >= scenarios.START_CLEARANCE
     with pytest.raises(ValueError, match="motions"):
         scenarios.motion_scenes("smooth", 0, 1)
 

@@ -35,7 +35,7 @@ def _stages(scene: scenarios.Scenario, params: ArmParams):
         _, path, obstacles = controller.horizon_obstacles(ctl, x, world, desired)
         q = x[:4]
         dp = jnp.linalg.norm(forward_kinematics(params, q) - scene.desired[k])
-        return ctl, key, path, obstacles, dp, clearance(params, q, scene.obstacles(k))
+        return ctl, key, path, obstacles, dp, clearance(params, q, scene.obstacles.at(k))
 
     @compiler.jit
     def move(x, V):
