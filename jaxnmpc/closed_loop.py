@@ -7,13 +7,14 @@ controller's model and possibly with other parameters (`plant_params`), as a rea
 differ -> record. `sample` is all of it but the plant's motion, so another plant (MuJoCo:
 `mujoco_plant`) reuses it and gets the same Trace.
 
-`simulate` compiles one program per scene mode and step count. `pad` and `simulate_padded` run
-scenes of either mode and of up to a given number of steps in one compiled program (the mode a
-traced flag, the padded tail skipped): `jaxnmpc paper` compiles its two scenes once.
+`simulate` compiles one program per scene mode and step count; a scene padded by `pad` runs
+in the program that scenes of either mode and of up to a given number of steps share (the mode
+a traced flag, the padded tail skipped): `jaxnmpc paper` compiles its two scenes once.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -28,7 +29,7 @@ from jaxnmpc.scenarios import Scenario
 
 __all__ = ["desired_horizon", "foresight", "initial_state", "LoopState", "measure",
            "MeasurementNoise", "pad", "Padded", "PLANT_SUBSTEPS", "record", "REMAT_POLICY",
-           "sample", "simulate", "simulate_padded", "Trace"]
+           "sample", "simulate", "Trace"]
 
 PLANT_SUBSTEPS = 4  # docs/model.md: 4e-7 m tip error over 20 s
 # what a checkpointed step keeps for its backward pass: the implicit solves' iterates (a few
@@ -131,7 +132,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
            info: controller.StepInfo, tracked: jax.Array | None = None) -> Trace:
     """One row of the Trace at sample k: the plant state x (8,) before the move, the controller's
     state after its step, and the predictions one_step (S + 1, 3) made at sample k - 1.
-    tracked: the mode as a traced () bool (`simulate_padded`); None: the scenario's mode."""
+    tracked: the mode as a traced () bool (a padded scene's); None: the scenario's mode."""
     Np = info.target_path.shape[0]
     tracked = scenario.mode == "target" if tracked is None else tracked
     q = x[:4]
@@ -145,8 +146,7 @@ def record(scenario: Scenario, params: ArmParams, plant: ArmParams, k, x: jax.Ar
     paths = jnp.concatenate([info.sphere_paths, info.target_path[None]])
     # safe norms: a random scene's path starts at the tip, so the first error is exactly 0
     err = safe_norm(paths - truth_paths)  # (S + 1, Np)
-    if nmpc.padded(state.config):  # a padded problem's horizon is its first N_p steps
-        err = jnp.where(nmpc.step_mask(state.config)[None], err, 0.0)
+    err = jnp.where(nmpc.step_mask(state.config)[None], err, 0.0)  # the horizon: N_p steps
     h_err = jnp.max(err, axis=-1)
     live = jnp.concatenate([obstacles.sphere_mask & (spheres.samples > 0),
                             jnp.reshape(tracked, (1,)) & (target.samples > 0)])
@@ -182,7 +182,7 @@ def sample(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Measur
            tracked: jax.Array | None = None, oracle: bool = False):
     """Everything of sample k but the plant's motion: measure -> controller.step -> record.
 
-    tracked: the mode as a traced () bool, True for a target (`simulate_padded`); None: the
+    tracked: the mode as a traced () bool, True for a target (a padded scene's); None: the
     scenario's static mode.
     oracle: the controller is given the objects' true future positions (`foresight`) instead
       of predicting them (static).
@@ -224,48 +224,11 @@ def initial_state(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams
         key=k_loop)
 
 
-def simulate(scenario: Scenario, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
-             plant_params: ArmParams | None = None,
-             predictor_config: predictor.PredictorConfig | None = None,
-             measurement: MeasurementNoise | None = None,
-             plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False,
-             oracle: bool = False) -> Trace:
-    """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
-
-    Each sample: measure (noise, faults) -> `controller.step` -> `dynamics.discrete_step` of the
-    plant -> record, in one `lax.scan`.
-
-    Args:
-      scenario: the scene.
-      config: the controller.
-      params: the controller's model.
-      key: PRNG key (predictor initialisation, measurement noise and faults).
-      plant_params: the simulated plant's parameters (default: the model's).
-      predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
-      measurement: noise and faults of the obstacle and target measurements (default: exact).
-      plant_substeps: RK4 substeps of the plant per sampling period (static).
-      remat: recompute each step in the backward pass (`jax.checkpoint`) instead of storing its
-        intermediates, so reverse-mode memory grows with the steps by the loop state and the
-        implicit solves' iterates only (`REMAT_POLICY`).
-      oracle: the controller sees the objects' true future positions, not its predictions
-        (static; `jaxnmpc.oracle`).
-    """
-    plant = params if plant_params is None else plant_params
-    meas = MeasurementNoise() if measurement is None else measurement
-
-    def step(state: LoopState, k):
-        return _advance(scenario, params, plant, meas, None, state, k, plant_substeps, oracle)
-
-    init = initial_state(scenario, config, params, key, predictor_config)
-    return jax.lax.scan(jax.checkpoint(step, policy=REMAT_POLICY) if remat else step, init,
-                        jnp.arange(scenario.steps))[1]
-
-
 # --- one program for scenes of either mode and any number of steps up to a length -----------------
 
 class Padded(NamedTuple):
     """A scene in a shape that it shares with scenes of the other mode and of fewer steps, so
-    that one compiled `simulate_padded` runs them all. Built by `pad`.
+    that one compiled `simulate` runs them all. Built by `pad`.
 
     scenario: the scene's arrays held at their last sample out to the shared length
       (`scenario.steps`); its static mode is "path" for every padded scene, so that both modes
@@ -311,42 +274,65 @@ def _advance(scenario: Scenario, params: ArmParams, plant: ArmParams, meas: Meas
     return LoopState(x_next, ctl, key), rec
 
 
-# jitted so that `jax.eval_shape` of it and the padded loop's call share one trace
+# jitted so that `jax.eval_shape` of it and a padded loop's call share one trace
 _advance_jit = jax.jit(_advance, static_argnames=("plant_substeps", "oracle"))
 
 
-def simulate_padded(padded: Padded, config: nmpc.NMPCConfig, params: ArmParams, key: jax.Array,
-                    plant_params: ArmParams | None = None,
-                    predictor_config: predictor.PredictorConfig | None = None,
-                    measurement: MeasurementNoise | None = None,
-                    plant_substeps: int = PLANT_SUBSTEPS, oracle: bool = False) -> Trace:
-    """`simulate` of the scene that `padded` holds, in a program that scenes of either mode and
-    of up to `padded.scenario.steps` steps share; jit- and vmap-able.
+def simulate(scenario: Scenario | Padded, config: nmpc.NMPCConfig, params: ArmParams,
+             key: jax.Array, plant_params: ArmParams | None = None,
+             predictor_config: predictor.PredictorConfig | None = None,
+             measurement: MeasurementNoise | None = None,
+             plant_substeps: int = PLANT_SUBSTEPS, remat: bool = False,
+             oracle: bool = False) -> Trace:
+    """Run the closed loop over the scenario; jit- and vmap-able (over scenarios and configs).
 
-    The mode is a traced flag: the target's predictor is updated, and its prediction tracked,
-    under a branch (`lax.cond`), and so is each step, skipped from `padded.steps` on. Unbatched
-    (or batched with the flag and step count shared) a branch costs only the branch taken.
+    Each sample: measure (noise, faults) -> `controller.step` -> `dynamics.discrete_step` of the
+    plant -> record, in one `lax.scan`.
+
+    Args:
+      scenario: the scene, or the scene padded by `pad`: then its mode is a traced flag (the
+        target's predictor is updated, and its prediction tracked, under a `lax.cond`) and
+        each step from its own step count on is skipped under one, so that scenes of either
+        mode and of up to `padded.scenario.steps` steps share one program. Unbatched (or
+        batched with the flag and step count shared) a branch costs only the branch taken.
+      config: the controller.
+      params: the controller's model.
+      key: PRNG key (predictor initialisation, measurement noise and faults).
+      plant_params: the simulated plant's parameters (default: the model's).
+      predictor_config: the obstacle / target predictor (default: the paper's MLP, N = 100).
+      measurement: noise and faults of the obstacle and target measurements (default: exact).
+      plant_substeps: RK4 substeps of the plant per sampling period (static).
+      remat: recompute each step in the backward pass (`jax.checkpoint`) instead of storing its
+        intermediates, so reverse-mode memory grows with the steps by the loop state and the
+        implicit solves' iterates only (`REMAT_POLICY`).
+      oracle: the controller sees the objects' true future positions, not its predictions
+        (static; `jaxnmpc.oracle`).
 
     Returns:
-      a Trace of `padded.scenario.steps` rows: the first `padded.steps` are `simulate`'s for the
-      scene (to rounding), the rest zeros.
+      a Trace of `scenario.steps` rows; of a padded scene, the first `padded.steps` are the
+      scene's own (to rounding) and the rest zeros.
     """
-    scenario, tracked, steps = padded
+    scene, tracked, steps = scenario if isinstance(scenario, Padded) else (scenario, None, None)
     plant = params if plant_params is None else plant_params
     meas = MeasurementNoise() if measurement is None else measurement
-    init = initial_state(scenario, config, params, key, predictor_config)
+    init = initial_state(scene, config, params, key, predictor_config)
 
-    def run(state, k):
-        return _advance_jit(scenario, params, plant, meas, tracked, state, k, plant_substeps,
-                            oracle)
+    def run(state: LoopState, k):
+        return _advance(scene, params, plant, meas, tracked, state, k, plant_substeps, oracle)
 
-    ks = jnp.arange(scenario.steps, dtype=steps.dtype)
-    row = jax.eval_shape(run, init, ks[0])[1]  # the jitted trace, reused by the loop below
+    ks = jnp.arange(scene.steps) if steps is None else jnp.arange(scene.steps, dtype=steps.dtype)
+    step = run
+    if steps is not None:
+        # the padded tail: one trace of the step, shared by the branch and its zero rows
+        run = functools.partial(_advance_jit, scene, params, plant, meas, tracked,
+                                plant_substeps=plant_substeps, oracle=oracle)
+        row = jax.eval_shape(run, init, ks[0])[1]
 
-    def skip(state, k):
-        return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), row)
+        def skip(state, k):
+            return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), row)
 
-    def step(state, k):
-        return jax.lax.cond(k < steps, run, skip, state, k)
+        def step(state, k):
+            return jax.lax.cond(k < steps, run, skip, state, k)
 
-    return jax.lax.scan(step, init, ks)[1]
+    return jax.lax.scan(jax.checkpoint(step, policy=REMAT_POLICY) if remat else step, init,
+                        ks)[1]

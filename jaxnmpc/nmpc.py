@@ -23,7 +23,7 @@ from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "constraint_rows",
            "constraint_scale", "constraints", "cost", "COST_TERMS", "CostTerm", "DIFFERENTIATION",
            "every_step", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask", "moves",
-           "NMPCConfig", "padded", "pair_count", "predict", "Prediction",
+           "NMPCConfig", "pair_count", "predict", "Prediction",
            "prediction_cost", "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
            "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
            "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
@@ -191,32 +191,36 @@ def constraint_rows(obstacles: Obstacles) -> int:
     return VELOCITY_ROWS + pair_count(obstacles)
 
 
-def padded(config: NMPCConfig) -> bool:
-    """Whether the problem is padded: traced horizons N_p, N_c inside the static Np, Nc."""
-    return config.steps_used is not None
+# Every problem is a padded one: its horizons N_p <= Np and N_c <= Nc are `steps_used` and
+# `moves_used`, traced, or (None) the static Np and Nc themselves, whose masks below are
+# constants that XLA folds away (an unpadded program is the one it always was).
+
+def _first(n: int, used) -> jax.Array:
+    """(n,) bool, the first `used` of n: a constant when `used` is None (all)."""
+    if used is None:
+        return np.ones(n, bool)
+    return jnp.arange(n, dtype=jnp.result_type(used)) < used
 
 
-def step_mask(config: NMPCConfig) -> jax.Array | None:
-    """(Np,) bool, the horizon steps a padded problem uses (j < N_p); None when not padded."""
-    if not padded(config):
-        return None
-    return jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used)) < config.steps_used
+def step_mask(config: NMPCConfig) -> jax.Array:
+    """(Np,) bool, the horizon steps the problem uses (j < N_p)."""
+    return _first(config.Np, config.steps_used)
 
 
-def move_mask(config: NMPCConfig) -> jax.Array | None:
-    """(Nc,) bool, the moves a padded problem decides (i < N_c); None when not padded."""
-    if not padded(config):
-        return None
-    return jnp.arange(config.Nc, dtype=jnp.result_type(config.moves_used)) < config.moves_used
+def move_mask(config: NMPCConfig) -> jax.Array:
+    """(Nc,) bool, the moves the problem decides (i < N_c)."""
+    return _first(config.Nc, config.moves_used)
+
+
+def _last_index(n: int, used, size: int) -> jax.Array:
+    """(size,) int32: 0 .. size - 1, each at most the last of the first `used` (of n) rows."""
+    last = n - 1 if used is None else jnp.asarray(used).astype(jnp.int32) - 1
+    return jnp.minimum(jnp.arange(size, dtype=jnp.int32), last)
 
 
 def moves(config: NMPCConfig, U: jax.Array) -> jax.Array:
-    """The N_p applied voltages: (Nc, 4) -> (Np, 4), the last move held (eq. 4)."""
-    if padded(config):
-        last = jnp.asarray(config.moves_used).astype(jnp.int32) - 1
-        return U[jnp.minimum(jnp.arange(config.Np, dtype=jnp.int32), last)]
-    idx = np.minimum(np.arange(config.Np), config.Nc - 1)
-    return U[idx]
+    """The N_p applied voltages: (Nc, 4) -> (Np, 4), the last of the N_c moves held (eq. 4)."""
+    return U[_last_index(config.Nc, config.moves_used, config.Np)]
 
 
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:
@@ -329,22 +333,19 @@ def squared(config: NMPCConfig, r) -> jax.Array:
 
 
 def every_step(config: NMPCConfig) -> jax.Array:
-    """(Np,) the horizon steps the problem uses (all but those past N_p when padded)."""
-    mask = step_mask(config)
-    return jnp.ones(config.Np, bool) if mask is None else mask
+    """(Np,) the horizon steps the problem uses (all but those past N_p)."""
+    return step_mask(config)
 
 
 def last_step(config: NMPCConfig) -> jax.Array:
     """(Np,) the last step the problem uses."""
-    if not padded(config):
-        return jnp.arange(config.Np) == config.Np - 1
-    return jnp.arange(config.Np, dtype=jnp.result_type(config.steps_used)) == config.steps_used - 1
+    used = config.Np if config.steps_used is None else config.steps_used
+    return jnp.arange(config.Np, dtype=jnp.result_type(used)) == used - 1
 
 
 def between_moves(config: NMPCConfig) -> jax.Array:
     """(Nc - 1,) the changes between moves the problem decides."""
-    mask = move_mask(config)
-    return jnp.ones(config.Nc - 1, bool) if mask is None else mask[1:]
+    return move_mask(config)[1:]
 
 
 COST_TERMS = (
@@ -382,8 +383,8 @@ def constraints(config: NMPCConfig, pred: Prediction) -> jax.Array:
     vel = jnp.concatenate([qd - config.qd_max[None, :], config.qd_min[None, :] - qd], axis=1)
     clr = jnp.where(config.clearance_constraint > 0, config.d_safe - pred.pairs, -1.0)
     c = jnp.concatenate([vel, clr], axis=1)
-    # past N_p of a padded problem: -1, never active, no slope
-    return jnp.where(step_mask(config)[:, None], c, -1.0) if padded(config) else c
+    # past N_p: -1, never active, no slope
+    return jnp.where(step_mask(config)[:, None], c, -1.0)
 
 
 def constraint_scale(config: NMPCConfig, pairs: int) -> jax.Array:

@@ -2,8 +2,9 @@
 target, Figs. 10-16) and the predictor study (Figs. 8-9), each writing its figures and metrics.
 Called by `jaxnmpc paper | simulate | predictor` and by experiments/.
 
-`run_paper` runs both scenes in one compiled closed loop (`closed_loop.simulate_padded`: the
-mode a traced flag, the shorter scene padded), so `jaxnmpc paper` compiles it once
+`run_paper` runs both scenes in one compiled closed loop (`closed_loop.simulate` of scenes
+padded by `closed_loop.pad`: the mode a traced flag, the shorter scene padded), so `jaxnmpc
+paper` compiles it once
 (docs/cache.md). Timing, plotting and file output happen here, outside every jitted function.
 """
 
@@ -87,7 +88,7 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
     plant: "builtin" (`closed_loop.simulate`, one compiled scan) or "mujoco" (MuJoCo integrates
     the arm between samples, `controller.step` decides every T: `mujoco_plant.simulate`).
     length: with the built-in plant, run the scene padded to this many steps
-    (`closed_loop.simulate_padded`), in the program that scenes of either mode and of up to
+    (`closed_loop.pad`), in the program that scenes of either mode and of up to
     `length` steps share; the trace and metrics are the scene's own.
     predictor_config: the predictors' settings (default `PredictorConfig()`).
     figures: False writes the metrics only (no figures, no animation).
@@ -111,10 +112,8 @@ def run_experiment(name, scenario, config, out: Path, seed: int = 0, noise: floa
         trace = mujoco_plant.simulate(scenario, config, params, key, measurement=meas,
                                       predictor_config=predictor_config, sample=sample)
     else:
-        if length is None:
-            fn, first = closed_loop.simulate, scenario
-        else:
-            fn, first = closed_loop.simulate_padded, closed_loop.pad(scenario, length)
+        fn = closed_loop.simulate
+        first = scenario if length is None else closed_loop.pad(scenario, length)
         steps = (f"{scenario.steps} steps" if length in (None, scenario.steps)
                  else f"{scenario.steps} of {length} steps")
         args = (first, config, params, key)

@@ -260,9 +260,7 @@ def _clearance_curvature(config: NMPCConfig, params: ArmParams, pred: Prediction
     coef = sum(nmpc.term_weights(config, t, pred.do.dtype)
                * jax.vmap(jax.grad(lambda do, t=t: t.value(config, do[None])))(pred.do)
                for t in nmpc.COST_TERMS if t.residual is nmpc.clearance)
-    bound = config.clearance_constraint > 0
-    if nmpc.padded(config):  # past N_p the bound is off
-        bound = bound & nmpc.step_mask(config)[:, None]
+    bound = (config.clearance_constraint > 0) & nmpc.step_mask(config)[:, None]  # off past N_p
     lam_pairs = jnp.where(bound, lam.reshape(config.Np, -1)[:, nmpc.VELOCITY_ROWS:], 0.0)
     hq = coef[:, None, None] * h_do - jnp.einsum("jp,jpab->jab", lam_pairs, h)
     return jnp.einsum("kja,jab,ljb->kl", d_q, hq, d_q)
@@ -486,8 +484,7 @@ def _at_solution_jvp(primals, tangents):
     scales = problem_scales(data.config, U.dtype, lam.shape[-1])
     u = U.reshape(-1)
     free = (u > scales.lo.reshape(-1)) & (u < scales.hi.reshape(-1))
-    if nmpc.padded(data.config):  # the moves past N_c are not decided: identity rows
-        free = free & _kept(data.config, lam.shape[-1])[0]
+    free = free & _kept(data.config, lam.shape[-1])[0]  # the moves past N_c: identity rows
     active = lam.reshape(-1) * scales.constraint > ACTIVE_MULTIPLIER
     K, regularised = kkt_matrix(H, J, free, active)
     rhs = -jnp.concatenate([jnp.where(free, dg, 0.0), jnp.where(active, dc, 0.0)])
@@ -527,20 +524,16 @@ def kkt_matrix(H, J, free, active) -> tuple[jax.Array, jax.Array]:
     return jnp.where(well_posed, K, assemble(SINGULAR_KKT * big)), ~well_posed
 
 
-def _shift(x, used=None):
+def _shift(x, used):
     """The previous sample's moves (or multipliers), one step on, the last repeated: the last
-    of the first `used` rows in a padded problem (() traced count; None: all rows)."""
-    if used is None:
-        return jnp.concatenate([x[1:], x[-1:]], axis=0)
-    last = jnp.asarray(used).astype(jnp.int32) - 1
+    of the first `used` rows (() traced count; None: all rows)."""
+    last = x.shape[0] - 1 if used is None else jnp.asarray(used).astype(jnp.int32) - 1
     return x[jnp.minimum(jnp.arange(1, x.shape[0] + 1, dtype=jnp.int32), last)]
 
 
 def _kept(config: NMPCConfig, rows: int):
-    """(n,) and (m,) bool, the variables and constraint rows (`rows` per horizon step) of a
-    padded problem that take part in the QP; (None, None) when not padded."""
-    if not nmpc.padded(config):
-        return None, None
+    """(n,) and (m,) bool, the variables and constraint rows (`rows` per horizon step) that
+    take part in the QP: the first N_c moves and N_p steps."""
     return (jnp.repeat(nmpc.move_mask(config), 4),
             jnp.repeat(nmpc.step_mask(config), rows))
 
@@ -645,8 +638,7 @@ def solve(config: NMPCConfig, params: ArmParams, x0, desired, obstacles,
     U0 = jnp.where(jnp.all(jnp.isfinite(U0)), U0, 0.0)
     lam0 = jnp.where(jnp.all(jnp.isfinite(warm.multipliers)),
                      _shift(warm.multipliers, config.steps_used), 0.0)
-    if nmpc.padded(config):  # no multiplier past N_p
-        lam0 = jnp.where(nmpc.step_mask(config)[:, None], lam0, 0.0)
+    lam0 = jnp.where(nmpc.step_mask(config)[:, None], lam0, 0.0)  # no multiplier past N_p
     problem = Problem(x0, desired, obstacles)
     inputs_ok = all_finite(x0, desired, obstacles.spheres.center)
     # iterate on safe stand-ins so that no NaN is ever produced, then fall back

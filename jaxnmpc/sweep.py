@@ -1,7 +1,7 @@
 """Closed-loop sweeps: every point of a grid of traced settings in one compiled, vmapped call;
 horizons (array shapes) one compile per (N_p, N_c) pair, cached. With `length`, a scene runs
 padded in the program that scenes of either mode and of up to `length` steps share
-(`closed_loop.simulate_padded`), so a sweep of the other paper scene reuses it.
+(`closed_loop.pad`), so a sweep of the other paper scene reuses it.
 
 Grid axes (any subset, one value per grid point):
   - any traced scalar of `NMPCConfig` (Q, R, d_safe, clearance_constraint, ...);
@@ -105,9 +105,12 @@ def _item_point(config, params, measurement, item):
 
 
 def _run(shared, item, oracle: bool = False) -> closed_loop.Trace:
-    config, params, key, pcfg, measurement = shared
+    """One item's run; with a padded scene's mode and step count at the end of `shared`
+    (shared by every item: real branches under vmap), the item's scene is run padded."""
+    config, params, key, pcfg, measurement, *padding = shared
     scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
-    return closed_loop.simulate(scenario, cfg, params, key, plant_params=plant,
+    scene = closed_loop.Padded(scenario, *padding) if padding else scenario
+    return closed_loop.simulate(scene, cfg, params, key, plant_params=plant,
                                 predictor_config=pcfg, measurement=meas, oracle=oracle)
 
 
@@ -115,19 +118,6 @@ def _run_oracle(shared, item) -> closed_loop.Trace:
     """`_run` with the objects' true future positions in place of the predictions (a function
     of its own: it keys a program of its own)."""
     return _run(shared, item, oracle=True)
-
-
-def _run_padded(shared, item, oracle: bool = False) -> closed_loop.Trace:
-    *rest, tracked, steps = shared  # the mode and step count shared: real branches under vmap
-    config, params, key, pcfg, measurement = rest
-    scenario, cfg, plant, meas = _item_point(config, params, measurement, item)
-    padded = closed_loop.Padded(scenario, tracked, steps)
-    return closed_loop.simulate_padded(padded, cfg, params, key, plant_params=plant,
-                                       predictor_config=pcfg, measurement=meas, oracle=oracle)
-
-
-def _run_padded_oracle(shared, item) -> closed_loop.Trace:
-    return _run_padded(shared, item, oracle=True)
 
 
 def _shared(config, params, key, predictor_config, measurement, dtype):
@@ -164,8 +154,8 @@ def sweep(scenario: Scenario, config: nmpc.NMPCConfig, points: Mapping[str, np.n
              **{k: np.asarray(v, dtype) for k, v in points.items()}}
     shared = (*_shared(config, params, key, predictor_config, measurement, dtype),
               padded.tracked, padded.steps)
-    traces, timing = map_batched(_run_padded_oracle if oracle else _run_padded, shared, batch,
-                                 chunk=chunk, devices=devices)
+    traces, timing = map_batched(_run_oracle if oracle else _run, shared, batch, chunk=chunk,
+                                 devices=devices)
     return jax.tree.map(lambda x: x[:, : scenario.steps], traces), timing
 
 

@@ -133,7 +133,7 @@ def test_padded_runs_of_both_modes_equal_their_own_runs(sim):
     program (as `jaxnmpc paper` runs its two scenes) and give `simulate`'s trace of each.
     (~1.5 minutes under load: the padded and the target-mode programs, the only check that
     `jaxnmpc paper`'s shared program computes each scene's own run.)"""
-    shared = compiler.jit(lambda padded, key: closed_loop.simulate_padded(
+    shared = compiler.jit(lambda padded, key: closed_loop.simulate(
         padded, LOOP_CONFIG, P, key, predictor_config=LOOP_PREDICTOR, measurement=CLEAN))
     path = scenarios.rectangle(duration=LINE_DURATION)  # the shapes of this module's `sim`
     target = scenarios.moving_target(duration=LINE_DURATION - 2.0)
