@@ -4,7 +4,8 @@ iterations, docs/nmpc.md), in reverse mode (`jax.grad`, one `jax.checkpoint` per
 memory) or, for a few parameters, in forward mode (`jax.jvp`).
 
 Parameter groups (`wrt`):
-  "Q", "R": the cost weights of eq. (5);
+  each weight of the cost's terms, `nmpc.WEIGHTS` ("Q", "R" of eq. (5), "terminal_weight",
+    "move_weight", and any term added to `nmpc.COST_TERMS`);
   "plant": every `ArmParams` leaf of the simulated arm (the controller's model held fixed:
     how much the run suffers when the real arm differs from the model);
   "model": every `ArmParams` leaf of the controller's model (the plant held fixed);
@@ -35,7 +36,7 @@ __all__ = ["check", "CHECK_ATOL", "CHECK_RTOL", "CHECK_STEPS", "check_summary",
            "safe_tracking", "Sensitivity", "sensitivity", "shared_theta", "soft_min_clearance",
            "tracking", "VALUE", "VALUE_AND_GRAD", "value_and_grad", "VALUE_AND_JVP"]
 
-GROUPS = ("Q", "R", "plant", "model", "q0", "obstacle")
+GROUPS = (*nmpc.WEIGHTS, "plant", "model", "q0", "obstacle")
 
 
 # --- differentiable figures of merit of a Trace ----------------------------------------------
@@ -90,7 +91,7 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
     what ran; `regularised` counts the solves whose implicit derivative met a singular KKT
     matrix (a finite derivative of a nearby well-posed problem, `solver.kkt_matrix`)."""
     _check_wrt(theta)
-    config = config.replace(**{k: theta[k] for k in ("Q", "R") if k in theta})
+    config = config.replace(**{k: theta[k] for k in nmpc.WEIGHTS if k in theta})
     model = theta.get("model", params)
     plant = theta.get("plant", params)
     if "q0" in theta:
@@ -176,7 +177,7 @@ def shared_theta(config: nmpc.NMPCConfig, params: ArmParams) -> dict:
     costs the same for one parameter or many), and forward mode's tangent has every group
     (zero outside `wrt`), so that one compiled executable per mode serves every choice of
     `wrt`."""
-    return {"Q": config.Q, "R": config.R, "plant": params, "model": params}
+    return {**{w: getattr(config, w) for w in nmpc.WEIGHTS}, "plant": params, "model": params}
 
 
 def _check_wrt(wrt: Sequence[str]) -> None:

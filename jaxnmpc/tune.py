@@ -129,7 +129,7 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
         Q, R = np.exp(np.asarray(log_w, np.float64))
         cfg = config.replace(Q=jnp.asarray(Q, dtype), R=jnp.asarray(R, dtype))
         J, g, diagnostics = sensitivity.value_and_grad(
-            train[0], cfg, params, key, objective, ("Q", "R"), obstacle=train[1],
+            train[0], cfg, params, key, objective, TUNED, obstacle=train[1],
             phase=train[2], mode=mode, **kw)
         # chain rule to log space: dJ/dlog w = w dJ/dw
         J, grad, dropped = _finite_mean(J, {"Q": Q * np.asarray(g["Q"]),

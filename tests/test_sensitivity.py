@@ -132,6 +132,25 @@ def test_gradient_matches_central_differences(gradient, group):
         assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10, (label, analytic, fd)
 
 
+def test_every_cost_weight_is_a_group_and_matches_central_differences(gradient):
+    """The groups follow `nmpc.WEIGHTS`: the weights the preset leaves at 0 (terminal, move
+    suppression) set non-zero, each one's derivative on the fixture's program (every weight
+    traced) against central differences in its own value, to 1e-3 relative."""
+    others = tuple(w for w in nmpc.WEIGHTS if w not in ("Q", "R"))
+    assert others and set(nmpc.WEIGHTS) <= set(sensitivity.GROUPS)
+    dtype = CONFIG.Q.dtype
+    config = CONFIG.replace(**{w: jnp.asarray(0.3, dtype) for w in others})
+    run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=others,
+                                  obstacle_params=EQ9, predictor_config=PCFG)
+    base = sensitivity.shared_theta(config, P)
+    assert [r["parameter"] for r in run.rows] == list(others)
+    for row in run.rows:
+        w = row["parameter"]
+        fd = directional_fd(lambda h, w=w: {"theta": {**base, w: base[w] * (1 + h)}})
+        analytic = row["derivative"] * row["value"]
+        assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10 and abs(fd) > 1e-8, (w, analytic, fd)
+
+
 def test_a_nonfinite_derivative_is_null_and_counted():
     """A NaN or infinite derivative is written as null (and its elasticity), never as a
     number, and counted."""
