@@ -119,7 +119,10 @@ def test_forward_and_reverse_mode_are_the_same_derivative(quick_solver):
                                    mode=mode, **kw) for mode in ("forward", "reverse"))
     forward, reverse = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])
                         for g in (forward, reverse))
-    assert forward.size == 105 and np.count_nonzero(reverse) > 30
+    # every number of every group: the shared ones, q0 and the sphere's eq. (9) parameters
+    numbers = sum(np.size(x) for x in jax.tree.leaves(
+        sensitivity.shared_theta(NMPCConfig.paper(), ArmParams.paper())))
+    assert forward.size == numbers + 4 + len(scenarios.EQ9) and np.count_nonzero(reverse) > 30
     np.testing.assert_allclose(J_f, J_r, rtol=1e-14)
     np.testing.assert_allclose(forward, reverse, rtol=1e-9, atol=1e-12 * np.max(abs(reverse)))
 

@@ -132,18 +132,23 @@ def test_gradient_matches_central_differences(gradient, group):
         assert abs(analytic - fd) <= 1e-3 * abs(fd) + 1e-10, (label, analytic, fd)
 
 
+OPTIONAL_WEIGHT = 0.02  # each weight the preset leaves at 0, in the test below
+
+
 def test_every_cost_weight_is_a_group_and_matches_central_differences(gradient):
     """The groups follow `nmpc.WEIGHTS`: the weights the preset leaves at 0 (terminal, move
     suppression) set non-zero, each one's derivative on the fixture's program (every weight
-    traced) against central differences in its own value, to 1e-3 relative."""
+    traced) against central differences in its own value, to 1e-3 relative. There every solve
+    of the run is certified, where the implicit rule is the run's derivative (at 0.3 each, a
+    quarter of the solves stop uncertified within the fixture's 60 iterations and every
+    derivative, Q's too, is ~10% off: docs/sensitivity.md)."""
     others = tuple(w for w in nmpc.WEIGHTS if w not in ("Q", "R"))
     assert others and set(nmpc.WEIGHTS) <= set(sensitivity.GROUPS)
-    dtype = CONFIG.Q.dtype
-    config = CONFIG.replace(**{w: jnp.asarray(0.3, dtype) for w in others})
-    run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=others,
+    config = CONFIG.replace(**{w: jnp.asarray(OPTIONAL_WEIGHT, CONFIG.Q.dtype) for w in others})
+    run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=tuple(others),
                                   obstacle_params=EQ9, predictor_config=PCFG)
     base = sensitivity.shared_theta(config, P)
-    assert [r["parameter"] for r in run.rows] == list(others)
+    assert [r["parameter"] for r in run.rows] == list(others) and run.stationary == 1.0
     for row in run.rows:
         w = row["parameter"]
         fd = directional_fd(lambda h, w=w: {"theta": {**base, w: base[w] * (1 + h)}})
