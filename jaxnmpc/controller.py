@@ -197,9 +197,9 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         bound = state.spheres.quantile if cfg.margin_rule == "conformal" else state.spheres.error
         margin = cfg.prediction_margin * jnp.minimum(bound[:, :Np], cfg.margin_cap)
     known = world.obstacles
-    obstacles = known.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
-                                   known.spheres.radius[None, :] + margin.T).replace_stacked(
-                                sphere_mask=known.sphere_mask & seen)
+    horizon = known.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
+                                 known.spheres.radius[None, :] + margin.T)
+    obstacles = horizon.replace_stacked(sphere_mask=known.sphere_mask & seen)
     return sphere_paths, target_path, obstacles
 
 
