@@ -22,9 +22,9 @@ from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
 __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "constraint_rows",
            "constraint_scale", "constraints", "cost", "COST_TERMS", "CostTerm", "DIFFERENTIATION",
-           "every_step", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask", "moves",
-           "NMPCConfig", "pair_count", "predict", "Prediction",
-           "prediction_cost", "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
+           "every_step", "held_index", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask",
+           "moves", "NMPCConfig", "pair_count", "predict", "Prediction", "prediction_cost",
+           "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
            "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
            "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
            "WEIGHTS"]
@@ -212,15 +212,16 @@ def move_mask(config: NMPCConfig) -> jax.Array:
     return _first(config.Nc, config.moves_used)
 
 
-def _last_index(n: int, used, size: int) -> jax.Array:
-    """(size,) int32: 0 .. size - 1, each at most the last of the first `used` (of n) rows."""
+def held_index(n: int, used, size: int, start: int = 0) -> jax.Array:
+    """(size,) int32 rows start .. start + size - 1 of n, each at most the last of the first
+    `used` (() traced count; None: all n): the last used row held past the end."""
     last = n - 1 if used is None else jnp.asarray(used).astype(jnp.int32) - 1
-    return jnp.minimum(jnp.arange(size, dtype=jnp.int32), last)
+    return jnp.minimum(jnp.arange(start, start + size, dtype=jnp.int32), last)
 
 
 def moves(config: NMPCConfig, U: jax.Array) -> jax.Array:
     """The N_p applied voltages: (Nc, 4) -> (Np, 4), the last of the N_c moves held (eq. 4)."""
-    return U[_last_index(config.Nc, config.moves_used, config.Np)]
+    return U[held_index(config.Nc, config.moves_used, config.Np)]
 
 
 def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> Prediction:

@@ -527,8 +527,8 @@ def kkt_matrix(H, J, free, active) -> tuple[jax.Array, jax.Array]:
 def _shift(x, used):
     """The previous sample's moves (or multipliers), one step on, the last repeated: the last
     of the first `used` rows (() traced count; None: all rows)."""
-    last = x.shape[0] - 1 if used is None else jnp.asarray(used).astype(jnp.int32) - 1
-    return x[jnp.minimum(jnp.arange(1, x.shape[0] + 1, dtype=jnp.int32), last)]
+    n = x.shape[0]
+    return x[nmpc.held_index(n, used, n, start=1)]
 
 
 def _kept(config: NMPCConfig, rows: int):
