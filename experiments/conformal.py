@@ -3,7 +3,7 @@ the online conformal bound, each with both predictors, on random and adversarial
 (float32, `NMPCConfig.paper()`, seed 0); and the rectangle's tracking with and without them.
 Figures printed, written to experiments/out/conformal.json and docs/figures/conformal.png.
 With --variants, instead: the adversarial scenes with the predictors that do not extrapolate
-an abrupt turn (constant velocity, the network with `bounded_change`), written to
+an abrupt turn (constant velocity, the network with `fallback` or `bounded_change`), written to
 experiments/out/conformal_variants.json.
 
     python experiments/conformal.py [--scenes 256] [--duration 30] [--variants]
@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 TRANSIENT = 10.0  # [s] RMS tracking after it, as `jaxnmpc paper` reports it
 PREDICTORS = {"window": PredictorConfig(), "rls": PredictorConfig(method="rls")}
 VARIANTS = {"cv": PredictorConfig(kind="cv"),
+            "window fallback": PredictorConfig(fallback=True),
+            "rls fallback": PredictorConfig(method="rls", fallback=True),
             "window bounded": PredictorConfig(bounded_change=True),
             "rls bounded": PredictorConfig(method="rls", bounded_change=True)}
 

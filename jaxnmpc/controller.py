@@ -196,6 +196,14 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         seen = state.spheres.samples > 0
         bound = state.spheres.quantile if cfg.margin_rule == "conformal" else state.spheres.error
         margin = cfg.prediction_margin * jnp.minimum(bound[:, :Np], cfg.margin_cap)
+        # A sphere unseen since its last measurement may be anywhere it could have reached at
+        # the largest speed it was measured at: with the margin on, its centre is held there
+        # and its radius grown by that reach (uncapped: no forecast bounds a turn unseen).
+        unseen = (state.spheres.unseen > 0)[:, None] & (cfg.prediction_margin > 0)
+        reach = jax.vmap(lambda s: predictor.reach(s, Np))(state.spheres)  # (S, Np)
+        held = jnp.broadcast_to(state.spheres.last_measured[:, None, :], sphere_paths.shape)
+        sphere_paths = jnp.where(unseen[..., None], held, sphere_paths)
+        margin = jnp.where(unseen, cfg.prediction_margin * reach, margin)
     known = world.obstacles
     horizon = known.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
                                  known.spheres.radius[None, :] + margin.T)

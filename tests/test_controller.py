@@ -128,3 +128,37 @@ def test_prediction_margin_grows_each_sphere_by_its_capped_error():
     np.testing.assert_allclose(do[0] - do[1], np.minimum(e[0], cap), rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="error_horizon"):
         controller.horizon_obstacles(s._replace(config=CONFIG.replace(Np=6)), X, world, None)
+
+
+def test_an_unseen_sphere_is_held_at_its_last_measurement_and_grown_by_its_reach():
+    """With the margin on, a sphere unseen for g samples is where it was last measured, grown
+    at step j by (g + j) times the largest step it was measured at (uncapped); a seen one
+    keeps its forecast and capped margin; with the margin off neither changes."""
+    s = fresh(2)
+    first = SCENE.obstacles.spheres.center[0, 0]
+    step = jnp.array([0.01, -0.02, 0.0])  # per sample; the second sphere moves at half of it
+    for k in range(4):
+        seen = jnp.stack([first + k * step, first + 0.4 + 0.5 * k * step])
+        s = controller.perceive(s, controller.Measurements(seen, SCENE.desired[0]), tracked=False)
+    last = jnp.stack([first + 3 * step, first + 0.4 + 1.5 * step])
+    for _ in range(2):  # the first sphere unseen twice
+        gone = jnp.stack([jnp.full(3, jnp.nan), first + 0.4 + 2.0 * step])
+        s = controller.perceive(s, controller.Measurements(gone, SCENE.desired[0]),
+                                tracked=False)
+    assert s.spheres.unseen.tolist() == [2, 0]
+    world = controller.World(Obstacles.create([Sphere(np.zeros(3), 0.1),
+                                               Sphere(np.zeros(3), 0.05)], max_boxes=1))
+    desired = jnp.zeros((CONFIG.Np, 3))
+    on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
+                                          margin_cap=jnp.asarray(0.05)))
+    paths, _, plain = controller.horizon_obstacles(s, X, world, desired)
+    _, _, grown = controller.horizon_obstacles(on, X, world, desired)
+    np.testing.assert_array_equal(plain.spheres.center, jnp.swapaxes(paths, 0, 1))
+    np.testing.assert_allclose(grown.spheres.center[:, 0], jnp.broadcast_to(last[0], (5, 3)),
+                               atol=1e-15)
+    lead = np.arange(1, CONFIG.Np + 1)
+    np.testing.assert_allclose(grown.spheres.radius[:, 0],
+                               0.1 + (2 + lead) * float(jnp.linalg.norm(step)), rtol=1e-12)
+    np.testing.assert_array_equal(grown.spheres.center[:, 1], plain.spheres.center[:, 1])
+    np.testing.assert_allclose(grown.spheres.radius[:, 1],
+                               0.05 + np.minimum(s.spheres.error[1], 0.05), rtol=1e-15)

@@ -338,6 +338,66 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, metho
     assert quantile[1, 26, 0] > error[1, 26, 0] and np.all(quantile >= 0)
 
 
+@pytest.mark.parametrize("kind", ["cv", "mlp"])
+def test_a_measurement_after_a_gap_enters_as_the_line_from_the_last_one(kind):
+    """An object held still, then moving at a constant step while unseen for 4 samples: the
+    history extrapolated through the gap held it still, and the first measurement after it,
+    0.4 m from both extrapolations (beyond the 0.25-m gate, which the missing samples widen),
+    is accepted and enters as the line from the last one, its step the gap's mean per sample
+    (shifted in, the whole gap's displacement would read as one sample's step)."""
+    cfg = predictor.PredictorConfig(kind=kind, window=20)
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
+    still, step = jnp.array([0.3, 0.2, 0.1]), jnp.array([0.08, 0.0, 0.0])
+    for _ in range(6):
+        s = update(s, still)
+    for _ in range(4):
+        s = update(s, jnp.full(3, jnp.nan))
+    assert int(s.unseen) == 4 and float(s.largest_step) == 0.0
+    z = still + 5 * step
+    s = update(s, z)
+    assert int(s.rejected) == 0 and int(s.unseen) == 0
+    np.testing.assert_allclose(s.history, jnp.stack([z, z - step, z - 2 * step]), atol=1e-12)
+    assert float(s.largest_step) == pytest.approx(float(jnp.linalg.norm(step)), rel=1e-12)
+    if kind == "cv":
+        line = np.asarray(z) + np.arange(1.0, 4.0)[:, None] * np.asarray(step)
+        np.testing.assert_allclose(predictor.predict(s, 3), line, atol=1e-12)
+    # without missing samples the same jump is an outlier
+    seen = predictor.init(cfg, jax.random.PRNGKey(0))
+    for _ in range(6):
+        seen = update(seen, still)
+    assert int(update(seen, z).rejected) == 1
+
+
+def test_fallback_forecasts_by_constant_velocity_while_its_errors_are_the_smaller(
+        obstacle_path):
+    """With `fallback`, each sample's forecast is the network's or constant velocity's,
+    whichever has the smaller sum over leads of its own e_j, recomputed here by brute force
+    from the network's forecasts (the same weights as a predictor without it: no sample is
+    missing or rejected) and the extrapolations, on a motion with an abrupt turn."""
+    L, W = SCORED.error_horizon, SCORED.error_window
+    turn = np.array(obstacle_path[:60])
+    turn[30:] += np.arange(30)[:, None] * np.array([0.02, -0.01, 0.0])
+
+    def go(cfg):
+        def body(s, z):
+            s = predictor.update(s, z)
+            return s, (predictor.predict(s, L), predictor.extrapolated(s.history, L), s.use_cv)
+
+        return jax.lax.scan(body, predictor.init(cfg, jax.random.PRNGKey(0)), jnp.asarray(turn))[1]
+
+    given, cv, use_cv = map(np.asarray, compiler.jit(go)(SCORED.replace(fallback=True)))
+    network, _, _ = map(np.asarray, compiler.jit(go)(SCORED))
+    accepted = np.ones(len(turn), bool)
+    e_net, e_cv = (brute_force_error(f, turn, accepted, L, W) for f in (network, cv))
+    expected = e_cv.sum(1) < e_net.sum(1)
+    np.testing.assert_array_equal(use_cv, expected)
+    np.testing.assert_allclose(given, np.where(expected[:, None, None], cv, network), atol=1e-12)
+    # the network wins on the smooth part once trained, constant velocity after the turn
+    # the network wins on the smooth part once trained; after the turn (from sample 31 on in
+    # e_j) constant velocity's errors leave the window after W samples, the network's only
+    # once it has learnt the new motion, and it wins again
+    assert not expected[20:38].any() and expected[38:50].all() and not expected[-3:].any()
+
 @pytest.mark.parametrize("field,value", [("window", 0), ("kind", "rnn"), ("damping", -1.0),
                                          ("outlier_gate", float("nan")), ("error_horizon", -1),
                                          ("error_window", 0), ("method", "kalman"),

@@ -16,6 +16,7 @@ import warnings
 from jaxnmpc import cache
 from jaxnmpc.cli import commands
 from jaxnmpc.cli.arguments import (
+    FALLBACK_HELP,
     NO_CACHE_HELP,
     PAPER_DEFAULTS,
     PREDICTOR_HELP,
@@ -72,6 +73,7 @@ def _add_simulate(sub) -> None:
                      help="write the metrics only: no figures and no animation")
     sim.add_argument("--predictor", choices=("window", "rls"), default="window",
                      help=PREDICTOR_HELP)
+    sim.add_argument("--fallback", action="store_true", help=FALLBACK_HELP)
     sim.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
                      help="what integrates the arm: the built-in RK4 plant, or MuJoCo (needs the "
                           "mujoco extra)")
@@ -138,6 +140,7 @@ def _add_monte_carlo(sub) -> None:
     mc.add_argument("--chunk", type=positive(int), default=None)
     mc.add_argument("--predictor", choices=("window", "rls"), default="window",
                     help=PREDICTOR_HELP)
+    mc.add_argument("--fallback", action="store_true", help=FALLBACK_HELP)
     distributed_flags(mc)
     mc.add_argument("--out", type=out_dir, default="out")
     iterations_flag(mc)

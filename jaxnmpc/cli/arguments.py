@@ -14,7 +14,8 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.params import SAMPLING_PERIOD
 from jaxnmpc.sensitivity import MODES
 
-__all__ = ["derivative_flags", "distributed_flags", "duration", "floats", "ints", "iterations_flag",
+__all__ = ["derivative_flags", "distributed_flags", "duration", "FALLBACK_HELP", "floats", "ints",
+           "iterations_flag",
            "NO_CACHE_HELP", "nonneg_float", "nonneg_int", "out_dir", "pairs", "PAPER_DEFAULTS",
            "Parser", "positive", "precision_flag", "PREDICTOR_HELP", "probability", "sections"]
 
@@ -24,6 +25,8 @@ PAPER_DEFAULTS = {f.name: f.default for f in dataclasses.fields(NMPCConfig)}
 PREDICTOR_HELP = ("the predictor's online update: the sliding window's Levenberg-Marquardt fit "
                   "(window, more accurate on smooth motions) or recursive least squares "
                   "(rls: cheaper, and quicker to recover from an abrupt turn)")
+FALLBACK_HELP = ("forecast each sphere by constant velocity while the network's recent errors "
+                 "are the larger (after an abrupt turn or stop; docs/predictor.md)")
 NO_CACHE_HELP = "do not use the persistent compilation cache (docs/cache.md)"
 
 

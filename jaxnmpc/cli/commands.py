@@ -14,11 +14,11 @@ __all__ = ["BENCH_EXTRAS", "cmd_bench", "cmd_monte_carlo", "cmd_oracle", "cmd_pa
 
 
 def predictor_config(args):
-    """The predictor settings of `--predictor` (docs/predictor.md)."""
+    """The predictor settings of `--predictor` and `--fallback` (docs/predictor.md)."""
     from jaxnmpc.predictor import PredictorConfig
 
     alpha = getattr(args, "alpha", None)
-    return PredictorConfig(method=args.predictor,
+    return PredictorConfig(method=args.predictor, fallback=getattr(args, "fallback", False),
                            **({} if alpha is None else {"miscoverage": alpha}))
 
 

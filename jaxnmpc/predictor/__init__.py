@@ -49,7 +49,7 @@ from jaxnmpc.predictor.window import (
 )
 
 __all__ = ["MLP", "PredictorConfig", "PredictorState", "conformal_step", "error_estimate",
-           "features", "init",
+           "extrapolated", "features", "init", "reach",
            "lm_increment", "lm_step", "mlp", "one_step", "output_jacobian", "predict", "reset",
            "rls_step", "target", "update", "window_loss", "window_residuals"]
 
@@ -82,11 +82,15 @@ class PredictorConfig:
       init_scale: standard deviation of the initial input weights, times 1/sqrt(9).
       outlier_gate: [m] a measurement farther than this from the one-step prediction and from
         constant-velocity extrapolation is rejected as an outlier, unless `outlier_patience` in
-        a row were (then the object really moved).
+        a row were (then the object really moved). The gate widens by itself for each sample
+        missing since the last accepted measurement (the object moved unobserved meanwhile).
       outlier_patience: consecutive rejections after which a measurement is accepted anyway.
       bounded_change: "increment" MLP: the predicted change of step is shrunk to at most the
         largest one the network has been trained on (`state.largest_change`), so a network fitted
         to one abrupt turn cannot extrapolate beyond it (docs/conformal.md; off by default).
+      fallback: "mlp": forecast by constant-velocity extrapolation instead of the network
+        while that one's recent errors are the smaller (the sum over leads of its e_j, scored
+        beside the network's own; docs/predictor.md). Needs `error_horizon` > 0.
       error_horizon: L, the lead times j = 1..L at which the predictor scores its own
         predictions (0: no scoring). The controller raises it to its N_p.
       error_window: W, the scored samples over which e_j is the maximum error.
@@ -120,6 +124,7 @@ class PredictorConfig:
     outlier_gate: jax.Array = leaf(0.25, shape=(), positive=True)
     outlier_patience: jax.Array = leaf(3, shape=(), positive=True)
     bounded_change: bool = static(False)
+    fallback: bool = static(False)
     error_horizon: int = static(0, minimum=0)
     error_window: int = static(20, minimum=1)
     miscoverage: jax.Array = leaf(0.05, shape=(), positive=True)
@@ -152,6 +157,11 @@ class PredictorConfig:
         return self.window if self.kind == "mlp" and self.method == "window" else 0
 
     @property
+    def candidates(self) -> int:
+        """The forecasts scored apart for `fallback`: 2 (the network, constant velocity), else 0."""
+        return 2 if self.kind == "mlp" and self.fallback and self.error_horizon else 0
+
+    @property
     def covariance_size(self) -> int:
         """The covariance's side: n for "rls", 0 for "window" (and for the baselines)."""
         return self.weight_count if self.kind == "mlp" and self.method == "rls" else 0
@@ -182,6 +192,10 @@ class PredictorState(NamedTuple):
     rejected: jax.Array  # () int32 measurements rejected as outliers
     streak: jax.Array  # () int32 consecutive rejections
     largest_change: jax.Array  # () the largest scaled training target |y| so far
+    last_measured: jax.Array  # (3,) the last accepted measurement
+    unseen: jax.Array  # () int32 updates since it (missing or rejected measurements)
+    largest_step: jax.Array  # () [m] the largest mean step per sample between two accepted
+    #                          measurements (a restart's jump aside): the speed `reach` assumes
     # self-scoring (L = error_horizon, W = error_window; docs/predictor.md)
     forecasts: jax.Array  # (L, L, 3) predictions made i + 1 updates ago: [i, j] = position j + 1
     #                       samples after the update that made it (row 0 the newest)
@@ -194,6 +208,11 @@ class PredictorState(NamedTuple):
     error: jax.Array  # (L,) e_j: max of the valid errors of lead j in the ring, 0 if none [m]
     inflation: jax.Array  # (L,) s_j, adapted so that lead j's errors exceed s_j e_j at rate alpha
     quantile: jax.Array  # (L,) q_j = s_j e_j: the online conformal bound of lead j's error [m]
+    # `fallback` (C = config.candidates: 2, or 0 without it): each candidate's own forecasts
+    # and scored errors (the network's, constant velocity's), beside those of the forecast given
+    own_forecasts: jax.Array  # (C, L, L, 3)
+    own_errors: jax.Array  # (C, W, L), valid where `error_valid` is
+    use_cv: jax.Array  # () bool, constant velocity's e_j are the smaller: it forecasts
 
 
 def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
@@ -214,10 +233,13 @@ def init(config: PredictorConfig, key: jax.Array, dtype=None) -> PredictorState:
         covariance=config.prior_variance * jnp.eye(n, dtype=dtype), gated=zi,
         loss=jnp.zeros((), dtype), samples=zi,
         skipped=zi, rejected=zi, streak=zi, largest_change=jnp.zeros((), dtype),
+        last_measured=jnp.zeros(3, dtype), unseen=zi, largest_step=jnp.zeros((), dtype),
         forecasts=jnp.zeros((L, L, 3), dtype), forecast_valid=jnp.zeros(L, bool),
         informed=jnp.zeros((), bool),
         errors=jnp.zeros((W, L), dtype), error_valid=jnp.zeros((W, L), bool), error_head=zi,
-        error=jnp.zeros(L, dtype), inflation=jnp.ones(L, dtype), quantile=jnp.zeros(L, dtype))
+        error=jnp.zeros(L, dtype), inflation=jnp.ones(L, dtype), quantile=jnp.zeros(L, dtype),
+        own_forecasts=jnp.zeros((config.candidates, L, L, 3), dtype),
+        own_errors=jnp.zeros((config.candidates, W, L), dtype), use_cv=jnp.zeros((), bool))
 
 
 def error_estimate(errors: jax.Array, valid: jax.Array) -> jax.Array:
@@ -260,6 +282,13 @@ def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> 
     inflation = jnp.where(accept & ok & calibrated,
                           conformal_step(state.inflation, err, state.quantile, cfg.miscoverage,
                                          cfg.quantile_gain), state.inflation)
+    if cfg.candidates:  # each candidate's own errors, scored on the same samples
+        own = safe_norm(state.own_forecasts[:, lead, lead] - measurement[None, None, :])  # (C, L)
+        own = jnp.where(ok[None, :] & jnp.isfinite(own), own, 0.0)
+        own_errors = jnp.where(accept, state.own_errors.at[:, row].set(own), state.own_errors)
+        own_estimate = jax.vmap(error_estimate, (0, None))(own_errors, valid)  # (C, L)
+        state = state._replace(own_errors=own_errors,
+                               use_cv=jnp.sum(own_estimate[1]) < jnp.sum(own_estimate[0]))
     return state._replace(
         errors=errors, error_valid=valid,
         error_head=jnp.where(accept, (row + 1) % cfg.error_window, row),
@@ -269,10 +298,18 @@ def _score(state: PredictorState, measurement: jax.Array, accept: jax.Array) -> 
 def _remember(state: PredictorState) -> PredictorState:
     """Push the forecast of the updated state (what a controller is given this sample), to be
     scored if it was made from an informed history."""
-    path = predict(state, state.config.error_horizon)
+    L = state.config.error_horizon
+    new = {}
+    if state.config.candidates:
+        network = predict(state._replace(use_cv=jnp.zeros((), bool)), L)
+        own = jnp.stack([network, extrapolated(state.history, L)])  # (C, L, 3)
+        new["own_forecasts"] = jnp.concatenate([own[:, None], state.own_forecasts[:, :-1]], 1)
+        path = jnp.where(state.use_cv, own[1], own[0])
+    else:
+        path = predict(state, L)
     return state._replace(
         forecasts=jnp.concatenate([path[None], state.forecasts[:-1]]),
-        forecast_valid=jnp.concatenate([state.informed[None], state.forecast_valid[:-1]]))
+        forecast_valid=jnp.concatenate([state.informed[None], state.forecast_valid[:-1]]), **new)
 
 
 def reset(state: PredictorState, key: jax.Array) -> PredictorState:
@@ -294,7 +331,23 @@ def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Arr
     if cfg.bounded_change and cfg.scaling == "increment":
         size = safe_norm(out)
         out = out * jnp.minimum(1.0, state.largest_change / jnp.maximum(size, 1e-30))
-    return decode(cfg, h, out)
+    out = decode(cfg, h, out)
+    return jnp.where(state.use_cv, 2 * h[0] - h[1], out) if cfg.candidates else out
+
+
+def reach(state: PredictorState, horizon: int) -> jax.Array:
+    """(horizon,) [m] how far the object may be from its last measurement at each of the next
+    `horizon` samples, while it is unseen: (unseen + j) times the largest step per sample it
+    was measured at, j = 1..horizon; zeros while it is seen (`unseen` = 0)."""
+    lead = jnp.arange(1, horizon + 1, dtype=state.largest_step.dtype)
+    return jnp.where(state.unseen > 0, (state.unseen.astype(lead.dtype) + lead)
+                     * state.largest_step, 0.0)
+
+
+def extrapolated(history: jax.Array, horizon: int) -> jax.Array:
+    """Constant-velocity extrapolation of a (3, 3) history (newest first): (horizon, 3)."""
+    lead = jnp.arange(1, horizon + 1, dtype=history.dtype)[:, None]
+    return history[0][None, :] + lead * (history[0] - history[1])[None, :]
 
 
 def predict(state: PredictorState, horizon: int) -> jax.Array:
@@ -322,7 +375,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     inputs and its target were all measured.
     """
     cfg = state.config
-    measurement = jnp.asarray(measurement, state.history.dtype)
+    dtype = state.history.dtype
+    measurement = jnp.asarray(measurement, dtype)
     first = state.samples == 0
     finite = jnp.all(jnp.isfinite(measurement))
     pred = one_step(state)
@@ -333,7 +387,9 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     steady = 2 * state.history[0] - state.history[1]
     jump = jnp.minimum(jnp.sqrt(jnp.sum((safe_meas - pred) ** 2)),
                        jnp.sqrt(jnp.sum((safe_meas - steady) ** 2)))
-    far = jump > cfg.outlier_gate
+    # after samples missing, both extrapolations are that many samples old: widen the gate by
+    # them (not by the rejections in a row just before, which `outlier_patience` counts)
+    far = jump > cfg.outlier_gate * (1 + state.unseen - state.streak).astype(dtype)
     patience = cfg.outlier_patience  # traced, so of the caller's dtype: compare in it
     streak = (state.streak + 1).astype(jnp.result_type(patience))
     outlier = finite & ~first & far & (streak < patience)
@@ -344,7 +400,6 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
 
     # training pair: inputs from the current history, target = this measurement
     pair_ok = accept & ~restart & jnp.all(state.real)
-    dtype = state.history.dtype
     x = features(cfg, state.history, origin).astype(dtype)
     y = target(cfg, state.history, safe_meas).astype(dtype)
     slot = state.head
@@ -357,7 +412,15 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
 
     new_row = jnp.where(accept, safe_meas, pred)
     shifted = jnp.concatenate([new_row[None], state.history[:2]])
-    history = jnp.where(restart, jnp.broadcast_to(safe_meas, (3, 3)), shifted)
+    # The first measurement after samples unseen: the rows imputed meanwhile were the model's
+    # own extrapolation, and shifting it in would read the whole gap's prediction error as
+    # one sample's step (a sphere unseen for 4 s then extrapolated at 15 cm per sample). The
+    # history is redrawn as the line from the last measurement, its step the mean per sample.
+    elapsed = (state.unseen + 1).astype(dtype)
+    step = (safe_meas - state.last_measured) / elapsed
+    redrawn = safe_meas[None, :] - jnp.arange(3, dtype=dtype)[:, None] * step[None, :]
+    history = jnp.where(restart, jnp.broadcast_to(safe_meas, (3, 3)),
+                        jnp.where(accept & ~first & (state.unseen > 0), redrawn, shifted))
     real = jnp.where(restart, jnp.array([True, False, False]),
                      jnp.concatenate([accept[None], state.real[:2]]))
     if cfg.error_horizon:
@@ -369,6 +432,11 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
         rejected=state.rejected + count(outlier), streak=jnp.where(outlier, state.streak + 1, 0),
         largest_change=jnp.where(pair_ok, jnp.maximum(state.largest_change, safe_norm(y)),
                                  state.largest_change),
+        last_measured=jnp.where(accept, safe_meas, state.last_measured),
+        largest_step=jnp.where(accept & ~first & ~restart,
+                               jnp.maximum(state.largest_step, safe_norm(step)),
+                               state.largest_step),
+        unseen=jnp.where(accept, 0, state.unseen + 1),
         informed=jnp.where(restart, False, state.informed | accept))
     if cfg.kind == "mlp" and cfg.method == "rls":
         state = state._replace(**rls_step(state, x, y, pair_ok)._asdict())
