@@ -324,7 +324,8 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
 # --- the two online updates compared (docs/predictor.md) ------------------------------------------
 
 # the compared predictors, as `PredictorConfig` fields (built when run: no array at import)
-METHODS = {"window": {}, "rls": {"method": "rls"}, "cv": {"kind": "cv"}, "ca": {"kind": "ca"}}
+METHODS = {"window": {}, "rls": {"method": "rls"}, "cv": {"kind": "cv"}, "ca": {"kind": "ca"},
+           "window, fallback": {"fallback": True}}  # scoring the horizon's leads (below)
 TURN_AT, TURN_STEP = 100, (0.02, -0.01, 0.0)  # an abrupt change of velocity [m per sample]
 DROPOUT_FRACTION, GAP = 0.1, (120, 130)  # samples missing at random; a gap of 5 s
 COMPARE_STEPS = GAP[1] + 22  # the last sample the comparison scores
@@ -373,7 +374,9 @@ def compare_methods(steps: int = 200, horizon: int = 5, seeds: int = 8,
     out = {"steps": steps, "seeds": seeds, "random_motions": random_motions,
            "turn_at": TURN_AT, "dropout_fraction": DROPOUT_FRACTION, "gap": list(GAP)}
     for name, fields in METHODS.items():
-        cfg = predictor.PredictorConfig(**fields)
+        # the fallback picks by scored errors: it scores the leads compared here
+        cfg = predictor.PredictorConfig(**fields, **({"error_horizon": horizon}
+                                                     if fields.get("fallback") else {}))
         lead_errors = functools.partial(_lead_errors, cfg, horizon=horizon)
         run = compiler.jit(jax.vmap(jax.vmap(lead_errors, (None, None, 0)), (0, 0, None)))
         row = {}

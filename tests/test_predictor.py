@@ -339,12 +339,13 @@ def test_error_estimate_equals_brute_force_from_the_history(obstacle_path, metho
 
 
 @pytest.mark.parametrize("kind", ["cv", "mlp"])
-def test_a_measurement_after_a_gap_enters_as_the_line_from_the_last_one(kind):
+def test_a_measurement_after_a_gap_spreads_the_gap_s_error_over_it(kind):
     """An object held still, then moving at a constant step while unseen for 4 samples: the
     history extrapolated through the gap held it still, and the first measurement after it,
     0.4 m from both extrapolations (beyond the 0.25-m gate, which the missing samples widen),
-    is accepted and enters as the line from the last one, its step the gap's mean per sample
-    (shifted in, the whole gap's displacement would read as one sample's step)."""
+    is accepted and its error spread over the gap's imputed rows: here the line from the last
+    measurement, its step the gap's mean per sample (shifted in, the whole gap's displacement
+    would read as one sample's step)."""
     cfg = predictor.PredictorConfig(kind=kind, window=20)
     s = predictor.init(cfg, jax.random.PRNGKey(0))
     still, step = jnp.array([0.3, 0.2, 0.1]), jnp.array([0.08, 0.0, 0.0])
@@ -366,6 +367,16 @@ def test_a_measurement_after_a_gap_enters_as_the_line_from_the_last_one(kind):
     for _ in range(6):
         seen = update(seen, still)
     assert int(update(seen, z).rejected) == 1
+    # an error within the steps the object was seen to make is the model's: its imputation
+    # is kept (an accelerating object, steps of 10-15 cm, one sample missing)
+    curve = [jnp.array([0.1 * k, 0.01 * k * k, 0.0]) for k in range(7)]
+    s = predictor.init(cfg, jax.random.PRNGKey(0))
+    for p in curve[:5]:
+        s = update(s, p)
+    s = update(s, jnp.full(3, jnp.nan))
+    after = update(s, curve[6])
+    assert 0 < float(jnp.linalg.norm(curve[6] - predictor.one_step(s))) < float(s.largest_step)
+    np.testing.assert_array_equal(after.history, jnp.stack([curve[6], *s.history[:2]]))
 
 
 def test_fallback_forecasts_by_constant_velocity_while_its_errors_are_the_smaller(

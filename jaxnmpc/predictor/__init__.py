@@ -13,7 +13,9 @@ the predictor also scores itself: each sample it compares what it predicted j sa
 what it now measures, j = 1..L, and keeps the largest such error of the last `error_window`
 scored samples as its error estimate e_j (`state.error`), and an online conformal bound q_j
 on the next such error at level 1 - alpha (`state.quantile`: e_j inflated by a factor that
-adaptive conformal inference adapts). Equations: docs/predictor.md, docs/conformal.md.
+adaptive conformal inference adapts). With `fallback` it also scores constant-velocity
+extrapolation, and forecasts by it while its errors are the smaller. Equations:
+docs/predictor.md, docs/conformal.md.
 
 Here: the settings, the state and the sample's bookkeeping (history, outliers, the training
 pair, self-scoring). `network` holds the MLP, its scaled inputs and its Jacobian; `window` the
@@ -371,8 +373,10 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
 
     A missing measurement, or an outlier (farther than `outlier_gate` from the one-step
     prediction), is skipped: the history rolls on with the model's prediction, the weights and the
-    window are untouched, and a counter records it. A pair enters the window only when its three
-    inputs and its target were all measured.
+    window are untouched, and a counter records it. The first measurement after such samples,
+    if farther from the imputed prediction than any step the object was measured to make, has
+    its error spread over the imputed rows (docs/predictor.md). A pair
+    enters the window only when its three inputs and its target were all measured.
     """
     cfg = state.config
     dtype = state.history.dtype
@@ -413,14 +417,21 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     new_row = jnp.where(accept, safe_meas, pred)
     shifted = jnp.concatenate([new_row[None], state.history[:2]])
     # The first measurement after samples unseen: the rows imputed meanwhile were the model's
-    # own extrapolation, and shifting it in would read the whole gap's prediction error as
-    # one sample's step (a sphere unseen for 4 s then extrapolated at 15 cm per sample). The
-    # history is redrawn as the line from the last measurement, its step the mean per sample.
+    # own extrapolation, and shifting it in after them reads the gap's prediction error as one
+    # sample's step. Where that error is larger than any step the object was measured to make
+    # (it changed its motion unseen: a sphere unseen for 4 s was then extrapolated at 15 cm per
+    # sample) it is spread over the gap instead: the row of the gap's t-th sample (of a + 1
+    # since the last measurement) moves by t / (a + 1) of it, so the steps' mean is the
+    # measured one. A smaller error is the model's own, and its imputation is kept.
     elapsed = (state.unseen + 1).astype(dtype)
-    step = (safe_meas - state.last_measured) / elapsed
-    redrawn = safe_meas[None, :] - jnp.arange(3, dtype=dtype)[:, None] * step[None, :]
+    surprise = safe_norm(safe_meas - pred) > state.largest_step
+    spread = jnp.maximum(elapsed - jnp.arange(3, dtype=dtype), 0.0) / elapsed  # (3,)
+    imputed = jnp.concatenate([pred[None], state.history[:2]])
+    corrected = imputed + spread[:, None] * (safe_meas - pred)[None, :]
+    gap_ends = accept & ~first & (state.unseen > 0) & surprise
     history = jnp.where(restart, jnp.broadcast_to(safe_meas, (3, 3)),
-                        jnp.where(accept & ~first & (state.unseen > 0), redrawn, shifted))
+                        jnp.where(gap_ends, corrected, shifted))
+    step = (safe_meas - state.last_measured) / elapsed  # the gap's mean step per sample
     real = jnp.where(restart, jnp.array([True, False, False]),
                      jnp.concatenate([accept[None], state.real[:2]]))
     if cfg.error_horizon:
