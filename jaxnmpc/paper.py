@@ -325,7 +325,7 @@ def run_predictor(out: Path, steps: int = 200, horizon: int = 5, window: int = 1
 
 # the compared predictors, as `PredictorConfig` fields (built when run: no array at import)
 METHODS = {"window": {}, "rls": {"method": "rls"}, "cv": {"kind": "cv"}, "ca": {"kind": "ca"},
-           "window, fallback": {"fallback": True}}  # scoring the horizon's leads (below)
+           "window fallback": {"fallback": True}}  # scoring the horizon's leads (below)
 TURN_AT, TURN_STEP = 100, (0.02, -0.01, 0.0)  # an abrupt change of velocity [m per sample]
 DROPOUT_FRACTION, GAP = 0.1, (120, 130)  # samples missing at random; a gap of 5 s
 COMPARE_STEPS = GAP[1] + 22  # the last sample the comparison scores

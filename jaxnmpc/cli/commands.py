@@ -18,7 +18,7 @@ def predictor_config(args):
     from jaxnmpc.predictor import PredictorConfig
 
     alpha = getattr(args, "alpha", None)
-    return PredictorConfig(method=args.predictor, fallback=getattr(args, "fallback", False),
+    return PredictorConfig(method=args.predictor, fallback=args.fallback,
                            **({} if alpha is None else {"miscoverage": alpha}))
 
 
