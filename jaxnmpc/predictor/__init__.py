@@ -326,7 +326,7 @@ def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Arr
     cfg = state.config
     h = state.history if history is None else history
     if cfg.kind == "cv":
-        return 2 * h[0] - h[1]
+        return _steady(h)
     if cfg.kind == "ca":
         return 3 * h[0] - 3 * h[1] + h[2]
     out = mlp(state.weights, features(cfg, h, state.origin))
@@ -334,7 +334,12 @@ def one_step(state: PredictorState, history: jax.Array | None = None) -> jax.Arr
         size = safe_norm(out)
         out = out * jnp.minimum(1.0, state.largest_change / jnp.maximum(size, 1e-30))
     out = decode(cfg, h, out)
-    return jnp.where(state.use_cv, 2 * h[0] - h[1], out) if cfg.candidates else out
+    return jnp.where(state.use_cv, _steady(h), out) if cfg.candidates else out
+
+
+def _steady(history: jax.Array) -> jax.Array:
+    """The next position by constant velocity from a (3, 3) history (newest first): (3,)."""
+    return 2 * history[0] - history[1]
 
 
 def reach(state: PredictorState, horizon: int) -> jax.Array:
@@ -388,9 +393,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     # an outlier is far from the model's prediction and from constant-velocity extrapolation:
     # near the latter it is the network that is off (overfitted to an abrupt turn), and
     # rejecting the measurement would keep it from ever learning better
-    steady = 2 * state.history[0] - state.history[1]
     jump = jnp.minimum(jnp.sqrt(jnp.sum((safe_meas - pred) ** 2)),
-                       jnp.sqrt(jnp.sum((safe_meas - steady) ** 2)))
+                       jnp.sqrt(jnp.sum((safe_meas - _steady(state.history)) ** 2)))
     # after samples missing, both extrapolations are that many samples old: widen the gate by
     # them (not by the rejections in a row just before, which `outlier_patience` counts)
     far = jump > cfg.outlier_gate * (1 + state.unseen - state.streak).astype(dtype)
