@@ -380,8 +380,8 @@ def update(state: PredictorState, measurement: jax.Array) -> PredictorState:
     prediction), is skipped: the history rolls on with the model's prediction, the weights and the
     window are untouched, and a counter records it. The first measurement after such samples,
     if farther from the imputed prediction than any step the object was measured to make, has
-    its error spread over the imputed rows (docs/predictor.md). A pair
-    enters the window only when its three inputs and its target were all measured.
+    its error spread over the imputed rows (docs/predictor.md). A pair enters the window only
+    when its three inputs and its target were all measured.
     """
     cfg = state.config
     dtype = state.history.dtype
