@@ -6,9 +6,13 @@ import os
 # rules), and tests/test_compiler.py compares optimised and unoptimised results. Tests that
 # compare two programs to the bit or run long compile optimised (helpers.optimised). Set before
 # JAX starts its backend; processes the tests start inherit it. The benchmarks run optimised.
-OPTIMISATION = "--xla_backend_optimization_level=0"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPTIMISATION}".strip()
+# The library's own CPU option (`jaxnmpc.compiler`: XLA's former kernel emitters) is given
+# here too, so that the programs a test or a documented block jits itself with `jax.jit`
+# compile as the library's do (the README's quickstart block: 40% of its compile).
+FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+for _name, _value in FLAGS.items():
+    if _name not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_name}={_value}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -29,10 +29,13 @@ def test_timed_compiles_apart_and_returns_the_result():
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
+@pytest.mark.slow
 def test_the_device_check_runs_at_tiny_sizes(tmp_path):
     """benchmarks/bench_device.py --tiny, in a process of its own (float32 as a user's, not the
     suite's float64): every section prints and writes finite figures, and the float64 run on
-    the default device (here the CPU) equals the CPU's."""
+    the default device (here the CPU) equals the CPU's. A whole-tool run (five programs
+    compiled, 95 s alone here): `-m slow`; its pieces (the batched solve, the Monte-Carlo
+    study, the forward-mode gradient, a run on a device of choice) are the default run's."""
     out = tmp_path / "device.json"
     run = subprocess.run([sys.executable, str(BENCHMARKS / "bench_device.py"), "--tiny",
                           "--json", str(out)], capture_output=True, text=True, timeout=900)

@@ -72,9 +72,10 @@ def test_the_options_change_the_machine_code_not_the_arithmetic():
         xs = dynamics.rollout(params, x0, V, 0.5, 4)
         return xs, jax.vmap(geometry.clearance, (None, 0, None))(params, xs[:, :4], obstacles)
 
-    # the reference at XLA's default optimisation level too (tests/conftest.py compiles the
-    # suite unoptimised)
-    ours, default = compiler.jit(run)(x0, V), jax.jit(run)(x0, V)
+    # the references with XLA's own emitters and at its default optimisation level
+    # (tests/conftest.py compiles the suite unoptimised, with the library's option in XLA_FLAGS)
+    ours = compiler.jit(run)(x0, V)
+    default = jax.jit(run, compiler_options={"xla_cpu_use_fusion_emitters": True})(x0, V)
     assert ours[0].dtype == jnp.float64
     assert np.all(np.isfinite(default[0]))
     for ref in (default, optimised(run)(x0, V)):

@@ -206,7 +206,7 @@ def test_map_batched_over_four_devices_keeps_every_row_in_order():
 @pytest.mark.parametrize("pid", [0, 1])
 def test_a_lone_process_fails_within_the_initialization_timeout(procs, tmp_path, pid):
     """Process 0 alone waits for peers that never come; process 1 alone for a coordinator."""
-    init = 10
+    init = 5
     t0 = time.monotonic()
     procs.start("lone", ["monte-carlo", "--scenes", "2", "--duration", "2",
                          *_dist_args(pid, 2, _free_port(), tmp_path / "out", init=init)])
