@@ -15,7 +15,7 @@ from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
 from helpers import P
 
-from jaxnmpc import nmpc, scenarios, sensitivity
+from jaxnmpc import compiler, nmpc, scenarios, sensitivity
 
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)
@@ -27,9 +27,15 @@ def gradient():
     """The derivative of a whole closed loop through every parameter group, the product's
     central claim, in forward mode: its program (one tangent) is the one tune's two
     weights take, so it is compiled once for this file and test_tune.py (reverse mode's
-    took 198 s of a loaded worker, forward mode's 133 s with two tangents vmapped)."""
-    return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=sensitivity.GROUPS,
-                                   obstacle_params=EQ9, predictor_config=PCFG, mode="forward")
+    took 198 s of a loaded worker, forward mode's 133 s with two tangents vmapped). It runs
+    once per number (107), so it is compiled optimised (helpers.optimised): 67 s in all
+    against 80 s unoptimised, on an idle machine here."""
+    with pytest.MonkeyPatch.context() as mp:
+        options = compiler.options()
+        mp.setattr(compiler, "options", lambda: {**options, "xla_backend_optimization_level": 2})
+        return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking",
+                                       wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                       predictor_config=PCFG, mode="forward")
 
 
 def objective(theta=None, q0=None, obstacle=None):
