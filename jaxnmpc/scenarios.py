@@ -215,8 +215,9 @@ def time_scaled_spheres(scenario: Scenario, speed) -> Scenario:
     return scenario.replace(obstacles=scenario.obstacles.moved(scaled.reshape(centers.shape)))
 
 
-def _start_and_path(rng, fk, t: np.ndarray):
-    """A random reachable start pose q0 (4,) and an ellipse through its tip in a vertical plane,
+def _start_and_path(rng, fk, params: ArmParams, t: np.ndarray):
+    """A random reachable start pose q0 (4,) of the arm `params` (its tip by `fk`, a jitted
+    `forward_kinematics`) and an ellipse through its tip in a vertical plane,
     traversed once in 30-60 s; None when the draw is rejected (the tip too near or far from the
     base axis, or the path beyond 95% of the reach).
 
@@ -224,7 +225,7 @@ def _start_and_path(rng, fk, t: np.ndarray):
       (q0, tip (3,), path (L, 3), tangent (3,) of the plane, ax_u, ax_v the half axes [m]).
     """
     q0 = rng.uniform([-np.pi, 0.2, -1.6, -0.2], [np.pi, 0.7, -0.8, 0.8])
-    tip = np.asarray(fk(ArmParams.paper(), jnp.asarray(q0)))
+    tip = np.asarray(fk(params, jnp.asarray(q0)))
     radial = np.hypot(tip[0], tip[1])
     az = np.arctan2(tip[1], tip[0])
     tangent = np.array([-np.sin(az), np.cos(az), 0.0])
@@ -275,7 +276,7 @@ def random_scenes(seed: int, n: int, duration: float = 30.0,
     t = np.arange(steps + 1 + LOOKAHEAD) * T
     scenes, eq9, phases = [], [], []
     while len(scenes) < n:
-        drawn = _start_and_path(rng, fk, t)
+        drawn = _start_and_path(rng, fk, params, t)
         if drawn is None:
             continue
         q0, tip, path, tangent, ax_u, ax_v = drawn
@@ -387,7 +388,7 @@ def adversarial_scenes(seed: int, n: int, duration: float = 30.0,
     scenes, families = [], []
     while len(scenes) < n:
         family = ADVERSARIAL[len(scenes) % len(ADVERSARIAL)]
-        drawn = _start_and_path(rng, fk, t)
+        drawn = _start_and_path(rng, fk, params, t)
         if drawn is None:
             continue
         q0, tip, path, tangent, ax_u, ax_v = drawn

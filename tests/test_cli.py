@@ -190,10 +190,14 @@ def test_every_closed_loop_command_takes_the_sqp_budget(monkeypatch, tmp_path):
                          (sensitivity, "sensitivity"), (sweep, "monte_carlo"),
                          (jaxnmpc.tune, "tune"), (oracle, "run")):
         monkeypatch.setattr(target, name, reached)
+    # the fewest random scenes: the commands draw them before the stand-in is reached
+    few = {"monte-carlo": ["--scenes", "1"], "tune": ["--train", "1", "--held-out", "1"],
+           "oracle": ["--scenes", "1"]}
     try:
         for command in BUDGETED:
             with pytest.raises(_Reached):
-                cli.main(command + ["--iterations", "33", "--out", str(tmp_path)])
+                cli.main(command + few.get(command[0], []) + ["--iterations", "33", "--out",
+                                                               str(tmp_path)])
     finally:
         cache.enable_compilation_cache()  # the session's: the unrolled commands turn it off
     assert seen == [33] * len(BUDGETED)
