@@ -254,7 +254,8 @@ def _scene(q0, path, centers, radius, cube, T, steps, seen=None) -> Scenario:
 
 
 def _stack(scenes: list[Scenario]) -> Scenario:
-    return jax.tree.map(lambda *x: jnp.stack(x), *scenes)
+    # on the host: an eager jnp.stack of n arrays compiles a concatenation of n operands
+    return jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *scenes)
 
 
 def random_scenes(seed: int, n: int, duration: float = 30.0,
