@@ -8,7 +8,7 @@ import os
 # JAX starts its backend; processes the tests start inherit it. The benchmarks run optimised.
 # The library's own CPU option (`jaxnmpc.compiler`: XLA's former kernel emitters) is given
 # here too, so that the programs a test or a documented block jits itself with `jax.jit`
-# compile as the library's do (the README's quickstart block: 40% of its compile).
+# compile as the library's do (the 2-s closed loop under `jax.jit`: 8.8 s against 13.1 s).
 FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
 for _name, _value in FLAGS.items():
     if _name not in os.environ.get("XLA_FLAGS", ""):
