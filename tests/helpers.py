@@ -18,12 +18,16 @@ from jaxnmpc.scenarios import Scenario
 P = ArmParams.paper()
 
 
+def optimised_options() -> dict:
+    """The library's compile options at XLA's default optimisation level, as a user's program
+    is compiled (tests/conftest.py compiles the rest of the suite unoptimised)."""
+    return {**compiler.options(), "xla_backend_optimization_level": 2}
+
+
 def optimised(fn):
-    """`fn` jitted with the library's options at XLA's default optimisation level, as a user's
-    program is compiled: for tests that compare two programs to the bit or run long
-    (tests/conftest.py compiles the rest of the suite unoptimised)."""
-    return jax.jit(fn, compiler_options={**compiler.options(),
-                                         "xla_backend_optimization_level": 2})
+    """`fn` jitted with `optimised_options()`: for tests that compare two programs to the bit
+    or run long."""
+    return jax.jit(fn, compiler_options=optimised_options())
 
 
 def strict(text: str):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
-from helpers import P
+from helpers import P, optimised_options
 
 from jaxnmpc import compiler, nmpc, scenarios, sensitivity
 
@@ -28,11 +28,11 @@ def gradient():
     central claim, in forward mode: its program (one tangent) is the one tune's two
     weights take, so it is compiled once for this file and test_tune.py (reverse mode's
     took 198 s of a loaded worker, forward mode's 133 s with two tangents vmapped). It runs
-    once per number (107), so it is compiled optimised (helpers.optimised): 67 s in all
-    against 80 s unoptimised, on an idle machine here."""
+    once per number (107), so it is compiled optimised (`helpers.optimised_options`): 67 s in
+    all against 80 s unoptimised, on an idle machine here."""
     with pytest.MonkeyPatch.context() as mp:
-        options = compiler.options()
-        mp.setattr(compiler, "options", lambda: {**options, "xla_backend_optimization_level": 2})
+        options = optimised_options()
+        mp.setattr(compiler, "options", lambda: dict(options))  # a new dict, as options() gives
         return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking",
                                        wrt=sensitivity.GROUPS, obstacle_params=EQ9,
                                        predictor_config=PCFG, mode="forward")
