@@ -28,7 +28,11 @@ def main(precision="float64", scenes=64, iterations=12, seed=0, variants="[{}]")
         clear = np.asarray(trace.clearance)
         unsafe = sum(metrics.unsafe_steps(jax.tree.map(lambda x, i=i: x[i], trace))
                      for i in range(status.shape[0]))
-        print(f"{precision} budget {iterations} {overrides}: certified "
+        t = np.asarray(trace.t)
+        err = np.asarray(trace.tracking_error)
+        rms = np.sqrt(np.mean(np.where(t >= 10.0, err, 0.0) ** 2, axis=1) / np.mean(t[0] >= 10.0))
+        print(f"{precision} budget {iterations} {overrides}: median RMS tracking after 10 s "
+              f"{1e3 * np.median(rms):.2f} mm; certified "
               f"{100 * np.mean(status == solver.CONVERGED):.2f}%",
               {name: int(np.sum(status == i)) for i, name in enumerate(solver.STATUS)},
               {name: int(np.sum(test == i)) for i, name in enumerate(solver.TESTS)},

@@ -1,6 +1,6 @@
 """The solver of the NMPC problem (`jaxnmpc.nmpc`): SQP with generalised Gauss-Newton steps on
-forward sensitivities, an interior-point QP (`jaxnmpc.qp`) and Levenberg-Marquardt control of
-the step.
+forward sensitivities, an interior-point QP (`jaxnmpc.qp`), second-order corrections of the
+step and Levenberg-Marquardt control of it.
 
 `solve` is `initial_context`, one loop of `sqp_iteration`, `_finish` (the shape of MuJoCo
 MJX's solver): one pure function of arrays that jits, vmaps across scenarios and
@@ -24,19 +24,22 @@ from jaxnmpc.geometry import Obstacles, link_distances
 from jaxnmpc.nmpc import NMPCConfig, Prediction
 from jaxnmpc.params import ArmParams
 
-__all__ = ["ACTIVE_MULTIPLIER", "ARMIJO", "Context", "CONVERGED", "DAMPING_GROWTH", "DAMPING_MIN",
-           "DAMPING_SHRINK", "DAMPING_TRUSTED", "DECREASE_ULPS", "FALLBACK", "GOOD_MODEL",
-           "INFEASIBLE", "initial_context", "initial_guess", "kkt_matrix", "LANE_SHARE", "lanes",
-           "Linearisation", "linearise", "MERIT_ULPS", "merit_value", "MIN_LANES", "NO_TEST",
-           "pair_derivatives", "PENALTY_GROWTH", "PENALTY_MAX", "POOR_MODEL", "Problem",
-           "problem_scales", "qp_data", "qp_step", "RIDGE", "RUNNING", "Scales", "SHIFTED",
-           "SINGULAR_KKT", "SMALL_DECREASE", "SMALL_STEP", "SNAP", "SOLUTION", "solve",
-           "SolveResult", "sqp_iteration", "STALLED", "STATUS", "term_model", "TESTS"]
+__all__ = ["ACTIVE_MULTIPLIER", "ARMIJO", "Context", "CONVERGED", "DAMPING_FAIR",
+           "DAMPING_GROWTH", "DAMPING_MIN", "DAMPING_SHRINK", "DAMPING_TRUSTED",
+           "DECREASE_ULPS", "evaluate", "Evaluation", "FALLBACK", "GOOD_MODEL",
+           "INFEASIBLE", "initial_context", "initial_guess", "kkt_matrix", "LANE_SHARE",
+           "lanes", "Linearisation", "linearise", "MERIT_ULPS", "merit_value",
+           "MIN_LANES", "NO_TEST", "pair_derivatives", "PENALTY_GROWTH", "PENALTY_MAX",
+           "POOR_MODEL", "Problem", "problem_scales", "qp_data", "qp_step", "RIDGE",
+           "RUNNING", "Scales", "second_order_correction", "SHIFTED", "SINGULAR_KKT",
+           "SMALL_DECREASE", "SMALL_STEP", "SNAP", "SOLUTION", "solve", "SolveResult",
+           "sqp_iteration", "STALLED", "STATUS", "term_model", "TESTS"]
 
-# Each iteration tries the last QP's step: one forward pass with forward sensitivities in the 8
-# voltages at the trial point gives both its merit (accept or reject) and, if accepted, the next
-# linearisation; then the QP is solved at the (new or kept) point, and its step decides whether
-# the solve is done. One linearisation and one QP per iteration, no separate line-search passes.
+# Each iteration tries the last QP's step and its second-order correction (one more QP): a
+# forward pass at each gives its merit, and one forward pass with forward sensitivities in the
+# 8 voltages at the better one gives the merit that accepts or rejects it and, if accepted, the
+# next linearisation. Then the QP is solved at the (new or kept) point, and its step decides
+# whether the solve is done. No separate line-search passes.
 
 # SolveResult.status
 RUNNING = 0  # the iteration budget ran out first: U is the best plan seen (`_better`)
@@ -97,6 +100,7 @@ ARMIJO = 1e-4  # fraction of the model's predicted merit decrease that a step mu
 MERIT_ULPS = 8.0
 DAMPING_GROWTH = 4.0  # Levenberg damping factor after a poor model or a rejected step
 DAMPING_SHRINK = 16.0  # its divisor after a good model
+DAMPING_FAIR = 2.0  # its divisor after a model between poor and good
 # the QP's predicted decrease below this many ulps of the merit: nothing measurable is left
 DECREASE_ULPS = 16.0
 DAMPING_MIN = 0.25  # the damping set by the first poor model, relative to the QP's diagonal
@@ -138,6 +142,13 @@ class Linearisation(NamedTuple):
     grad: jax.Array  # (n,) gradient of the cost, n = Nc * 4, in scaled voltages
     hess: jax.Array  # (n, n) Gauss-Newton Hessian of the cost, in scaled voltages
     jac_c: jax.Array  # (m, n) constraint Jacobian, in scaled voltages
+
+
+class Evaluation(NamedTuple):
+    """A plan's cost and constraints without derivatives (what the merit and `_better` read)."""
+
+    cost: jax.Array  # ()
+    c: jax.Array  # (m,)
 
 
 class _Step(NamedTuple):
@@ -191,7 +202,14 @@ def _predict(config: NMPCConfig, params: ArmParams, U, problem: Problem) -> Pred
                         obstacles=problem.obstacles)
 
 
-def _violation(lin: Linearisation, scales: Scales) -> jax.Array:
+def evaluate(config: NMPCConfig, params: ArmParams, U, problem: Problem) -> Evaluation:
+    """The cost and constraints of the plan U (Nc, 4): one forward pass, no sensitivities."""
+    pred = _predict(config, params, U, problem)
+    return Evaluation(cost=nmpc.prediction_cost(config, pred, U),
+                      c=nmpc.constraints(config, pred).reshape(-1))
+
+
+def _violation(lin: Linearisation | Evaluation, scales: Scales) -> jax.Array:
     """(m,) the scaled violation of each constraint, >= 0."""
     return jnp.maximum(lin.c / scales.constraint, 0.0)
 
@@ -201,7 +219,7 @@ def _priced_violation(c, scales: Scales) -> jax.Array:
     return jnp.sum(jnp.maximum(c / scales.constraint - scales.forgiven, 0.0))
 
 
-def merit_value(lin: Linearisation, scales: Scales, penalty) -> jax.Array:
+def merit_value(lin: Linearisation | Evaluation, scales: Scales, penalty) -> jax.Array:
     """The l1 merit: cost plus the penalty times the priced constraint violation."""
     return lin.cost + penalty * _priced_violation(lin.c, scales)
 
@@ -355,11 +373,13 @@ def _status(config: NMPCConfig, lin: Linearisation, step: _Step, scales: Scales,
 
 def _damped(ctx: Context, ratio) -> jax.Array:
     """Levenberg-Marquardt control of the model's trust by the step's actual over predicted
-    merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U)."""
+    merit decrease (the Gauss-Newton model omits the curvature of the tip and D_o in U). A fair
+    model still lowers the damping: held there, the steps along the arm's nearly free
+    self-motion stay short and the solve creeps (docs/nmpc.md)."""
     return jnp.where(ratio > GOOD_MODEL, ctx.damping / DAMPING_SHRINK,
                      jnp.where(ratio < POOR_MODEL,
                                jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN),
-                               ctx.damping))
+                               ctx.damping / DAMPING_FAIR))
 
 
 def _priced(ctx: Context, scales: Scales) -> jax.Array:
@@ -369,7 +389,7 @@ def _priced(ctx: Context, scales: Scales) -> jax.Array:
                                                    PENALTY_MAX * scales.penalty), ctx.penalty)
 
 
-def _excess(config: NMPCConfig, lin: Linearisation, scales: Scales) -> jax.Array:
+def _excess(config: NMPCConfig, lin: Linearisation | Evaluation, scales: Scales) -> jax.Array:
     """() the scaled violation above tol, >= 0; inf where the model is not finite."""
     excess = jnp.maximum(jnp.max(_violation(lin, scales)) - config.tol, 0.0)
     return jnp.where(jnp.isfinite(excess) & jnp.isfinite(lin.cost), excess, jnp.inf)
@@ -381,18 +401,65 @@ def _better(excess, cost, best: _Best) -> jax.Array:
     return (excess < best.excess) | ((excess == best.excess) & (cost < best.cost))
 
 
+def second_order_correction(config: NMPCConfig, params: ArmParams, problem: Problem,
+                            scales: Scales, ctx: Context, c):
+    """(U (Nc, 4), the QP's multipliers (m,)): the trial of ctx.step corrected for the
+    constraints' curvature (Nocedal and Wright, Sec. 18.3). The QP at ctx.U again, its
+    linearised constraints' constant replaced by what the trial left over their linearisation,
+    c(trial) - J step, with c (m,) the trial's constraints: the corrected step holds an active
+    nonlinear bound to second order, where the plain step's violation makes the merit reject it
+    or doubt the model (ratios near 0.6, docs/nmpc.md)."""
+    H, g, G, _, lo, hi, nu = qp_data(ctx.U, ctx.lin, scales, ctx.damping, ctx.penalty)
+    sol = qp.solve(H, g, G, -(c - ctx.lin.jac_c @ ctx.step.x), lo, hi, nu,
+                   config.qp_iterations, *_kept(config, scales.constraint.size // config.Np),
+                   stop_when_held=config.differentiation == "implicit")
+    return _trial(ctx, sol.x, scales), sol.z
+
+
+def _trial(ctx: Context, x, scales: Scales) -> jax.Array:
+    """(Nc, 4) the plan ctx.U moved by the scaled step x (n,), within the box."""
+    return jnp.clip(ctx.U + (x * scales.voltage).reshape(ctx.U.shape), scales.lo, scales.hi)
+
+
+def _candidate(config: NMPCConfig, lin: Linearisation | Evaluation, scales: Scales, U,
+               best: _Best, warm) -> _Best:
+    """The best plan after considering U, of cost and constraints `lin`."""
+    excess = _excess(config, lin, scales)
+    return jax.tree.map(functools.partial(jnp.where, _better(excess, lin.cost, best)),
+                        _Best(U=U, excess=excess, cost=lin.cost, warm=warm), best)
+
+
 def sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem, scales: Scales,
              ctx: Context) -> Context:
-    """Try the QP's step (one linearisation at the trial point), accept or reject it on the l1
-    merit, then solve the QP at the resulting iterate. The first pass (`initial_context`, a
-    zero step from the warm start) is always accepted: it is the model and QP at the warm
-    start, in the loop's one copy of the linearisation and the QP rather than a second.
-    Every trial, accepted or not, is a candidate for the best plan."""
+    """Try the QP's step and its second-order correction (a forward pass at each), keep the one
+    of more merit decrease and linearise there, accept or reject it on the l1 merit, then solve
+    the QP at the resulting iterate. The first pass
+    (`initial_context`, a zero step from the warm start) is always accepted: it is the model
+    and QP at the warm start, in the loop's one copy of the linearisation and the QP rather
+    than a second. Every trial, accepted or not, is a candidate for the best plan."""
     first = ctx.iterations < 0
     merit = merit_value(ctx.lin, scales, ctx.penalty)
-    trial = jnp.clip(ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape),
-                     scales.lo, scales.hi)
-    lin = linearise(config, params, trial, problem, scales, ctx.step.z)
+    plain = _trial(ctx, ctx.step.x, scales)
+    plain_eval = evaluate(config, params, plain, problem)
+    # the first pass has no model yet (zeros): its correction, discarded, solves a unit QP,
+    # finite, so that no derivative through it meets an empty model
+    n = ctx.U.size
+    unit = Linearisation(cost=ctx.lin.cost, c=ctx.lin.c, grad=ctx.lin.grad,
+                         hess=jnp.eye(n, dtype=ctx.U.dtype), jac_c=ctx.lin.jac_c)
+    base = ctx._replace(lin=jax.tree.map(functools.partial(jnp.where, first), unit, ctx.lin))
+    corrected, corrected_z = second_order_correction(config, params, problem, scales, base,
+                                                     plain_eval.c)
+    corrected_eval = evaluate(config, params, corrected, problem)
+    best = _candidate(config, plain_eval, scales, plain, ctx.best, first)
+    best = jax.tree.map(lambda b, c: jnp.where(first, b, c), best, _candidate(
+        config, corrected_eval, scales, corrected, best, jnp.zeros((), bool)))
+    plain_actual, corrected_actual = (merit - merit_value(e, scales, ctx.penalty)
+                                      for e in (plain_eval, corrected_eval))
+    use = (~first & jnp.isfinite(corrected_actual)
+           & ~(jnp.isfinite(plain_actual) & (plain_actual >= corrected_actual)))
+    trial = jnp.where(use, corrected, plain)
+    lin = linearise(config, params, trial, problem, scales,
+                    jnp.where(use, corrected_z, ctx.step.z))
     actual = merit - merit_value(lin, scales, ctx.penalty)
     noise = MERIT_ULPS * jnp.finfo(merit.dtype).eps * jnp.abs(merit)
     accept = first | (jnp.isfinite(actual) & (actual >= ARMIJO * ctx.step.decrease - noise))
@@ -403,9 +470,6 @@ def sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem, scale
                         jnp.where(accept, _damped(ctx, ratio),
                                   jnp.maximum(ctx.damping * DAMPING_GROWTH, DAMPING_MIN)))
     penalty = _priced(ctx, scales)
-    excess = _excess(config, lin, scales)
-    best = jax.tree.map(functools.partial(jnp.where, _better(excess, lin.cost, ctx.best)),
-                        _Best(U=trial, excess=excess, cost=lin.cost, warm=first), ctx.best)
     warm_violation = jnp.where(first, jnp.max(jnp.maximum(lin.c, 0.0)), ctx.warm_violation)
     U = jnp.where(accept, trial, ctx.U)
     lin = jax.tree.map(lambda new, old: jnp.where(accept, new, old), lin, ctx.lin)

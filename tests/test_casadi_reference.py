@@ -182,7 +182,7 @@ def test_ipopt_solves_to_a_feasible_point_no_worse_than_its_start():
     np.testing.assert_allclose(again.U, sol.U, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["paper", "extras"])
+@pytest.mark.parametrize("name", list(CONFIGS))
 def test_acados_stages_sum_to_the_nmpc_cost(name):
     """The acados peer's OCP (`bench.acados_worker`): its stages' dynamics, costs and clearance,
     rolled out over the horizon with each problem's stage parameters, are `nmpc.py`'s problem
@@ -192,7 +192,7 @@ def test_acados_stages_sum_to_the_nmpc_cost(name):
 
     config = CONFIGS[name].replace(Nc=5)
     st = acados_worker.stage(config, P)
-    assert st.moves == (name == "extras")
+    assert st.moves == (float(config.move_weight) > 0)  # soft_only has none
     f = ca.Function("f", [st.x, st.u, st.p], [st.next_x, st.cost, st.terminal_cost,
                                                st.clearance, st.pairs])
     assert st.pairs.shape == (acados_worker.PAIRS, 1)

@@ -53,7 +53,7 @@ def ladder():
 
 def test_rung_configs_and_names():
     by = {r.name: oracle.rung_config(CONFIG, r) for r in oracle.RUNGS}
-    assert (by["controller"].Np, by["controller"].Nc, by["controller"].iterations) == (5, 2, 12)
+    assert (by["controller"].Np, by["controller"].Nc, by["controller"].iterations) == (5, 2, 20)
     assert (by["horizon_10"].Np, by["horizon_10"].Nc) == (10, 10)
     assert (by["converged"].Np, by["converged"].iterations) == (20, oracle.CONVERGED_ITERATIONS)
     assert float(by["converged"].T) == float(CONFIG.T)  # same sampling period on every rung

@@ -278,7 +278,7 @@ def _scaled_violation(config, U, x0, d, o):
 
 
 def test_a_capped_solve_returns_its_best_plan_and_names_its_test(batched_solve):
-    """At the paper's settings, cold starts and the budget of 12: a solve either is certified
+    """At the paper's settings, cold starts and the default budget: a solve either is certified
     (and says by which test) or returns a plan whose scaled violation is no larger than the
     shifted warm start's (beyond tol) and whose cost is no larger where both are feasible; a
     warm start that breaks the clearance bound is repaired, not applied."""
