@@ -31,7 +31,7 @@ __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "const
 
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
-SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0, move_weight=0.0)
+SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 VELOCITY_ROWS = 8  # per horizon step: the velocity bounds (8), upper then lower
 
@@ -60,8 +60,9 @@ class NMPCConfig:
       d_safe: [m] clearance bound of the optional hard constraint D_o >= d_safe.
       clearance_constraint: 1.0 turns that constraint on, 0.0 off (traced, so it sweeps).
       move_weight: weight of sum |(V(k+j) - V(k+j-1)) / h|^2, h half the voltage range
-        (move suppression; paper: none). 0.03 by default: without it the redundant arm's
-        self-motion is nearly free and the solves creep along it (docs/nmpc.md).
+        (move suppression; paper: 0). A small weight makes the redundant arm's nearly free
+        self-motion well posed and certifies more solves, at a price in tracking that kept
+        it off the preset (docs/nmpc.md).
       terminal_weight: extra weight on the last step's tracking term (paper: 0).
       clearance_temperature: soft-min temperature of D_o [m] (docs/geometry.md).
       dp_smoothing: eps [m] of D_p = sqrt(|e|^2 + eps^2) - eps, differentiable at e = 0.
@@ -115,7 +116,7 @@ class NMPCConfig:
     qd_max: jax.Array = leaf((np.deg2rad(400.0),) * 4, shape=JOINTS)
     d_safe: jax.Array = leaf(0.02, shape=())
     clearance_constraint: jax.Array = leaf(1.0, shape=(), nonnegative=True)
-    move_weight: jax.Array = leaf(0.03, shape=(), nonnegative=True)
+    move_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     terminal_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     clearance_temperature: jax.Array = leaf(0.005, shape=(), positive=True)
     dp_smoothing: jax.Array = leaf(1e-3, shape=(), nonnegative=True)
@@ -151,8 +152,8 @@ class NMPCConfig:
     def paper(cls, **overrides) -> NMPCConfig:
         """The settings `jaxnmpc paper` runs: T = 0.5 s, N_p = 5, N_c = 2, |V| <= 24 V,
         |qd| <= 400 deg/s, eq. (5) ranges, and this project's choices where the paper gives none
-        (docs/nmpc.md): Q = 1, R = 0.05, move suppression 0.03, a budget of 20 SQP iterations
-        and the hard clearance bound D_o >= d_safe = 2 cm."""
+        (docs/nmpc.md): Q = 1, R = 0.05, a budget of 20 SQP iterations and the hard clearance
+        bound D_o >= d_safe = 2 cm."""
         return cls(**overrides)
 
     @classmethod

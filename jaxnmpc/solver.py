@@ -433,10 +433,10 @@ def sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem, scale
              ctx: Context) -> Context:
     """Try the QP's step and its second-order correction (a forward pass at each), keep the one
     of more merit decrease and linearise there, accept or reject it on the l1 merit, then solve
-    the QP at the resulting iterate. The first pass
-    (`initial_context`, a zero step from the warm start) is always accepted: it is the model
-    and QP at the warm start, in the loop's one copy of the linearisation and the QP rather
-    than a second. Every trial, accepted or not, is a candidate for the best plan."""
+    the QP at the resulting iterate. The first pass (`initial_context`, a zero step from the
+    warm start) is always accepted: it is the model and QP at the warm start, in the loop's one
+    copy of the linearisation and the QP rather than a second. Every trial, accepted or not,
+    is a candidate for the best plan."""
     first = ctx.iterations < 0
     merit = merit_value(ctx.lin, scales, ctx.penalty)
     plain = _trial(ctx, ctx.step.x, scales)

@@ -158,8 +158,7 @@ def synthetic_trace(K, T=0.5, S=1, Np=5, dp=None, horizon_error=None):
 
 
 # --- the closed-loop derivatives' settings: test_sensitivity and test_tune share their programs
-# a converged solve: finite differences see the solution, not an iteration budget's rounding;
-# without move suppression the loop depends on Q and R through Q / R alone (tests/test_tune.py)
+# a converged solve: finite differences see the solution, not an iteration budget's rounding
 DERIVATIVE_CONFIG = nmpc.NMPCConfig.paper(clearance_constraint=0.0, iterations=60, tol=1e-14,
-                                          decrease_tol=1e-14, move_weight=0.0)
+                                          decrease_tol=1e-14)
 DERIVATIVE_PREDICTOR = predictor.PredictorConfig(window=10)

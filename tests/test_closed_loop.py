@@ -26,7 +26,6 @@ from jaxnmpc import closed_loop, compiler, nmpc, scenarios
 from jaxnmpc.scenarios import Scenario
 
 KEY = jax.random.PRNGKey(1)
-START_UP = 6  # samples (3 s) for the line scene's arm to leave rest and reach its path
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +45,8 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
         assert finite(tr)
         assert float(jnp.max(jnp.abs(tr.V))) <= 24.0 + 1e-9
         assert not bool(jnp.any(tr.fallback))
-    # without the sphere the tip follows the line, straight through where the sphere would be,
-    # once started (the preset's move suppression holds the tip up to 14 mm behind the line
-    # while the arm leaves rest, in the first 2.5 s; docs/nmpc.md)
-    assert float(jnp.max(b.tracking_error[START_UP:])) < 0.01
+    # without the sphere the tip follows the line, straight through where the sphere would be
+    assert float(jnp.max(b.tracking_error[2:])) < 0.01
     centre = with_sphere.obstacles.spheres.center[0, :]
     through = jnp.min(jnp.linalg.norm(b.tip - jnp.asarray(centre), axis=1))
     assert float(through) < 0.05
@@ -60,15 +57,14 @@ def test_sphere_on_the_path_makes_the_arm_detour(sim):
 
 def zigzag_scene():
     """A 5 cm sphere 15 cm above the line, still for 3 s, then dropping towards it and back in a
-    triangle wave (15 cm, period 3 s): each turn is a change the predictor cannot foresee.
+    triangle wave (14 cm, period 3 s): each turn is a change the predictor cannot foresee.
     (With the predictor's change-of-step input, the former 10 cm and 2 s left the run without
-    the margin only 0.09 mm inside d_safe; with the solver's second-order correction and move
-    suppression, the former 14 cm left it 0.04 mm outside.)"""
+    the margin only 0.09 mm inside d_safe.)"""
     centre = LINE_START + 5.0 * LINE_VELOCITY + np.array([0.0, 0.0, 0.15])
 
     def sphere(t):
         phase = jnp.mod((t - 3.0) / 3.0, 1.0)
-        drop = jnp.where(t < 3.0, 0.0, 0.075 * jnp.where(phase < 0.5, 4 * phase, 4 - 4 * phase))
+        drop = jnp.where(t < 3.0, 0.0, 0.07 * jnp.where(phase < 0.5, 4 * phase, 4 - 4 * phase))
         return jnp.asarray(centre) - jnp.array([0.0, 0.0, 1.0]) * drop
 
     return Scenario.from_functions(q0=LINE_Q0, duration=LINE_DURATION, desired=line_path,
