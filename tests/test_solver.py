@@ -440,3 +440,35 @@ def test_a_term_added_to_the_list_alone_reaches_the_cost_and_the_solver(monkeypa
     assert float(lin.cost) > float(before[0].cost)
     np.testing.assert_allclose(lin.grad, grad.reshape(-1) * scales.voltage, rtol=1e-9, atol=1e-14)
     assert not np.allclose(lin.grad, before[0].grad, rtol=1e-6)
+
+
+def test_the_second_order_correction_absorbs_the_bounds_curvature():
+    """From a cold start the QP's first step keeps its linearised clearance rows but breaks the
+    true ones (the bound's curvature); the correction, the same QP with the constraints'
+    constant moved to what the trial left over their linearisation, removes that violation.
+    A plan's evaluation is its linearisation's cost and constraints."""
+    config = nmpc.NMPCConfig.paper()
+    x0, d, o = instance(3)
+
+    @jax.jit
+    def trials(x0, d, o):
+        rows = nmpc.constraint_rows(o)
+        scales = solver.problem_scales(config, x0.dtype, rows)
+        problem = solver.Problem(x0, d, o)
+        ctx = solver.initial_context(scales, jnp.zeros((config.Nc, 4), x0.dtype),
+                                     jnp.zeros((config.Np, rows), x0.dtype))
+        ctx = solver.sqp_iteration(config, P, problem, scales, ctx)  # the model at U = 0
+        plain = solver.evaluate(config, P, ctx.U + (ctx.step.x * scales.voltage).reshape(
+            ctx.U.shape), problem)
+        lin = solver.linearise(config, P, ctx.U + (ctx.step.x * scales.voltage).reshape(
+            ctx.U.shape), problem, scales, ctx.step.z)
+        U, _ = solver.second_order_correction(config, P, problem, scales, ctx, plain.c)
+        corrected = solver.evaluate(config, P, U, problem)
+        return [jnp.max(jnp.maximum(e.c / scales.constraint, 0.0)) for e in (plain, corrected)
+                ], plain, lin
+
+    (plain_violation, corrected_violation), plain, lin = trials(x0, d, o)
+    assert float(plain_violation) > 100 * float(config.tol)  # the step breaks a bound
+    assert float(corrected_violation) <= 0.01 * float(plain_violation)
+    np.testing.assert_allclose(plain.cost, lin.cost, rtol=1e-12)
+    np.testing.assert_allclose(plain.c, lin.c, rtol=1e-12, atol=1e-15)
