@@ -43,8 +43,9 @@ class NMPCConfig:
 
     Attributes:
       Np, Nc: prediction and control horizons (N_c <= N_p); moves beyond N_c repeat the last.
-      iterations: SQP steps at most (each one linearisation and one QP, after the first pair
-        at the warm start); 1 with a warm start is the real-time iteration (RTI). A solve stops
+      iterations: SQP steps at most (each one linearisation and two QPs, the step's and its
+        second-order correction's, after the first pair at the warm start); 1 with a warm
+        start is the real-time iteration (RTI). A solve stops
         at the first recognised stationary point (under vmap each instance at its own).
       qp_iterations: interior-point iterations of each QP subproblem (jaxnmpc/qp.py).
       substeps: RK4 substeps of the prediction model per sampling period.

@@ -74,7 +74,7 @@ class SolveResult(NamedTuple):
     warm_violation: jax.Array  # () the same of the shifted warm start (rad/s or m)
     multipliers: jax.Array  # (Np, 8 + P) velocity (8) and pair clearance (P) multipliers
     step_norm: jax.Array  # () max |SQP step| at the last iterate, in half voltage ranges
-    iterations: jax.Array  # () int32 SQP steps tried (each one linearisation and one QP)
+    iterations: jax.Array  # () int32 SQP steps tried (each one linearisation and two QPs)
     status: jax.Array  # () int32, one of STATUS
     test: jax.Array  # () int32, one of TESTS: what certified a CONVERGED solve
     # () bool: the implicit derivative's KKT matrix at U was singular, so the derivative taken
