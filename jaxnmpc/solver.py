@@ -422,10 +422,10 @@ def _trial(ctx: Context, x, scales: Scales) -> jax.Array:
 
 
 def _candidate(config: NMPCConfig, lin: Linearisation | Evaluation, scales: Scales, U,
-               best: _Best, warm) -> _Best:
-    """The best plan after considering U, of cost and constraints `lin`."""
+               best: _Best, warm, considered=True) -> _Best:
+    """The best plan after considering U, of cost and constraints `lin` (where `considered`)."""
     excess = _excess(config, lin, scales)
-    return jax.tree.map(functools.partial(jnp.where, _better(excess, lin.cost, best)),
+    return jax.tree.map(functools.partial(jnp.where, considered & _better(excess, lin.cost, best)),
                         _Best(U=U, excess=excess, cost=lin.cost, warm=warm), best)
 
 
@@ -443,16 +443,14 @@ def sqp_iteration(config: NMPCConfig, params: ArmParams, problem: Problem, scale
     plain_eval = evaluate(config, params, plain, problem)
     # the first pass has no model yet (zeros): its correction, discarded, solves a unit QP,
     # finite, so that no derivative through it meets an empty model
-    n = ctx.U.size
-    unit = Linearisation(cost=ctx.lin.cost, c=ctx.lin.c, grad=ctx.lin.grad,
-                         hess=jnp.eye(n, dtype=ctx.U.dtype), jac_c=ctx.lin.jac_c)
+    unit = ctx.lin._replace(hess=jnp.eye(ctx.U.size, dtype=ctx.U.dtype))
     base = ctx._replace(lin=jax.tree.map(functools.partial(jnp.where, first), unit, ctx.lin))
     corrected, corrected_z = second_order_correction(config, params, problem, scales, base,
                                                      plain_eval.c)
     corrected_eval = evaluate(config, params, corrected, problem)
     best = _candidate(config, plain_eval, scales, plain, ctx.best, first)
-    best = jax.tree.map(lambda b, c: jnp.where(first, b, c), best, _candidate(
-        config, corrected_eval, scales, corrected, best, jnp.zeros((), bool)))
+    best = _candidate(config, corrected_eval, scales, corrected, best, jnp.zeros((), bool),
+                      considered=~first)
     plain_actual, corrected_actual = (merit - merit_value(e, scales, ctx.penalty)
                                       for e in (plain_eval, corrected_eval))
     use = (~first & jnp.isfinite(corrected_actual)
@@ -732,9 +730,8 @@ def _finish(data: _Data, ctx: Context, U0, lam0, inputs_ok) -> SolveResult:
     regularised = jnp.zeros((), bool)
     if config.differentiation == "implicit":
         U, regularised = _at_solution(U, lam, data)
-    pred = _predict(config, data.params, U, data.problem)
-    cost = nmpc.prediction_cost(config, pred, U)
-    violation = jnp.max(jnp.maximum(nmpc.constraints(config, pred), 0.0))
+    cost, c = evaluate(config, data.params, U, data.problem)
+    violation = jnp.max(jnp.maximum(c, 0.0))
     ok = inputs_ok & all_finite(cost, U, lam)
     return SolveResult(
         U=jnp.where(ok, U, U0), cost=jnp.where(ok, cost, jnp.inf),

@@ -458,10 +458,9 @@ def test_the_second_order_correction_absorbs_the_bounds_curvature():
         ctx = solver.initial_context(scales, jnp.zeros((config.Nc, 4), x0.dtype),
                                      jnp.zeros((config.Np, rows), x0.dtype))
         ctx = solver.sqp_iteration(config, P, problem, scales, ctx)  # the model at U = 0
-        plain = solver.evaluate(config, P, ctx.U + (ctx.step.x * scales.voltage).reshape(
-            ctx.U.shape), problem)
-        lin = solver.linearise(config, P, ctx.U + (ctx.step.x * scales.voltage).reshape(
-            ctx.U.shape), problem, scales, ctx.step.z)
+        trial = ctx.U + (ctx.step.x * scales.voltage).reshape(ctx.U.shape)
+        plain = solver.evaluate(config, P, trial, problem)
+        lin = solver.linearise(config, P, trial, problem, scales, ctx.step.z)
         U, _ = solver.second_order_correction(config, P, problem, scales, ctx, plain.c)
         corrected = solver.evaluate(config, P, U, problem)
         return [jnp.max(jnp.maximum(e.c / scales.constraint, 0.0)) for e in (plain, corrected)
