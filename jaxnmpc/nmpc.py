@@ -17,23 +17,27 @@ from jaxnmpc import dynamics
 from jaxnmpc._pytree import leaf, leaf_fields, pytree_dataclass, static, static_fields
 from jaxnmpc._validate import concrete
 from jaxnmpc.geometry import MOVING_LINKS, Obstacles, link_distances, soft_min
-from jaxnmpc.kinematics import forward_kinematics
+from jaxnmpc.kinematics import forward_kinematics, jacobian
 from jaxnmpc.params import JOINTS, SAMPLING_PERIOD, ArmParams
 
 __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "constraint_rows",
            "constraint_scale", "constraints", "cost", "COST_TERMS", "CostTerm", "DIFFERENTIATION",
            "every_step", "held_index", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask",
            "moves", "NMPCConfig", "pair_count", "predict", "Prediction", "prediction_cost",
-           "SCALARS", "smoothed_distance", "SOFT_ONLY", "squared", "STATIC",
+           "SCALARS", "self_motion", "SELF_MOTION_DAMPING", "smoothed_distance", "SOFT_ONLY",
+           "squared", "STATIC",
            "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
            "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
            "WEIGHTS"]
 
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
-SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0)
+SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0, self_motion_weight=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 VELOCITY_ROWS = 8  # per horizon step: the velocity bounds (8), upper then lower
+# [m] the self-motion term's pseudo-inverse damping: small beside the tip Jacobian's singular
+# values at working poses, so the term prices the null space alone; smooth where J loses rank
+SELF_MOTION_DAMPING = 1e-2
 
 
 @pytree_dataclass
@@ -64,11 +68,17 @@ class NMPCConfig:
         (move suppression; paper: 0). A small weight makes the redundant arm's nearly free
         self-motion well posed and certifies more solves, at a price in tracking that kept
         it off the preset (docs/nmpc.md).
+      self_motion_weight: weight of sum |q'_null / h|^2 over the predicted states, q'_null the
+        part of the joint velocity that moves no tip (`self_motion`), h half the velocity range
+        (paper: no such term). It damps the redundant arm's nearly free self-motion without
+        pricing the tip's motion: at the preset's 0.05 it certifies 99.2% of the float64
+        Monte-Carlo solves where 0 certifies 98%; from 0.06-0.07 the moving target's arm
+        stays short of its target for 15 s (docs/nmpc.md, "Damping the self-motion").
       terminal_weight: extra weight on the last step's tracking term (paper: 0).
       clearance_temperature: soft-min temperature of D_o [m] (docs/geometry.md).
       dp_smoothing: eps [m] of D_p = sqrt(|e|^2 + eps^2) - eps, differentiable at e = 0.
       merit_penalty: price of the scaled constraint violation in the l1 merit function and the
-        elastic QP, relative to Q + R + terminal_weight + move_weight (it must exceed every
+        elastic QP, relative to the sum of the cost's weights (`WEIGHTS`; it must exceed every
         scaled multiplier for the merit to be exact; too large a price rejects good steps).
       merit_slack: the scaled violation per constraint row that the merit leaves unpriced, in
         units of tol (0, the default: the exact l1 merit). At 1 the merit prices only what the
@@ -118,6 +128,7 @@ class NMPCConfig:
     d_safe: jax.Array = leaf(0.02, shape=())
     clearance_constraint: jax.Array = leaf(1.0, shape=(), nonnegative=True)
     move_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
+    self_motion_weight: jax.Array = leaf(0.05, shape=(), nonnegative=True)
     terminal_weight: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     clearance_temperature: jax.Array = leaf(0.005, shape=(), positive=True)
     dp_smoothing: jax.Array = leaf(1e-3, shape=(), nonnegative=True)
@@ -153,14 +164,14 @@ class NMPCConfig:
     def paper(cls, **overrides) -> NMPCConfig:
         """The settings `jaxnmpc paper` runs: T = 0.5 s, N_p = 5, N_c = 2, |V| <= 24 V,
         |qd| <= 400 deg/s, eq. (5) ranges, and this project's choices where the paper gives none
-        (docs/nmpc.md): Q = 1, R = 0.05, a budget of 20 SQP iterations and the hard clearance
-        bound D_o >= d_safe = 2 cm."""
+        (docs/nmpc.md): Q = 1, R = 0.05, a budget of 20 SQP iterations, the hard clearance
+        bound D_o >= d_safe = 2 cm and the self-motion damping (`self_motion_weight` 0.05)."""
         return cls(**overrides)
 
     @classmethod
     def soft_only(cls, **overrides) -> NMPCConfig:
         """The paper's formulation alone: obstacles enter only through the R term of eq. (5)
-        (R = 0.1, no hard clearance bound)."""
+        (R = 0.1, no hard clearance bound, no self-motion damping)."""
         return cls(**{**SOFT_ONLY, **overrides})
 
     def astype(self, dtype) -> NMPCConfig:
@@ -182,6 +193,7 @@ class Prediction(NamedTuple):
     dp: jax.Array  # (Np,) D_p
     do: jax.Array  # (Np,) smooth D_o (the soft minimum of `pairs`), the cost's clearance
     pairs: jax.Array  # (Np, P) each link-obstacle distance [m], P = `pair_count`; FAR if empty
+    jacobian: jax.Array  # (Np, 3, 4) d tip / d q at each predicted state [m/rad]
 
 
 def pair_count(obstacles: Obstacles) -> int:
@@ -240,12 +252,14 @@ def predict(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) ->
     """
     states = dynamics.rollout(params, x0, moves(config, U), config.T, config.substeps)
     tip = jax.vmap(forward_kinematics, (None, 0))(params, states[:, :4])
+    jac = jax.vmap(jacobian, (None, 0))(params, states[:, :4])
     e = tip - desired
     pairs = jax.vmap(lambda q, j: link_distances(params, q, obstacles.at(j)).reshape(
         -1))(states[:, :4], jnp.arange(config.Np))
     dp = jax.vmap(lambda e: smoothed_distance(config, e))(e)
     return Prediction(states=states, tip=tip, tip_error=e, dp=dp,
-                      do=soft_min(pairs, config.clearance_temperature), pairs=pairs)
+                      do=soft_min(pairs, config.clearance_temperature), pairs=pairs,
+                      jacobian=jac)
 
 
 def smoothed_distance(config: NMPCConfig, e) -> jax.Array:
@@ -312,6 +326,18 @@ def voltage_change(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     return jnp.diff(U, axis=0) / voltage_scale(config)[None, :]
 
 
+def self_motion(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
+    """(Np, 4) each predicted joint velocity's self-motion, in half velocity ranges h: the part
+    of q' / h that moves no tip, q' / h - J^T (J J^T + damping^2 I)^-1 J q' / h, with J the
+    tip's Jacobian (3, 4) at that state. The 4-joint arm has one such direction at a pose (the
+    null space of J); the damping keeps the term smooth where J loses rank."""
+    qd = pred.states[:, 4:] / (0.5 * (config.qd_max - config.qd_min))[None, :]
+    J = pred.jacobian
+    JJt = jnp.einsum("jia,jka->jik", J, J) + SELF_MOTION_DAMPING**2 * jnp.eye(3, dtype=J.dtype)[None]
+    tip_rate = jnp.einsum("jia,ja->ji", J, qd)
+    return qd - jnp.einsum("jia,ji->ja", J, jnp.linalg.solve(JJt, tip_rate[..., None])[..., 0])
+
+
 def tracking_value(config: NMPCConfig, e) -> jax.Array:
     return track_term(config, smoothed_distance(config, e))
 
@@ -358,6 +384,7 @@ COST_TERMS = (
     CostTerm("terminal_weight", tip_error, tracking_value, last_step, tracking_curvature),
     CostTerm("R", clearance, avoidance_value, every_step),  # eq. (5)
     CostTerm("move_weight", voltage_change, squared, between_moves),  # move suppression
+    CostTerm("self_motion_weight", self_motion, squared, every_step),  # null-space damping
 )
 WEIGHTS = tuple(term.weight for term in COST_TERMS)  # the weights' NMPCConfig fields
 
@@ -370,7 +397,7 @@ def term_weights(config: NMPCConfig, term: CostTerm, dtype) -> jax.Array:
 
 def prediction_cost(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     """The cost of a prediction made with the moves U (Nc, 4): the sum of `COST_TERMS` (eq. (5),
-    plus the optional move-suppression and terminal terms); scalar."""
+    plus the self-motion, move-suppression and terminal terms); scalar."""
     total = jnp.zeros((), pred.dp.dtype)
     for term in COST_TERMS:
         r = term.residual(config, pred, U)
@@ -401,7 +428,7 @@ def constraint_scale(config: NMPCConfig, pairs: int) -> jax.Array:
 
 
 def cost(config: NMPCConfig, params: ArmParams, U, x0, desired, obstacles) -> jax.Array:
-    """Eq. (5) (plus the optional move-suppression and terminal terms), scalar.
+    """Eq. (5) (plus the self-motion, move-suppression and terminal terms), scalar.
 
     Args:
       config: controller settings.

@@ -5,7 +5,7 @@ memory) or, for a few parameters, in forward mode (`jax.jvp`).
 
 Parameter groups (`wrt`):
   each weight of the cost's terms, `nmpc.WEIGHTS` ("Q", "R" of eq. (5), "terminal_weight",
-    "move_weight", and any term added to `nmpc.COST_TERMS`);
+    "move_weight", "self_motion_weight", and any term added to `nmpc.COST_TERMS`);
   "plant": every `ArmParams` leaf of the simulated arm (the controller's model held fixed:
     how much the run suffers when the real arm differs from the model);
   "model": every `ArmParams` leaf of the controller's model (the plant held fixed);

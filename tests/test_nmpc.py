@@ -55,3 +55,31 @@ def test_the_sampling_period_is_static_and_never_traced():
         jax.vmap(lambda T: nmpc.NMPCConfig.paper(T=T).Q)(jnp.array([0.25, 0.5]))
     with pytest.raises(ValueError, match=r"NMPCConfig\.T: .*cannot be traced"):
         jax.grad(lambda T: nmpc.NMPCConfig.paper().replace(T=T).Q)(0.5)
+
+
+def test_the_self_motion_term_is_the_velocity_s_null_space_part():
+    """`nmpc.self_motion` against the singular value decomposition of the tip's Jacobian: the
+    damped projector keeps each row-space component of q' / h by lambda^2 / (sigma^2 + lambda^2)
+    and the null-space component whole; so a velocity along the null space is kept (to 1e-9),
+    one that only moves the tip is dropped but for its damped share, and the cost adds the
+    term's weight times its squared norm over the predicted states."""
+    config = nmpc.NMPCConfig.paper()
+    x0, d, o = instance(2)
+    U = jnp.full((2, 4), 3.0)
+    pred = _predict(config, P, U, x0, d, o)
+    half = 0.5 * (np.asarray(config.qd_max) - np.asarray(config.qd_min))
+    lam = nmpc.SELF_MOTION_DAMPING
+    r = np.asarray(nmpc.self_motion(config, pred, U))
+    for j in range(config.Np):
+        u, s, vt = np.linalg.svd(np.asarray(pred.jacobian[j]))  # (3, 4): vt[3] spans the null
+        qd = np.asarray(pred.states[j, 4:]) / half
+        shares = np.append(lam**2 / (s**2 + lam**2), 1.0)
+        np.testing.assert_allclose(r[j], vt.T @ (shares * (vt @ qd)), atol=1e-12)
+        null = pred._replace(states=pred.states.at[j, 4:].set(vt[3] * half))
+        np.testing.assert_allclose(nmpc.self_motion(config, null, U)[j], vt[3], atol=1e-9)
+        tip_only = pred._replace(states=pred.states.at[j, 4:].set(vt[0] * half))
+        assert np.linalg.norm(nmpc.self_motion(config, tip_only, U)[j]) < 1e-2
+    without = config.replace(self_motion_weight=0.0)
+    np.testing.assert_allclose(
+        nmpc.prediction_cost(config, pred, U) - nmpc.prediction_cost(without, pred, U),
+        config.self_motion_weight * np.sum(r**2), rtol=1e-10)

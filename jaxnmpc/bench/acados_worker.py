@@ -74,7 +74,8 @@ class Stage(NamedTuple):
     moves: bool  # whether the previous voltage is a state
 
 
-P = 10  # per stage: desired tip (3), sphere centre (3) and radius, the weights of eq. (5) (3)
+P = 11  # per stage: desired tip (3), sphere centre (3) and radius, the weights (4): eq. (5)'s
+# tracking and avoidance, moves, self-motion
 PAIRS = 3  # links 2-4 and the one sphere: the clearance bound's rows per stage
 
 
@@ -90,12 +91,15 @@ def stage(config, params) -> Stage:
     x, u = ca.SX.sym("x", 8), ca.SX.sym("u", 4)
     u_prev = ca.SX.sym("u_prev", 4 if moves else 0)
     p = ca.SX.sym("p", P)
-    des, sph, rad, w_track, w_avoid, w_move = p[0:3], p[3:6], p[6], p[7], p[8], p[9]
+    des, sph, rad, w_track, w_avoid, w_move, w_self = p[0:3], p[3:6], p[6], p[7], p[8], p[9], p[10]
     empty = ca.SX(0, 1)
     dp, do, pairs = ref.tip_terms(config, params, 1, 0)(x[:4], des, sph, rad, empty, empty,
                                                         empty)
     track, avoid = ref.normalised(config, dp, do)
     terminal = w_track * track + w_avoid * avoid
+    if c["self_motion_weight"] > 0:
+        r = ref.self_motion(config, params, x)
+        terminal = terminal + w_self * ca.dot(r, r)
     cost = terminal
     if moves:
         du = (u - u_prev) / ref.voltage_scale(config)
@@ -108,18 +112,20 @@ def stage(config, params) -> Stage:
 
 def stage_parameters(config, desired, sphere, radius) -> np.ndarray:
     """(N + 1, P) each stage's parameters for one problem: desired (N, 3), sphere (N, 3) [m],
-    radius (). Stage 0 (the given state) costs nothing; the last carries the terminal weight;
+    radius (). Stage 0 (the given state) costs nothing (the self-motion term too); the last carries the terminal weight;
     moves are weighted between consecutive voltages (stages 1 .. N - 1)."""
     N = config.Np
     w = {k: float(np.asarray(getattr(config, k))) for k in ("Q", "R", "terminal_weight",
-                                                           "move_weight")}
+                                                           "move_weight", "self_motion_weight")}
     rows = []
     for j in range(N + 1):
         k = max(j - 1, 0)
         w_track = 0.0 if j == 0 else w["Q"] + (w["terminal_weight"] if j == N else 0.0)
         w_avoid = 0.0 if j == 0 else w["R"]
         w_move = w["move_weight"] if 1 <= j < N else 0.0
-        rows.append(np.concatenate([desired[k], sphere[k], [radius, w_track, w_avoid, w_move]]))
+        w_self = 0.0 if j == 0 else w["self_motion_weight"]
+        rows.append(np.concatenate([desired[k], sphere[k],
+                                    [radius, w_track, w_avoid, w_move, w_self]]))
     return np.stack(rows)
 
 

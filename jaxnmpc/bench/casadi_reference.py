@@ -7,7 +7,7 @@ are derived a second time from the Lagrangian, by CasADi's algorithmic different
 kinetic energy of the thin rods (docs/model.md): M = d^2 T / d qd^2 and
 C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq; the tests hold the two to each other. The geometry is
 `geometry.py`'s loop-free capsule-box distance (closed-form candidates) written once more.
-Cost (5), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
+Cost (5) (with the optional terms), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
 bound (one row per link-obstacle pair, as `nmpc.constraints`) as constraints, with exact first and
 second derivatives. Needs `pip install casadi` (the `bench` and `test` extras).
 
@@ -32,13 +32,13 @@ import numpy as np
 
 from jaxnmpc import dynamics
 from jaxnmpc.geometry import Obstacles
-from jaxnmpc.nmpc import NMPCConfig
+from jaxnmpc.nmpc import SELF_MOTION_DAMPING, NMPCConfig
 from jaxnmpc.params import ArmParams
 
 __all__ = ["C_FLAGS", "CASADI_MATH", "closed_form_state_derivative", "compiled_path", "DYNAMICS",
            "joint_positions", "Model", "model", "normalised", "pair_count", "parameters", "Problem",
-           "rk4", "scalars", "segment_box_distance", "segment_point_distance", "Solver",
-           "SQRT_FLOOR", "stage", "state_derivative", "tip_terms", "voltage_scale", "Warm"]
+           "rk4", "scalars", "segment_box_distance", "segment_point_distance", "self_motion",
+           "Solver", "SQRT_FLOOR", "stage", "state_derivative", "tip_terms", "voltage_scale", "Warm"]
 
 
 def _np(x):
@@ -212,7 +212,7 @@ class Model(NamedTuple):
 def scalars(config: NMPCConfig) -> dict:
     return {k: float(np.asarray(getattr(config, k))) for k in (
         "T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "move_weight",
-        "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
+        "self_motion_weight", "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
 
 
 def _soft_min(d, tau):
@@ -272,6 +272,19 @@ def stage(config: NMPCConfig, params: ArmParams, S: int, K: int,
     return ca.Function("stage", [x, V, des, sph, rad, bc, bh, br], [x1, dp, do, pairs])
 
 
+def self_motion(config: NMPCConfig, params: ArmParams, x):
+    """(4,) the joint velocity's self-motion at the state x (8,) in half velocity ranges: the
+    part of q' that moves no tip, q' - J^T (J J^T + damping^2 I)^-1 J q' (`nmpc.self_motion`),
+    J the tip's Jacobian of `joint_positions`."""
+    q = ca.SX.sym("q", 4)
+    jac = ca.Function("jacobian", [q], [ca.jacobian(joint_positions(params, q)[3], q)])(x[:4])
+    half = 0.5 * (_np(config.qd_max) - _np(config.qd_min))
+    qd = x[4:8] / half
+    tip_rate = ca.mtimes(jac, qd)
+    gram = ca.mtimes(jac, jac.T) + SELF_MOTION_DAMPING**2 * ca.DM.eye(3)
+    return qd - ca.mtimes(jac.T, ca.solve(gram, tip_rate))
+
+
 def normalised(config: NMPCConfig, dp, do):
     """Eq. (5)'s tracking and avoidance terms of D_p and D_o, each normalised to [0, 1] over
     its range."""
@@ -311,6 +324,9 @@ def model(config: NMPCConfig, params: ArmParams, S: int, K: int, sym=ca.SX,
         track, avoid = normalised(config, dp, do)
         weight = c["Q"] + (c["terminal_weight"] if j == Np - 1 else 0.0)
         J += weight * track + c["R"] * avoid
+        if c["self_motion_weight"] > 0:
+            r = self_motion(config, params, x)
+            J += c["self_motion_weight"] * ca.dot(r, r)
         qd = x[4:]
         cons += [qd - qd_hi, qd_lo - qd,
                  c["d_safe"] - pairs if clearance_on else -1.0 + 0 * pairs]
