@@ -333,9 +333,10 @@ def self_motion(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     null space of J); the damping keeps the term smooth where J loses rank."""
     qd = pred.states[:, 4:] / (0.5 * (config.qd_max - config.qd_min))[None, :]
     J = pred.jacobian
-    JJt = jnp.einsum("jia,jka->jik", J, J) + SELF_MOTION_DAMPING**2 * jnp.eye(3, dtype=J.dtype)[None]
+    gram = (jnp.einsum("jia,jka->jik", J, J)
+            + SELF_MOTION_DAMPING**2 * jnp.eye(3, dtype=J.dtype)[None])
     tip_rate = jnp.einsum("jia,ja->ji", J, qd)
-    return qd - jnp.einsum("jia,ji->ja", J, jnp.linalg.solve(JJt, tip_rate[..., None])[..., 0])
+    return qd - jnp.einsum("jia,ji->ja", J, jnp.linalg.solve(gram, tip_rate[..., None])[..., 0])
 
 
 def tracking_value(config: NMPCConfig, e) -> jax.Array:

@@ -143,14 +143,16 @@ OPTIONAL_WEIGHT = 0.02  # each weight the preset leaves at 0, in the test below
 
 def test_every_cost_weight_is_a_group_and_matches_central_differences(gradient):
     """The groups follow `nmpc.WEIGHTS`: the weights the preset leaves at 0 (terminal, move
-    suppression) set non-zero, each one's derivative on the fixture's program (every weight
-    traced) against central differences in its own value, to 1e-3 relative. There every solve
+    suppression) set non-zero, the self-motion damping at the preset's, each one's derivative
+    on the fixture's program (every weight traced) against central differences in its own
+    value, to 1e-3 relative. There every solve
     of the run is certified, where the implicit rule is the run's derivative (at 0.3 each, a
     quarter of the solves stop uncertified within the fixture's 60 iterations and every
     derivative, Q's too, is ~10% off: docs/sensitivity.md)."""
     others = tuple(w for w in nmpc.WEIGHTS if w not in ("Q", "R"))
     assert others and set(nmpc.WEIGHTS) <= set(sensitivity.GROUPS)
-    config = CONFIG.replace(**{w: jnp.asarray(OPTIONAL_WEIGHT, CONFIG.Q.dtype) for w in others})
+    config = CONFIG.replace(**{w: jnp.asarray(OPTIONAL_WEIGHT, CONFIG.Q.dtype) for w in others
+                               if float(getattr(CONFIG, w)) == 0})
     run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=tuple(others),
                                   obstacle_params=EQ9, predictor_config=PCFG)
     base = sensitivity.shared_theta(config, P)

@@ -446,8 +446,10 @@ def test_the_second_order_correction_absorbs_the_bounds_curvature():
     """From a cold start the QP's first step keeps its linearised clearance rows but breaks the
     true ones (the bound's curvature); the correction, the same QP with the constraints'
     constant moved to what the trial left over their linearisation, removes that violation.
-    A plan's evaluation is its linearisation's cost and constraints."""
-    config = nmpc.NMPCConfig.paper()
+    A plan's evaluation is its linearisation's cost and constraints. (Under the paper's cost
+    alone: with the self-motion damping no cold step of the first 40 instances breaks a
+    clearance row that the correction then holds.)"""
+    config = nmpc.NMPCConfig.paper(self_motion_weight=0.0)
     x0, d, o = instance(3)
 
     @jax.jit

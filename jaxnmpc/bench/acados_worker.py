@@ -112,8 +112,9 @@ def stage(config, params) -> Stage:
 
 def stage_parameters(config, desired, sphere, radius) -> np.ndarray:
     """(N + 1, P) each stage's parameters for one problem: desired (N, 3), sphere (N, 3) [m],
-    radius (). Stage 0 (the given state) costs nothing (the self-motion term too); the last carries the terminal weight;
-    moves are weighted between consecutive voltages (stages 1 .. N - 1)."""
+    radius (). Stage 0 (the given state) costs nothing, the self-motion term included; the last
+    carries the terminal weight; moves are weighted between consecutive voltages (stages 1 ..
+    N - 1)."""
     N = config.Np
     w = {k: float(np.asarray(getattr(config, k))) for k in ("Q", "R", "terminal_weight",
                                                            "move_weight", "self_motion_weight")}

@@ -7,9 +7,10 @@ are derived a second time from the Lagrangian, by CasADi's algorithmic different
 kinetic energy of the thin rods (docs/model.md): M = d^2 T / d qd^2 and
 C qd + G = d(dT/dqd)/dq qd - dT/dq + dV/dq; the tests hold the two to each other. The geometry is
 `geometry.py`'s loop-free capsule-box distance (closed-form candidates) written once more.
-Cost (5) (with the optional terms), the voltage box (7) as variable bounds, the velocity box (8) and the optional clearance
-bound (one row per link-obstacle pair, as `nmpc.constraints`) as constraints, with exact first and
-second derivatives. Needs `pip install casadi` (the `bench` and `test` extras).
+Cost (5) with this project's terms (`nmpc.COST_TERMS`), the voltage box (7) as variable bounds,
+the velocity box (8) and the optional clearance bound (one row per link-obstacle pair, as
+`nmpc.constraints`) as constraints, with exact first and second derivatives. Needs
+`pip install casadi` (the `bench` and `test` extras).
 
 The model is built for S spheres and K boxes, all of them live: the problems it is given hold
 the live slots only (`problems.casadi_problem`), so an empty slot, which `nmpc.py` keeps at
@@ -38,7 +39,8 @@ from jaxnmpc.params import ArmParams
 __all__ = ["C_FLAGS", "CASADI_MATH", "closed_form_state_derivative", "compiled_path", "DYNAMICS",
            "joint_positions", "Model", "model", "normalised", "pair_count", "parameters", "Problem",
            "rk4", "scalars", "segment_box_distance", "segment_point_distance", "self_motion",
-           "Solver", "SQRT_FLOOR", "stage", "state_derivative", "tip_terms", "voltage_scale", "Warm"]
+           "Solver", "SQRT_FLOOR", "stage", "state_derivative", "tip_terms", "voltage_scale",
+           "Warm"]
 
 
 def _np(x):
@@ -212,7 +214,8 @@ class Model(NamedTuple):
 def scalars(config: NMPCConfig) -> dict:
     return {k: float(np.asarray(getattr(config, k))) for k in (
         "T", "Q", "R", "dp_min", "dp_max", "do_min", "do_max", "d_safe", "move_weight",
-        "self_motion_weight", "terminal_weight", "clearance_temperature", "dp_smoothing", "clearance_constraint")}
+        "self_motion_weight", "terminal_weight", "clearance_temperature", "dp_smoothing",
+        "clearance_constraint")}
 
 
 def _soft_min(d, tau):
