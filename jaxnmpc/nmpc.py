@@ -36,7 +36,7 @@ SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0, self_mo
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 VELOCITY_ROWS = 8  # per horizon step: the velocity bounds (8), upper then lower
 # [m] the self-motion term's pseudo-inverse damping: the tip Jacobian's smallest singular value
-# is 0.12 m or more at both paper start poses and 200 of `random_scenes`' start poses, so a
+# is 0.12 m or more at both paper start poses and 200 draws of `random_scenes`' start pose, so a
 # row-space component is priced by at most 0.7%; smooth where J loses rank
 SELF_MOTION_DAMPING = 1e-2
 
