@@ -145,10 +145,10 @@ def test_every_cost_weight_is_a_group_and_matches_central_differences(gradient):
     """The groups follow `nmpc.WEIGHTS`: the weights the preset leaves at 0 (terminal, move
     suppression) set non-zero, the self-motion damping at the preset's, each one's derivative
     on the fixture's program (every weight traced) against central differences in its own
-    value, to 1e-3 relative. There every solve
-    of the run is certified, where the implicit rule is the run's derivative (at 0.3 each, a
-    quarter of the solves stop uncertified within the fixture's 60 iterations and every
-    derivative, Q's too, is ~10% off: docs/sensitivity.md)."""
+    value, to 1e-3 relative. There every solve of the run is certified, where the implicit rule
+    is the run's derivative (at 0.3 each, a quarter of the solves stop uncertified within the
+    fixture's 60 iterations and every derivative, Q's too, is ~10% off; the damping at 0.02
+    is 0.18% off: docs/sensitivity.md)."""
     others = tuple(w for w in nmpc.WEIGHTS if w not in ("Q", "R"))
     assert others and set(nmpc.WEIGHTS) <= set(sensitivity.GROUPS)
     config = CONFIG.replace(**{w: jnp.asarray(OPTIONAL_WEIGHT, CONFIG.Q.dtype) for w in others
