@@ -25,10 +25,9 @@ __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "const
            "every_step", "held_index", "JOINT_VECTORS", "last_step", "MARGIN_RULES", "move_mask",
            "moves", "NMPCConfig", "pair_count", "predict", "Prediction", "prediction_cost",
            "SCALARS", "self_motion", "SELF_MOTION_DAMPING", "smoothed_distance", "SOFT_ONLY",
-           "squared", "STATIC",
-           "step_mask", "term_weights", "tip_error", "track_term", "tracking_curvature",
-           "tracking_value", "VELOCITY_ROWS", "VOLTAGE_BOUND", "voltage_change", "voltage_scale",
-           "WEIGHTS"]
+           "squared", "STATIC", "step_mask", "term_weights", "tip_error", "track_term",
+           "tracking_curvature", "tracking_value", "velocity_scale", "VELOCITY_ROWS",
+           "VOLTAGE_BOUND", "voltage_change", "voltage_scale", "WEIGHTS"]
 
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
 DIFFERENTIATION = ("implicit", "unrolled")
@@ -286,6 +285,12 @@ def voltage_scale(config: NMPCConfig) -> jax.Array:
     return 0.5 * (config.v_max - config.v_min)
 
 
+def velocity_scale(config: NMPCConfig) -> jax.Array:
+    """(4,) half the joint-velocity range [rad/s]: the unit of the self-motion term and of the
+    velocity bounds' violation."""
+    return 0.5 * (config.qd_max - config.qd_min)
+
+
 # --- the cost: a list of weighted terms ---------------------------------------------------------
 
 class CostTerm(NamedTuple):
@@ -332,7 +337,7 @@ def self_motion(config: NMPCConfig, pred: Prediction, U) -> jax.Array:
     of q' / h that moves no tip, q' / h - J^T (J J^T + damping^2 I)^-1 J q' / h, with J the
     tip's Jacobian (3, 4) at that state. The 4-joint arm has one such direction at a pose (the
     null space of J); the damping keeps the term smooth where J loses rank."""
-    qd = pred.states[:, 4:] / (0.5 * (config.qd_max - config.qd_min))[None, :]
+    qd = pred.states[:, 4:] / velocity_scale(config)[None, :]
     J = pred.jacobian
     gram = (jnp.einsum("jia,jka->jik", J, J)
             + SELF_MOTION_DAMPING**2 * jnp.eye(3, dtype=J.dtype)[None])
@@ -425,7 +430,7 @@ def constraint_scale(config: NMPCConfig, pairs: int) -> jax.Array:
     """(8 + pairs,) the natural unit of each column of `constraints`: half the velocity range
     of the joint [rad/s], and do_max [m] for each clearance pair. Violations are compared in
     these units."""
-    half = 0.5 * (config.qd_max - config.qd_min)
+    half = velocity_scale(config)
     return jnp.concatenate([half, half, jnp.broadcast_to(config.do_max, (pairs,))])
 
 
