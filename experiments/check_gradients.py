@@ -1,9 +1,10 @@
-"""`sensitivity.check` on random 20-s scenes that no test contains (float64, unrolled derivatives,
-the paper preset): per scene, the stationary fraction, how many of the 105 parameters are smooth
-at relative steps 1e-3 and 1e-4, and on how many of those the gradient agrees (docs/sensitivity.md).
-Printed and written to experiments/out/check_gradients.json.
+"""`sensitivity.check` on random 20-s scenes that no test contains (float64, the paper preset;
+implicit derivatives of solves run to their KKT point, as `jaxnmpc sensitivity` takes them, or
+unrolled ones of the preset's solves): per scene, the stationary fraction, how many of the 108
+parameters are smooth at relative steps 1e-3 and 1e-4, and on how many of those the gradient
+agrees (docs/sensitivity.md). Printed and written to experiments/out/check_gradients.json.
 
-    python experiments/check_gradients.py [--scenes 2] [--seed 7]
+    python experiments/check_gradients.py [--scenes 2] [--seed 7] [--differentiation unrolled]
 """
 
 import argparse
@@ -26,9 +27,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--differentiation", choices=("implicit", "unrolled"), default="implicit")
     args = ap.parse_args()
     scenes, eq9, phase = scenarios.random_scenes(args.seed, args.scenes, 20.0)
-    config = NMPCConfig.paper(differentiation="unrolled")
+    config = NMPCConfig.paper(differentiation=args.differentiation)
+    config = sensitivity.at_kkt(config) if args.differentiation == "implicit" else config
     out = []
     for i in range(args.scenes):
         t0 = time.perf_counter()
@@ -46,7 +49,9 @@ def main():
         print(out[-1], flush=True)
     path = Path(__file__).parent / "out"
     path.mkdir(exist_ok=True)
-    write_json(path / "check_gradients.json", {"seed": args.seed, "scenes": out,
+    write_json(path / "check_gradients.json", {"seed": args.seed,
+                                               "differentiation": args.differentiation,
+                                               "scenes": out,
                                                "agree_share": float(np.mean(
                                                    [s["smooth_and_agrees"] / s["smooth"]
                                                     for s in out]))})

@@ -32,11 +32,29 @@ from jaxnmpc.scenarios import EQ9_NAMES, Scenario, eq9_family, sample_times
 
 __all__ = ["check", "CHECK_ATOL", "CHECK_RTOL", "CHECK_STEPS", "check_summary",
            "closed_loop_objective", "derivative_rows", "Diagnostics", "effort", "evaluate",
-           "FORWARD_MAX", "GROUPS", "items", "LOCAL", "MODES", "nonfinite", "OBJECTIVES",
+           "at_kkt", "FORWARD_MAX", "GROUPS", "items", "KKT_SOLVES", "LOCAL", "MODES",
+           "nonfinite", "OBJECTIVES",
            "safe_tracking", "Sensitivity", "sensitivity", "shared_theta", "soft_min_clearance",
            "tracking", "VALUE", "VALUE_AND_GRAD", "value_and_grad", "VALUE_AND_JVP"]
 
 GROUPS = (*nmpc.WEIGHTS, "plant", "model", "q0", "obstacle")
+
+# Solves run to their KKT point, where the implicit rule is the derivative of the run: tight
+# certificates, a budget the slowest (cold) solve stays within, and enough interior-point
+# iterations that an active clearance bound is met at its boundary, not held inside it at the
+# barrier's offset (12, the real-time default, left the 20-s rectangle's implicit gradient
+# 2-8% from its central differences on 30 of 100 parameters; 40: on none; docs/sensitivity.md)
+KKT_SOLVES = dict(iterations=400, qp_iterations=40, tol=1e-10, decrease_tol=1e-12)
+
+
+def at_kkt(config: nmpc.NMPCConfig) -> nmpc.NMPCConfig:
+    """The config with its solves run to their KKT point (`KKT_SOLVES`) and implicitly
+    differentiated: what `jaxnmpc sensitivity` differentiates by default."""
+    dtype = config.tol.dtype
+    return config.replace(differentiation="implicit", iterations=KKT_SOLVES["iterations"],
+                          qp_iterations=KKT_SOLVES["qp_iterations"],
+                          tol=jnp.asarray(KKT_SOLVES["tol"], dtype),
+                          decrease_tol=jnp.asarray(KKT_SOLVES["decrease_tol"], dtype))
 
 
 # --- differentiable figures of merit of a Trace ----------------------------------------------

@@ -113,18 +113,31 @@ def horizons_study(out: Path, scenario: str = "rectangle", pairs=None, duration=
     return {"rows": rows}
 
 
+def derivative_config(differentiation: str, iterations: int | None = None) -> NMPCConfig:
+    """The paper preset as the differentiating commands run it: with "implicit" derivatives its
+    solves run to their KKT point (`sensitivity.at_kkt`), with "unrolled" ones at the preset's
+    real-time settings; `iterations` (the SQP budget) overrides either's."""
+    config = NMPCConfig.paper(differentiation=differentiation)
+    config = sensitivity.at_kkt(config) if differentiation == "implicit" else config
+    return config if iterations is None else config.replace(iterations=iterations)
+
+
 def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
                       objective: str = "tracking", check: bool = False,
-                      differentiation: str = "unrolled", mode: str = "auto",
-                      iterations: int = NMPCConfig.iterations,
+                      differentiation: str = "implicit", mode: str = "auto",
+                      iterations: int | None = None,
                       log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
     forward time; the XLA memory estimate and this process's peak RSS. check: each derivative
     beside central differences at two step sizes, flagged (`sensitivity.check`).
-    differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
+    differentiation: "implicit" (the default) runs the solves to their KKT point
+    (`sensitivity.at_kkt`) and differentiates them there; "unrolled" differentiates the paper
+    preset's real-time solves through their iterations. iterations: the SQP budget (default:
+    `sensitivity.KKT_SOLVES`' for implicit, the preset's for unrolled). mode: forward or reverse
     (`sensitivity.value_and_grad`)."""
     s = scene(scenario, duration)
-    config = NMPCConfig.paper(differentiation=differentiation, iterations=iterations)
+    config = derivative_config(differentiation, iterations)
+    iterations = config.iterations
     params, key = ArmParams.paper(), jax.random.PRNGKey(0)
     wrt = sensitivity.GROUPS
     log(f"[sensitivity] d {objective} / d ({', '.join(wrt)}) over {s.steps} steps ...")
@@ -291,11 +304,11 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
 
 def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 20.0,
                steps: int = 10, learning_rate: float = 0.15, differentiation: str = "unrolled",
-               mode: str = "auto", iterations: int = NMPCConfig.iterations,
+               mode: str = "auto", iterations: int | None = None,
                log: Callable[[str], None] = print) -> dict:
     """Adam on log Q, log R over random training scenes; held-out comparison.
-    differentiation: `NMPCConfig.differentiation` of the controller; mode: forward or reverse
-    (`sensitivity.value_and_grad`)."""
+    differentiation, iterations: as `derivative_config` makes the controller; mode: forward or
+    reverse (`sensitivity.value_and_grad`)."""
     from jaxnmpc.tune import tune as run
 
     train = scenarios.random_scenes(1, n_train, duration)
@@ -306,9 +319,10 @@ def tune_study(out: Path, n_train: int = 8, n_eval: int = 8, duration: float = 2
             log(f"[tune] {m}" + (f" (gradient {w.describe()}, first step)"
                                  if m.startswith("step 0:") else ""))
 
-        result = run(train, held_out,
-                     NMPCConfig.paper(differentiation=differentiation, iterations=iterations),
-                     steps=steps, learning_rate=learning_rate, progress=progress, mode=mode)
+        config = derivative_config(differentiation, iterations)
+        iterations = config.iterations
+        result = run(train, held_out, config, steps=steps, learning_rate=learning_rate,
+                     progress=progress, mode=mode)
     result["meta"] = {"train_scenes": n_train, "held_out_scenes": n_eval, "duration_s": duration,
                       "differentiation": differentiation, "mode": mode, "iterations": iterations,
                       "dtype": str(train[0].desired.dtype),

@@ -84,13 +84,19 @@ def test_plant_flag():
 
 
 def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
-    """sensitivity and tune: float64 and unrolled derivatives unless asked (docs/sensitivity.md:
-    the implicit rule is 10x off where solves stop short), --check off."""
+    """sensitivity: float64, implicit derivatives of solves run to their KKT point (its own
+    budget unless asked); tune: float64 and unrolled derivatives of the preset's real-time
+    solves (docs/sensitivity.md: the implicit rule is 10x off where solves stop short);
+    --check off."""
     parse = cli.build_parser().parse_args
-    for command in ("sensitivity", "tune"):
+    defaults = {"sensitivity": ("implicit", None), "tune": ("unrolled", None)}
+    for command, (differentiation, iterations) in defaults.items():
         args = parse([command])
-        assert (args.precision, args.differentiation) == ("float64", "unrolled")
-        assert parse([command, "--differentiation", "implicit"]).differentiation == "implicit"
+        assert (args.precision, args.differentiation) == ("float64", differentiation)
+        assert args.iterations == iterations
+        assert parse([command, "--iterations", "7"]).iterations == 7
+        for choice in ("implicit", "unrolled"):
+            assert parse([command, "--differentiation", choice]).differentiation == choice
         with pytest.raises(SystemExit):
             parse([command, "--differentiation", "reverse"])
         assert parse([command]).mode == "auto"  # sensitivity.value_and_grad's choice
@@ -98,6 +104,18 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
         with pytest.raises(SystemExit):
             parse([command, "--mode", "backward"])
     assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
+    # what the two defaults make of the preset: the KKT point's solves, or the real-time ones
+    from jaxnmpc import nmpc, sensitivity, studies
+
+    kkt, preset = studies.derivative_config("implicit"), nmpc.NMPCConfig.paper()
+    settings = {k: float(getattr(kkt, k)) for k in sensitivity.KKT_SOLVES}
+    assert settings == sensitivity.KKT_SOLVES and kkt.differentiation == "implicit"
+    assert float(kkt.Q) == float(preset.Q) and kkt.Nc == preset.Nc
+    unrolled = studies.derivative_config("unrolled")
+    assert unrolled.differentiation == "unrolled"
+    assert all(float(getattr(unrolled, k)) == float(getattr(preset, k))
+               for k in sensitivity.KKT_SOLVES)
+    assert studies.derivative_config("implicit", 7).iterations == 7
 
 
 def test_unrolled_derivatives_keep_the_cache_only_with_the_librarys_compile_options(
@@ -117,13 +135,14 @@ def test_unrolled_derivatives_keep_the_cache_only_with_the_librarys_compile_opti
     try:
         monkeypatch.setenv(compiler.ENV, "1")  # XLA's defaults
         compiler.accepted_options.cache_clear()
-        assert cli.main(["sensitivity"]) == 0
+        unrolled = ["sensitivity", "--differentiation", "unrolled"]
+        assert cli.main(unrolled) == 0
         assert "[cache] off" in capsys.readouterr().out
-        assert cli.main(["sensitivity", "--differentiation", "implicit"]) == 0
+        assert cli.main(["sensitivity"]) == 0  # implicit
         monkeypatch.delenv(compiler.ENV)
         compiler.accepted_options.cache_clear()
         with_options = bool(compiler.options())
-        assert cli.main(["sensitivity"]) == 0
+        assert cli.main(unrolled) == 0
         assert ("[cache] off" in capsys.readouterr().out) is not with_options
         assert seen == [None, on, on if with_options else None]
     finally:
@@ -167,14 +186,17 @@ class _Reached(Exception):
 
 
 def test_every_closed_loop_command_takes_the_sqp_budget(monkeypatch, tmp_path):
-    """--iterations (default the preset's) is refused below 1, naming the flag, and is the
-    budget of the solves the command runs."""
+    """--iterations (default the preset's; the differentiating commands' default is None, the
+    budget `studies.derivative_config` gives their derivative's solves) is refused below 1,
+    naming the flag, and is the budget of the solves the command runs."""
     import jaxnmpc.tune
     from jaxnmpc import cache, nmpc, oracle, paper, sensitivity, sweep
 
     parse = cli.build_parser().parse_args
     for command in BUDGETED:
-        assert parse(command).iterations == nmpc.NMPCConfig.iterations
+        differentiating = command[0] in ("sensitivity", "tune")
+        assert parse(command).iterations == (None if differentiating
+                                             else nmpc.NMPCConfig.iterations)
         assert parse(command + ["--iterations", "80"]).iterations == 80
     r = subprocess.run([sys.executable, "-m", "jaxnmpc.cli", "monte-carlo", "--iterations", "0"],
                        capture_output=True, text=True)

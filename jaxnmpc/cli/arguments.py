@@ -178,15 +178,22 @@ def iterations_flag(parser) -> None:
                              f"it saw; docs/nmpc.md)")
 
 
-def derivative_flags(parser) -> None:
-    iterations_flag(parser)
+def derivative_flags(parser, differentiation: str) -> None:
+    """--precision, --iterations, --differentiation (default `differentiation`), --mode."""
     precision_flag(parser, "float64")
+    parser.add_argument("--iterations", type=positive(int), default=None,
+                        help="SQP iterations of each solve at most (default: 400 with implicit "
+                             "derivatives, whose solves run to their KKT point; the preset's "
+                             f"{PAPER_DEFAULTS['iterations']} with unrolled ones; "
+                             "docs/sensitivity.md)")
     parser.add_argument("--differentiation", choices=("unrolled", "implicit"),
-                        default="unrolled",
-                        help="derivatives through each solve's iterations (default: the "
-                             "derivative of what ran, also where a solve stopped short) or by "
-                             "the implicit-function theorem at its KKT point (cheaper; right "
-                             "where the solves end stationary; docs/sensitivity.md)")
+                        default=differentiation,
+                        help=f"implicit: each solve run to its KKT point and differentiated "
+                             f"there by the implicit-function theorem (the run's derivative, "
+                             f"at a program size that does not grow with the budget); "
+                             f"unrolled: through the preset's real-time solves' iterations (the "
+                             f"derivative of what ran, also where a solve stopped short). "
+                             f"Default {differentiation}; docs/sensitivity.md")
     parser.add_argument("--mode", choices=MODES, default="auto",
                         help="forward mode (a tangent per parameter: less to compile and to "
                              "hold in memory) or reverse mode (one backward pass: faster to "
