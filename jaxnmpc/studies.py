@@ -21,9 +21,9 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
-__all__ = ["horizons_study", "margin_config", "MARGINS", "MC_TRANSIENT", "monte_carlo_study",
-           "oracle_study", "PAPER_TRANSIENT", "scene", "sensitivity_study", "tune_study",
-           "weights_study"]
+__all__ = ["derivative_config", "horizons_study", "margin_config", "MARGINS", "MC_TRANSIENT",
+           "monte_carlo_study", "oracle_study", "PAPER_TRANSIENT", "scene", "sensitivity_study",
+           "tune_study", "weights_study"]
 
 
 def scene(name: str, duration: float | None = None):
