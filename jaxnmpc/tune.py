@@ -130,6 +130,9 @@ def tune(train: tuple[Scenario, jnp.ndarray, jnp.ndarray],
     """
     if steps < 0:
         raise ValueError(f"steps: must be >= 0, got {steps}")
+    if not (float(config.Q) > 0 and float(config.R) > 0):  # log space; the others ride with Q
+        raise ValueError(f"config.Q, config.R: must be > 0 to tune, got {float(config.Q)}, "
+                         f"{float(config.R)}")
     params = ArmParams.paper() if params is None else params
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = config.Q.dtype

@@ -7,6 +7,7 @@ tests/test_sensitivity.py's (tests/helpers.py), and this file runs in that file'
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
 from helpers import P
@@ -52,3 +53,11 @@ def test_the_loop_depends_on_the_weights_through_their_ratio():
     assert abs(float(objective(weighted(CONFIG, 1.0, 0.2))[0]) - float(base[0])) > 1e-6
     held = CONFIG.replace(Q=jnp.asarray(3.0), R=jnp.asarray(0.15))
     assert abs(float(objective(held)[0]) - float(base[0])) > 1e-6
+
+
+def test_weights_that_cannot_be_tuned_in_log_space_are_refused():
+    scenes = scenarios.random_scenes(0, 1, duration=1.0)
+    for field in ("Q", "R"):
+        with pytest.raises(ValueError, match="config.Q, config.R"):
+            tune(scenes, scenes, CONFIG.replace(**{field: jnp.zeros((), CONFIG.Q.dtype)}), P,
+                 KEY, steps=0)
