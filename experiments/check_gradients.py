@@ -17,8 +17,7 @@ jax.config.update("jax_enable_x64", True)  # before any array is made
 
 import numpy as np  # noqa: E402
 
-from jaxnmpc import scenarios, sensitivity  # noqa: E402
-from jaxnmpc.nmpc import NMPCConfig  # noqa: E402
+from jaxnmpc import scenarios, sensitivity, studies  # noqa: E402
 from jaxnmpc.output import write_json  # noqa: E402
 from jaxnmpc.params import ArmParams  # noqa: E402
 
@@ -30,8 +29,7 @@ def main():
     ap.add_argument("--differentiation", choices=("implicit", "unrolled"), default="implicit")
     args = ap.parse_args()
     scenes, eq9, phase = scenarios.random_scenes(args.seed, args.scenes, 20.0)
-    config = NMPCConfig.paper(differentiation=args.differentiation)
-    config = sensitivity.at_kkt(config) if args.differentiation == "implicit" else config
+    config = studies.derivative_config(args.differentiation)  # as the command makes it
     out = []
     for i in range(args.scenes):
         t0 = time.perf_counter()

@@ -188,11 +188,11 @@ def derivative_flags(parser, differentiation: str) -> None:
                              "docs/sensitivity.md)")
     parser.add_argument("--differentiation", choices=("unrolled", "implicit"),
                         default=differentiation,
-                        help=f"implicit: each solve run to its KKT point and differentiated "
-                             f"there by the implicit-function theorem (the run's derivative, "
-                             f"at a program size that does not grow with the budget); "
-                             f"unrolled: through the preset's real-time solves' iterations (the "
-                             f"derivative of what ran, also where a solve stopped short). "
+                        help="implicit: each solve run to its KKT point and differentiated "
+                             "there by the implicit-function theorem (the run's derivative, "
+                             "at a program size that does not grow with the budget); "
+                             "unrolled: through the preset's real-time solves' iterations (the "
+                             "derivative of what ran, also where a solve stopped short). "
                              f"Default {differentiation}; docs/sensitivity.md")
     parser.add_argument("--mode", choices=MODES, default="auto",
                         help="forward mode (a tangent per parameter: less to compile and to "
