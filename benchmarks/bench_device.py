@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import time
 
 import jax
@@ -23,7 +22,7 @@ import numpy as np
 from _timing import machine, timed
 from bench_nmpc import problems
 
-from jaxnmpc import compiler, nmpc, scenarios, sensitivity, solver, sweep
+from jaxnmpc import compiler, nmpc, scenarios, sensitivity, solver, studies, sweep
 from jaxnmpc.params import ArmParams
 
 FULL = dict(solve_batches=(1024, 8192, 65536), mc_batches=(1024, 8192), mc_seconds=10.0,
@@ -39,7 +38,7 @@ def peak_memory_gb(device) -> tuple[str, float]:
     stats = device.memory_stats() or {}
     if "peak_bytes_in_use" in stats:
         return "device peak", stats["peak_bytes_in_use"] / 1e9
-    return "process peak RSS", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    return "process peak RSS", studies.peak_rss_gb()
 
 
 def batched_solve(batches, lane_shares) -> list[dict]:

@@ -147,8 +147,9 @@ def _value_and_grad(shared, item, objective):
 
 
 def _value_and_jvp(shared, item, objective):
-    """Forward mode: the run's value and its derivative along the item's tangent
-    `item["tangent"]` (every group's shape)."""
+    """Forward mode: the run's value and its derivatives along the item's tangents
+    `item["tangent"]` (every group's shape with a leading axis of t tangents), vmapped: one
+    primal run, t tangent lanes; (), (t,), Diagnostics."""
     theta, config, params, key, pcfg = shared
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
 
@@ -156,8 +157,12 @@ def _value_and_jvp(shared, item, objective):
         return _run(theta, item["scene"], config, params, key, objective, item["phase"],
                     remat=False, predictor_config=pcfg)
 
-    (J, diagnostics), (dJ, _) = jax.jvp(f, (full,), (item["tangent"],))
-    return J, dJ, diagnostics
+    def push(tangent):
+        (J, diagnostics), (dJ, _) = jax.jvp(f, (full,), (tangent,))
+        return J, dJ, diagnostics
+
+    # the run does not depend on the tangents: it is computed once, unbatched
+    return jax.vmap(push, out_axes=(None, 0, None))(item["tangent"])
 
 
 # module-level callables: map_batched caches compiled executables by function identity
@@ -166,10 +171,10 @@ VALUE_AND_GRAD = {n: functools.partial(_value_and_grad, objective=f) for n, f in
 VALUE_AND_JVP = {n: functools.partial(_value_and_jvp, objective=f) for n, f in OBJECTIVES.items()}
 
 MODES = ("auto", "forward", "reverse")
-# "auto" differentiates in forward mode (one tangent per number and per compiled call) up to
-# this many numbers per scene, else in reverse mode: on the 20-s rectangle (float64, unrolled)
-# a tangent's call took 0.64-0.82 s and reverse mode's one gradient 2.9 s, and the tangent's
-# program traced and compiled in 28 s against reverse mode's 136 s (docs/sensitivity.md).
+# "auto" differentiates in forward mode (a tangent per number, vmapped in one call) up to this
+# many numbers per scene, else in reverse mode: on the 20-s rectangle (float64, solves to the
+# KKT point) the forward run takes 0.9-1.1 s, each vmapped tangent about 0.1 s more, and
+# reverse mode's gradient 1.4-2.4 s (docs/sensitivity.md).
 FORWARD_MAX = 4
 
 
@@ -239,10 +244,11 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     Diagnostics of (n,) each) as NumPy arrays, for the groups in `wrt` ("obstacle" needs
     `obstacle` and `phase`).
 
-    mode: "reverse" (one backward pass for every parameter), "forward" (one compiled call per
-    number in `wrt`, each with its tangent: far less to compile and to hold in memory), or
-    "auto": forward mode for at most FORWARD_MAX numbers per scene, else reverse. The two are
-    the same derivative (tests/test_cli_short_runs.py checks them against each other).
+    mode: "reverse" (one backward pass for every parameter), "forward" (one compiled call, a
+    tangent per number in `wrt` vmapped: far less to compile and to hold in memory, a run
+    that grows with the numbers), or "auto": forward mode for at most FORWARD_MAX numbers per
+    scene, else reverse. The two are the same derivative (tests/test_cli_short_runs.py checks
+    them against each other).
 
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
@@ -289,21 +295,19 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
 
 
 def _forward(name, shared, one, batch, wrt, chunk, devices):
-    """`value_and_grad` in forward mode: one call per number of the `wrt` groups, its tangent
-    that number's unit vector (zero in every other group)."""
+    """`value_and_grad` in forward mode: one call, vmapped over a tangent per number of the
+    `wrt` groups, each that number's unit vector (zero in every other group)."""
     flat, unravel = ravel_pytree({k: one[k] for k in wrt})
-    n = batch_size(batch)
-    zeros = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), one)
-    units = [unravel(u) for u in np.eye(flat.size, dtype=flat.dtype)] or [{}]  # {}: the value
-    columns = []
-    for unit in units:
-        tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), {**zeros, **unit})
-        # the diagnostics are the primal run's: the same for every tangent
-        (J, dJ, diagnostics), _ = map_batched(VALUE_AND_JVP[name], shared,
-                                              {**batch, "tangent": tiled}, chunk=chunk,
-                                              devices=devices)
-        columns.append(np.asarray(dJ))
-    grads = jax.vmap(unravel)(jnp.asarray(np.stack(columns, axis=1))) if flat.size else {}
+    n, lanes = batch_size(batch), max(flat.size, 1)  # no numbers: one zero tangent, the value
+    units = jax.vmap(unravel)(np.eye(lanes, flat.size, dtype=flat.dtype))
+    tangents = {**jax.tree.map(lambda x: np.zeros((lanes, *np.shape(x)), np.asarray(x).dtype),
+                               one), **units}
+    tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), tangents)
+    # the diagnostics are the primal run's: the same for every tangent
+    (J, dJ, diagnostics), _ = map_batched(VALUE_AND_JVP[name], shared,
+                                          {**batch, "tangent": tiled}, chunk=chunk,
+                                          devices=devices)
+    grads = jax.vmap(unravel)(jnp.asarray(np.asarray(dJ)[:, :flat.size])) if flat.size else {}
     return jax.tree.map(np.array, (J, grads, diagnostics))
 
 

@@ -22,8 +22,8 @@ from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
 __all__ = ["derivative_config", "horizons_study", "margin_config", "MARGINS", "MC_TRANSIENT",
-           "monte_carlo_study", "oracle_study", "PAPER_TRANSIENT", "scene", "sensitivity_study",
-           "tune_study", "weights_study"]
+           "monte_carlo_study", "oracle_study", "PAPER_TRANSIENT", "peak_rss_gb", "scene",
+           "sensitivity_study", "tune_study", "weights_study"]
 
 
 def scene(name: str, duration: float | None = None):
@@ -51,8 +51,9 @@ def _writes(log: Callable[[str], None], tag: str) -> bool:
     return False
 
 
-def _peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+def peak_rss_gb() -> float:
+    """This process's peak resident set so far, in GB (10^9 bytes; Linux counts it in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
 def weights_study(out: Path, scenario: str = "rectangle", Q=None, R=None, duration=None,
@@ -124,7 +125,7 @@ def derivative_config(differentiation: str, iterations: int | None = None) -> NM
 
 def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 20.0,
                       objective: str = "tracking", check: bool = False,
-                      differentiation: str = "implicit", mode: str = "auto",
+                      differentiation: str = "implicit", mode: str = "forward",
                       iterations: int | None = None,
                       log: Callable[[str], None] = print) -> dict:
     """Closed-loop derivatives and elasticities of a paper scene's run; gradient against
@@ -133,8 +134,9 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
     differentiation: "implicit" (the default) runs the solves to their KKT point
     (`sensitivity.at_kkt`) and differentiates them there; "unrolled" differentiates the paper
     preset's real-time solves through their iterations. iterations: the SQP budget (default:
-    `sensitivity.KKT_SOLVES`' for implicit, the preset's for unrolled). mode: forward or reverse
-    (`sensitivity.value_and_grad`)."""
+    `sensitivity.KKT_SOLVES`' for implicit, the preset's for unrolled). mode: forward (the
+    default: one call, every tangent vmapped; less to compile and to hold than reverse mode,
+    whose gradient runs faster) or reverse (`sensitivity.value_and_grad`)."""
     s = scene(scenario, duration)
     config = derivative_config(differentiation, iterations)
     iterations = config.iterations
@@ -170,7 +172,7 @@ def sensitivity_study(out: Path, scenario: str = "rectangle", duration: float = 
             "nonfinite_derivatives": bad,
             "gradient_s": grad_s, "forward_s": forward_s,
             "gradient_over_forward": grad_s / forward_s, "first_call_s": first,
-            "peak_rss_GB": _peak_rss_gb(), "backend": jax.default_backend()}
+            "peak_rss_GB": peak_rss_gb(), "backend": jax.default_backend()}
     if check:
         log(f"[sensitivity] central differences at relative steps "
             f"{sensitivity.CHECK_STEPS}, {4 * len(rows)} runs ...")

@@ -87,10 +87,11 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
     """sensitivity: float64, implicit derivatives of solves run to their KKT point (its own
     budget unless asked); tune: float64 and unrolled derivatives of the preset's real-time
     solves (docs/sensitivity.md: the implicit rule is 10x off where solves stop short);
-    --check off."""
+    --check off. sensitivity's one gradient in forward mode (one call: less to compile and to
+    hold), tune's by sensitivity.value_and_grad's choice (forward: one number)."""
     parse = cli.build_parser().parse_args
-    defaults = {"sensitivity": ("implicit", None), "tune": ("unrolled", None)}
-    for command, (differentiation, iterations) in defaults.items():
+    defaults = {"sensitivity": ("implicit", None, "forward"), "tune": ("unrolled", None, "auto")}
+    for command, (differentiation, iterations, mode) in defaults.items():
         args = parse([command])
         assert (args.precision, args.differentiation) == ("float64", differentiation)
         assert args.iterations == iterations
@@ -99,8 +100,8 @@ def test_the_differentiating_commands_default_to_the_derivative_of_what_ran():
             assert parse([command, "--differentiation", choice]).differentiation == choice
         with pytest.raises(SystemExit):
             parse([command, "--differentiation", "reverse"])
-        assert parse([command]).mode == "auto"  # sensitivity.value_and_grad's choice
-        assert parse([command, "--mode", "forward"]).mode == "forward"
+        assert parse([command]).mode == mode
+        assert parse([command, "--mode", "reverse"]).mode == "reverse"
         with pytest.raises(SystemExit):
             parse([command, "--mode", "backward"])
     assert not parse(["sensitivity"]).check and parse(["sensitivity", "--check"]).check
@@ -268,3 +269,16 @@ def test_simulate_flags_property(short_run, tmp_path_factory, Q, R, d_safe, nois
     finite_or_null(m)
     assert m["rms_tracking_error_m"] is None and m["duration_s"] == pytest.approx(6.0)
     assert m["compile_s"] == 0.0  # served by the executable compiled for short_run
+
+
+def test_peak_rss_is_the_kernel_s_high_water_mark_in_gb():
+    """The commands' `peak_rss_GB` is decimal GB of the kernel's own peak (VmHWM, in KiB), not
+    GiB (7% less): compared while this process holds 500 MB more, where the two units differ
+    by at least 0.035."""
+    from jaxnmpc.studies import peak_rss_gb
+
+    held = np.ones(62_500_000)  # 500 MB, touched
+    status = Path("/proc/self/status").read_text()
+    kib = int(next(line for line in status.splitlines() if line.startswith("VmHWM:")).split()[1])
+    assert abs(peak_rss_gb() - kib * 1024 / 1e9) <= 0.01
+    del held

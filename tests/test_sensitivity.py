@@ -1,8 +1,9 @@
 """Closed-loop sensitivities (jaxnmpc/sensitivity.py) against central finite differences.
 
 Two compiled executables (the batched objective and its forward-mode derivative over a batch of
-one 2-s scene) serve every test here and tests/test_tune.py, which runs in this file's test
-worker. Reverse mode is checked against forward mode in tests/test_cli_short_runs.py.
+one 2-s scene, every number's tangent vmapped) serve every test here; tests/test_tune.py runs
+in this file's test worker and shares the objective's. Reverse mode is checked against forward
+mode in tests/test_cli_short_runs.py.
 """
 
 import json
@@ -13,9 +14,9 @@ import numpy as np
 import pytest
 from helpers import DERIVATIVE_CONFIG as CONFIG
 from helpers import DERIVATIVE_PREDICTOR as PCFG
-from helpers import P, optimised_options
+from helpers import P
 
-from jaxnmpc import compiler, nmpc, scenarios, sensitivity
+from jaxnmpc import nmpc, scenarios, sensitivity
 
 KEY = jax.random.PRNGKey(0)
 SCENE = scenarios.rectangle(duration=2.0)
@@ -25,17 +26,10 @@ EQ9 = jnp.asarray(scenarios.EQ9)
 @pytest.fixture(scope="module")
 def gradient():
     """The derivative of a whole closed loop through every parameter group, the product's
-    central claim, in forward mode: its program (one tangent) is the one tune's two
-    weights take, so it is compiled once for this file and test_tune.py (reverse mode's
-    took 198 s of a loaded worker, forward mode's 133 s with two tangents vmapped). It runs
-    once per number (107), so it is compiled optimised (`helpers.optimised_options`): 67 s in
-    all against 80 s unoptimised, on an idle machine here."""
-    with pytest.MonkeyPatch.context() as mp:
-        options = optimised_options()
-        mp.setattr(compiler, "options", lambda: dict(options))  # a new dict, as options() gives
-        return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking",
-                                       wrt=sensitivity.GROUPS, obstacle_params=EQ9,
-                                       predictor_config=PCFG, mode="forward")
+    central claim, in forward mode: one compiled call, a tangent per number vmapped."""
+    return sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking",
+                                   wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                   predictor_config=PCFG, mode="forward")
 
 
 def objective(theta=None, q0=None, obstacle=None):
@@ -70,8 +64,9 @@ def test_derivatives_one_ulp_from_the_preset_are_finite_and_the_same(gradient):
               (q * (1 + 1e-6), r, 1e-4), (q, r * (1 - 1e-6), 1e-4)]
     for Q, R, rtol in points:
         config = CONFIG.replace(Q=jnp.asarray(Q, CONFIG.Q.dtype), R=jnp.asarray(R, CONFIG.R.dtype))
-        run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=("Q", "R"),
-                                      obstacle_params=EQ9, predictor_config=PCFG)
+        run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking",
+                                      wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                      predictor_config=PCFG, mode="forward")
         assert sensitivity.nonfinite(run.rows) == 0, (Q, R)
         here = {row["parameter"]: row["derivative"] for row in run.rows}
         for name in ("Q", "R"):
@@ -85,7 +80,8 @@ def test_a_regularised_implicit_derivative_is_counted_through_the_loop(gradient)
     (The fixture's program: Q and R are traced.)"""
     zero = jnp.zeros((), CONFIG.Q.dtype)
     run = sensitivity.sensitivity(SCENE, CONFIG.replace(Q=zero, R=zero), P, KEY, "safe_tracking",
-                                  wrt=("Q", "R"), obstacle_params=EQ9, predictor_config=PCFG)
+                                  wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                  predictor_config=PCFG, mode="forward")
     assert sensitivity.nonfinite(run.rows) == 0
     assert run.regularised == SCENE.steps
 
@@ -153,11 +149,14 @@ def test_every_cost_weight_is_a_group_and_matches_central_differences(gradient):
     assert others and set(nmpc.WEIGHTS) <= set(sensitivity.GROUPS)
     config = CONFIG.replace(**{w: jnp.asarray(OPTIONAL_WEIGHT, CONFIG.Q.dtype) for w in others
                                if float(getattr(CONFIG, w)) == 0})
-    run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking", wrt=tuple(others),
-                                  obstacle_params=EQ9, predictor_config=PCFG)
+    run = sensitivity.sensitivity(SCENE, config, P, KEY, "safe_tracking",
+                                  wrt=sensitivity.GROUPS, obstacle_params=EQ9,
+                                  predictor_config=PCFG, mode="forward")
     base = sensitivity.shared_theta(config, P)
-    assert [r["parameter"] for r in run.rows] == list(others) and run.stationary == 1.0
-    for row in run.rows:
+    # a row per number, the groups in their order, the weights first in nmpc.WEIGHTS'
+    assert [r["parameter"] for r in run.rows][:len(nmpc.WEIGHTS)] == list(nmpc.WEIGHTS)
+    assert run.stationary == 1.0
+    for row in (r for r in run.rows if r["parameter"] in others):
         w = row["parameter"]
         fd = directional_fd(lambda h, w=w: {"theta": {**base, w: base[w] * (1 + h)}})
         analytic = row["derivative"] * row["value"]
@@ -231,16 +230,21 @@ def test_stationary_fraction_is_reported(gradient):
     assert gradient.regularised == 0
 
 
-def check_q_and_r(result=None):
+def q_and_r(gradient):
+    """The fixture's run as `sensitivity` with wrt = ("Q", "R") gives it (the same program)."""
+    return gradient._replace(rows=[r for r in gradient.rows if r["parameter"] in ("Q", "R")])
+
+
+def check_q_and_r(result):
     return sensitivity.check(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=("Q", "R"),
                              obstacle_params=EQ9, predictor_config=PCFG, chunk=1,
                              result=result)
 
 
-def test_check_puts_central_differences_beside_the_gradient():
+def test_check_puts_central_differences_beside_the_gradient(gradient):
     """Each fd_<h> column is the central difference at relative step h, computed here
     independently, and on this smooth 2-s run both steps and the gradient agree."""
-    out = check_q_and_r()
+    out = check_q_and_r(q_and_r(gradient))
     base = sensitivity.shared_theta(CONFIG, P)
     for row in out.rows:
         name = row["parameter"]
@@ -254,10 +258,9 @@ def test_check_puts_central_differences_beside_the_gradient():
                                                    "smooth_and_agrees": 2}
 
 
-def test_check_flags_a_gradient_that_disagrees():
+def test_check_flags_a_gradient_that_disagrees(gradient):
     """A gradient 5% off is flagged, the differences' smoothness is not."""
-    good = sensitivity.sensitivity(SCENE, CONFIG, P, KEY, "safe_tracking", wrt=("Q", "R"),
-                                   obstacle_params=EQ9, predictor_config=PCFG)
+    good = q_and_r(gradient)
     wrong = good._replace(rows=[{**r, "derivative": 1.05 * r["derivative"]} for r in good.rows])
     out = check_q_and_r(wrong)
     assert [r["smooth"] for r in out.rows] == [True, True]

@@ -118,7 +118,7 @@ def _add_sensitivity(sub) -> None:
                      help="each derivative beside central differences at relative steps 1e-3 "
                           "and 1e-4, flagged where they disagree (the loop is not smooth "
                           "there) or disagree with the gradient")
-    derivative_flags(sen, "implicit")
+    derivative_flags(sen, "implicit", "forward")
     sen.add_argument("--out", type=out_dir, default="out")
     sen.set_defaults(func=commands.cmd_sensitivity)
 
@@ -155,7 +155,7 @@ def _add_tune(sub) -> None:
     tun.add_argument("--duration", type=duration, default=20.0)
     tun.add_argument("--steps", type=positive(int), default=10)
     tun.add_argument("--learning-rate", type=positive(float), default=0.15)
-    derivative_flags(tun, "unrolled")
+    derivative_flags(tun, "unrolled", "auto")
     distributed_flags(tun)
     tun.add_argument("--out", type=out_dir, default="out")
     tun.set_defaults(func=commands.cmd_tune)

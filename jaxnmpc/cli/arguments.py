@@ -178,8 +178,9 @@ def iterations_flag(parser) -> None:
                              f"it saw; docs/nmpc.md)")
 
 
-def derivative_flags(parser, differentiation: str) -> None:
-    """--precision, --iterations, --differentiation (default `differentiation`), --mode."""
+def derivative_flags(parser, differentiation: str, mode: str) -> None:
+    """--precision, --iterations, --differentiation and --mode (defaults `differentiation`,
+    `mode`)."""
     precision_flag(parser, "float64")
     parser.add_argument("--iterations", type=positive(int), default=None,
                         help="SQP iterations of each solve at most (default: 400 with implicit "
@@ -194,8 +195,9 @@ def derivative_flags(parser, differentiation: str) -> None:
                              "unrolled: through the preset's real-time solves' iterations (the "
                              "derivative of what ran, also where a solve stopped short). "
                              f"Default {differentiation}; docs/sensitivity.md")
-    parser.add_argument("--mode", choices=MODES, default="auto",
-                        help="forward mode (a tangent per parameter: less to compile and to "
-                             "hold in memory) or reverse mode (one backward pass: faster to "
-                             "run for many parameters); auto (the default): forward for a few "
-                             "numbers, as tune's two weights (docs/sensitivity.md)")
+    parser.add_argument("--mode", choices=MODES, default=mode,
+                        help="forward mode (a tangent per parameter, vmapped: one call, less "
+                             "to compile and to hold in memory) or reverse mode (one backward "
+                             "pass: a gradient that runs faster, for many parameters); auto: "
+                             f"forward for a few numbers, else reverse. Default {mode}; "
+                             "docs/sensitivity.md")
