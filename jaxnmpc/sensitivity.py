@@ -161,8 +161,12 @@ def _value_and_jvp(shared, item, objective):
         (J, diagnostics), (dJ, _) = jax.jvp(f, (full,), (tangent,))
         return J, dJ, diagnostics
 
+    tangents = item["tangent"]
+    if jax.tree.leaves(tangents)[0].shape[0] == 1:  # one tangent (tune's): no lane axis at all
+        J, dJ, diagnostics = push(jax.tree.map(lambda t: t[0], tangents))
+        return J, dJ[None], diagnostics
     # the run does not depend on the tangents: it is computed once, unbatched
-    return jax.vmap(push, out_axes=(None, 0, None))(item["tangent"])
+    return jax.vmap(push, out_axes=(None, 0, None))(tangents)
 
 
 # module-level callables: map_batched caches compiled executables by function identity
