@@ -149,7 +149,7 @@ def _value_and_grad(shared, item, objective):
 def _value_and_jvp(shared, item, objective):
     """Forward mode: the run's value and its derivatives along the item's tangents
     `item["tangent"]` (every group's shape with a leading axis of t tangents), vmapped: one
-    primal run, t tangent lanes; (), (t,), Diagnostics."""
+    primal run, t tangent lanes (t = 1: a plain jvp); (), (t,), Diagnostics."""
     theta, config, params, key, pcfg = shared
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
 
