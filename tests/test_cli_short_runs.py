@@ -101,9 +101,10 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
 
 def test_forward_and_reverse_mode_are_the_same_derivative(quick_solver):
     """`sensitivity.value_and_grad`'s two modes on a 3-step rectangle run through every group
-    (105 numbers): forward mode's tangents, one per call, against reverse mode's one
-    backward pass through the checkpointed loop, the plant and the predictors' training. The
-    stand-in solve keeps both programs small; the solve's own derivatives in either mode are
+    (108 numbers): forward mode's tangents, vmapped in one call, against reverse mode's one
+    backward pass through the checkpointed loop, the plant and the predictors' training; and
+    forward mode over a few groups gives those groups alone, reverse mode's entries. The
+    stand-in solve keeps the programs small; the solve's own derivatives in either mode are
     tests/test_solver.py's and tests/test_solver_unrolled.py's."""
     import jax
     import numpy as np
@@ -117,8 +118,17 @@ def test_forward_and_reverse_mode_are_the_same_derivative(quick_solver):
         sensitivity.value_and_grad(scenes, NMPCConfig.paper(), ArmParams.paper(),
                                    jax.random.PRNGKey(0), "safe_tracking", sensitivity.GROUPS,
                                    mode=mode, **kw) for mode in ("forward", "reverse"))
+    some = ("R", "terminal_weight", "q0")
+    _, subset, _ = sensitivity.value_and_grad(
+        scenes, NMPCConfig.paper(), ArmParams.paper(), jax.random.PRNGKey(0), "safe_tracking",
+        some, mode="forward", **kw)
+    by_group = reverse
     forward, reverse = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])
                         for g in (forward, reverse))
+    assert set(subset) == set(some)
+    for k in some:
+        np.testing.assert_allclose(subset[k], by_group[k], rtol=1e-9,
+                                   atol=1e-12 * np.max(abs(reverse)))
     # every number of every group: the shared ones, q0 and the sphere's eq. (9) parameters
     numbers = sum(np.size(x) for x in jax.tree.leaves(
         sensitivity.shared_theta(NMPCConfig.paper(), ArmParams.paper())))
