@@ -1,6 +1,7 @@
 """The prediction margins compared (docs/conformal.md): no margin, the recent maximum error and
-the online conformal bound, each with both predictors, on random and adversarial scenes
-(float32, `NMPCConfig.paper()`, seed 0); and the rectangle's tracking with and without them.
+the online conformal bound (each with the near steps' reach, `NMPCConfig.reach_steps`), each
+with both predictors (with `fallback`), on random and adversarial scenes (float32,
+`NMPCConfig.paper()`, seed 0); and the rectangle's tracking with and without them.
 Figures printed, written to experiments/out/conformal.json and docs/figures/conformal.png.
 With --variants, instead: the adversarial scenes with the predictors that do not extrapolate
 an abrupt turn (constant velocity, the network with `fallback` or `bounded_change`), written to
@@ -28,7 +29,9 @@ from jaxnmpc.studies import MARGINS, margin_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 TRANSIENT = 10.0  # [s] RMS tracking after it, as `jaxnmpc paper` reports it
-PREDICTORS = {"window": PredictorConfig(), "rls": PredictorConfig(method="rls")}
+# `fallback`: the setting the margin's collision figures need (docs/conformal.md, the variants)
+PREDICTORS = {"window fallback": PredictorConfig(fallback=True),
+              "rls fallback": PredictorConfig(method="rls", fallback=True)}
 VARIANTS = {"cv": PredictorConfig(kind="cv"),
             "window fallback": PredictorConfig(fallback=True),
             "rls fallback": PredictorConfig(method="rls", fallback=True),
@@ -79,26 +82,28 @@ def rectangle(log):
     scene = scenarios.rectangle(90.0)
     scenes = jax.tree.map(lambda x: x[None], scene)
     out = {}
-    for margin in MARGINS:
+    runs = [(m, m, None) for m in MARGINS] + [("conformal, fallback", "conformal",
+                                                PredictorConfig(fallback=True))]
+    for name, margin, predictor_config in runs:
         cfg = margin_config(NMPCConfig.paper(), margin)
-        traces, timing = sweep.monte_carlo(scenes, cfg)
+        traces, timing = sweep.monte_carlo(scenes, cfg, predictor_config=predictor_config)
         t = np.asarray(traces.t)[0]
         dp = np.asarray(traces.tracking_error)[0]
-        out[margin] = {"rms_tracking_after_10s_m": float(np.sqrt(np.mean(dp[t >= TRANSIENT] ** 2))),
-                       "min_clearance_m": float(np.min(traces.clearance)),
-                       "run_s": timing.run_s, "ms_per_step": 1e3 * timing.run_s / scene.steps}
-        log(f"[rectangle] {margin:9s}: RMS after 10 s "
-            f"{1e3 * out[margin]['rms_tracking_after_10s_m']:.1f} mm, least clearance "
-            f"{1e3 * out[margin]['min_clearance_m']:.2f} mm, "
-            f"{out[margin]['ms_per_step']:.2f} ms per step")
+        out[name] = {"rms_tracking_after_10s_m": float(np.sqrt(np.mean(dp[t >= TRANSIENT] ** 2))),
+                     "min_clearance_m": float(np.min(traces.clearance)),
+                     "run_s": timing.run_s, "ms_per_step": 1e3 * timing.run_s / scene.steps}
+        log(f"[rectangle] {name:19s}: RMS after 10 s "
+            f"{1e3 * out[name]['rms_tracking_after_10s_m']:.1f} mm, least clearance "
+            f"{1e3 * out[name]['min_clearance_m']:.2f} mm, "
+            f"{out[name]['ms_per_step']:.2f} ms per step")
     return out
 
 
 def figure(res, alpha, path):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     for ax, motions in zip(axes, ("random", "adversarial"), strict=True):
-        for key, style in (("window/max", "C0--"), ("window/conformal", "C0-"),
-                           ("rls/max", "C1--"), ("rls/conformal", "C1-")):
+        for key, style in (("window fallback/max", "C0--"), ("window fallback/conformal", "C0-"),
+                           ("rls fallback/max", "C1--"), ("rls fallback/conformal", "C1-")):
             m = res[motions][key]["miscoverage_by_lead"]
             ax.plot(np.arange(1, len(m) + 1), 100 * np.asarray(m), style, marker="o", label=key)
         ax.axhline(100 * alpha, color="k", linewidth=0.8)

@@ -168,7 +168,10 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
     With `config.prediction_margin` on, sphere s at horizon step j is grown by a bound on its
     predictor's lead-j error (capped at `config.margin_cap`): the recent maximum e_j, or the
     conformal bound q_j (`config.margin_rule`), so the clearance bound holds on the true
-    sphere whenever the prediction is within it (docs/nmpc.md, docs/conformal.md).
+    sphere whenever the prediction is within it (docs/nmpc.md, docs/conformal.md). Over its
+    first `config.reach_steps` steps, and over every step while it is unseen, a sphere is held
+    at its last measurement and grown by its reach (`predictor.reach`, uncapped; at
+    `config.obstacle_speed` until its own speed is measured) instead.
 
     Returns:
       (sphere_paths (S, Np, 3), target_path (Np, 3), obstacles with centres (Np, S, 3) and
@@ -196,14 +199,21 @@ def horizon_obstacles(state: ControllerState, x: jax.Array, world: World,
         seen = state.spheres.samples > 0
         bound = state.spheres.quantile if cfg.margin_rule == "conformal" else state.spheres.error
         margin = cfg.prediction_margin * jnp.minimum(bound[:, :Np], cfg.margin_cap)
-        # A sphere unseen since its last measurement may be anywhere it could have reached at
-        # the largest speed it was measured at: with the margin on, its centre is held there
-        # and its radius grown by that reach (uncapped: no forecast bounds a turn unseen).
-        unseen = (state.spheres.unseen > 0)[:, None] & (cfg.prediction_margin > 0)
-        reach = jax.vmap(lambda s: predictor.reach(s, Np))(state.spheres)  # (S, Np)
+        # Without a forecast, a sphere is within its reach of its last measurement: the ball
+        # of (unseen + j) times the largest step per sample it was measured at, or at the
+        # prior speed until a step is measured (uncapped: no forecast bounds a turn). With the
+        # margin on, a sphere unseen since then is held there and grown by its reach over the
+        # whole horizon, a seen one over its first `reach_steps` steps: the next samples'
+        # bound then holds against any motion no faster than that, however it turns
+        # (docs/conformal.md, "An unseen sphere, and the near steps of every sphere").
+        lead = jnp.arange(1, Np + 1, dtype=margin.dtype)
+        held_steps = (((state.spheres.unseen > 0)[:, None] | (lead <= cfg.reach_steps)[None, :])
+                      & (cfg.prediction_margin > 0))  # (S, Np)
+        reach = jax.vmap(lambda s: predictor.reach(s, Np, cfg.obstacle_speed * cfg.T))(
+            state.spheres)  # (S, Np)
         held = jnp.broadcast_to(state.spheres.last_measured[:, None, :], sphere_paths.shape)
-        sphere_paths = jnp.where(unseen[..., None], held, sphere_paths)
-        margin = jnp.where(unseen, cfg.prediction_margin * reach, margin)
+        sphere_paths = jnp.where(held_steps[..., None], held, sphere_paths)
+        margin = jnp.where(held_steps, cfg.prediction_margin * reach, margin)
     known = world.obstacles
     horizon = known.over_horizon(jnp.swapaxes(sphere_paths, 0, 1),
                                  known.spheres.radius[None, :] + margin.T)

@@ -100,6 +100,16 @@ class NMPCConfig:
         1 - `PredictorConfig.miscoverage` (docs/conformal.md).
       margin_cap: [m] the largest margin e_j applied (a predictor that has just lost its object
         would otherwise push the arm away by its whole error).
+      reach_steps: with the margin on, the horizon steps j <= reach_steps of each sphere bound
+        it by its reach instead of its forecast: held at its last measurement, grown by j
+        times the largest step per sample it was measured at (uncapped), so that the next
+        samples' bound holds against any turn no faster than that (docs/conformal.md: at 2
+        no collision on the adversarial scenes, where 1 and 0, the forecast alone, left some;
+        on smooth random motions 2 costs 2.3x the tracking error of 0).
+      obstacle_speed: [m/s] the speed a sphere is assumed capable of until two measurements
+        have measured its own (a sphere seen once, then hidden, is grown at this speed while
+        the margin is on): set it to your obstacles' top speed (default 0.15: above the
+        fastest motion of `scenarios.adversarial_scenes`, 14 cm/s).
       steps_used, moves_used: () traced horizons N_p <= Np and N_c <= Nc of a problem padded
         to the static Np and Nc, so that one compiled program serves several horizons
         (`sweep.horizons`): the steps past N_p cost nothing and constrain nothing, the moves
@@ -138,6 +148,8 @@ class NMPCConfig:
     decrease_tol: jax.Array = leaf(2e-6, shape=(), nonnegative=True)
     prediction_margin: jax.Array = leaf(0.0, shape=(), nonnegative=True)
     margin_cap: jax.Array = leaf(0.05, shape=(), nonnegative=True)
+    reach_steps: jax.Array = leaf(2.0, shape=(), nonnegative=True)
+    obstacle_speed: jax.Array = leaf(0.15, shape=(), nonnegative=True)
     steps_used: jax.Array = leaf(None, shape=())
     moves_used: jax.Array = leaf(None, shape=())
 

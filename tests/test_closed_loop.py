@@ -73,18 +73,29 @@ def zigzag_scene():
 
 def test_prediction_margin_keeps_more_true_clearance_when_the_motion_turns(sim):
     """Without the margin the bound holds on the predicted sphere only, and the true one comes
-    within d_safe after a turn; grown by its measured errors it stays clear. Before the first
-    turn the predictions are exact (a still sphere): the margin is nil, both runs agree."""
+    within d_safe after a turn; with it the true one stays clear, its near steps bounded by
+    its reach (the default) or every step by its forecast's measured errors
+    (`reach_steps` = 0, traced: the same program). Before the first turn the predictions are
+    exact (a still sphere): the forecast's margin is nil and that run agrees with the one
+    without; the reach is the prior speed's at the first sample (one measurement, no speed
+    yet) and nil after it (a sphere measured still)."""
     zigzag = zigzag_scene()
     key = jax.random.PRNGKey(0)
     off = sim(zigzag, LOOP_CONFIG, key, CLEAN)
-    on = sim(zigzag, LOOP_CONFIG.replace(prediction_margin=jnp.asarray(1.0)), key, CLEAN)
-    assert finite(off) and finite(on)
+    on = LOOP_CONFIG.replace(prediction_margin=jnp.asarray(1.0))
+    near, forecast = sim(zigzag, on, key, CLEAN), sim(zigzag, on.replace(reach_steps=0.0), key,
+                                                      CLEAN)
+    assert finite(off) and finite(near) and finite(forecast)
     d_safe = float(LOOP_CONFIG.d_safe)
     assert float(jnp.min(off.clearance)) < d_safe - 5e-4
-    assert float(jnp.min(on.clearance)) > d_safe + 0.01
-    np.testing.assert_allclose(on.V[:7], off.V[:7], rtol=0, atol=1e-12)
-    assert float(jnp.max(jnp.abs(on.V[7:] - off.V[7:]))) > 1.0
+    assert float(jnp.min(near.clearance)) > d_safe
+    assert float(jnp.min(forecast.clearance)) > d_safe + 0.01
+    np.testing.assert_allclose(forecast.V[:7], off.V[:7], rtol=0, atol=1e-12)
+    prior = float(on.obstacle_speed) * on.T
+    np.testing.assert_allclose(near.margin[0, 0, :2], [prior, 2 * prior], rtol=1e-12)
+    np.testing.assert_allclose(near.margin[1:7, 0], 0.0, atol=1e-12)
+    for run in (near, forecast):
+        assert float(jnp.max(jnp.abs(run.V[7:] - off.V[7:]))) > 1.0
 
 
 @pytest.mark.parametrize("name", ["rectangle", "sphere on the path"])

@@ -63,7 +63,8 @@ def test_controller_grows_each_sphere_by_its_conformal_bound():
                              .replace_stacked(sphere_mask=jnp.ones(2, bool)))
     x = jnp.concatenate([scene.q0, scene.qd0])
     cap = 0.05
-    on = config.replace(prediction_margin=1.0, margin_rule="conformal", margin_cap=cap)
+    on = config.replace(prediction_margin=1.0, margin_rule="conformal", margin_cap=cap,
+                        reach_steps=0.0)  # the forecast's bound alone: no near steps held
     _, _, grown = controller.horizon_obstacles(state._replace(config=on), x, world,
                                                jnp.zeros((config.Np, 3)))
     np.testing.assert_allclose(grown.spheres.radius,

@@ -101,7 +101,8 @@ def test_path_mode_tracks_the_given_path_and_leaves_the_target_predictor_alone()
 
 def test_prediction_margin_grows_each_sphere_by_its_capped_error():
     """Sphere s at horizon step j is grown by min(e_j, cap) of its own predictor, so the smooth
-    clearance of the solve drops by exactly that (one sphere, no box: the soft-min shifts)."""
+    clearance of the solve drops by exactly that (one sphere, no box: the soft-min shifts).
+    (The forecast's margin alone: `reach_steps` = 0; the near steps' reach in the next test.)"""
     s = fresh(2)
     assert s.spheres.error.shape == (2, CONFIG.Np)  # init raised error_horizon to N_p
     first = SCENE.obstacles.spheres.center[0, 0]
@@ -115,7 +116,7 @@ def test_prediction_margin_grows_each_sphere_by_its_capped_error():
     desired = jnp.zeros((CONFIG.Np, 3))
     cap = 0.05
     on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
-                                          margin_cap=jnp.asarray(cap)))
+                                          margin_cap=jnp.asarray(cap), reach_steps=0.0))
     _, _, plain = controller.horizon_obstacles(s, X, world, desired)
     _, _, grown = controller.horizon_obstacles(on, X, world, desired)
     radius = world.obstacles.spheres.radius
@@ -130,35 +131,65 @@ def test_prediction_margin_grows_each_sphere_by_its_capped_error():
         controller.horizon_obstacles(s._replace(config=CONFIG.replace(Np=6)), X, world, None)
 
 
-def test_an_unseen_sphere_is_held_at_its_last_measurement_and_grown_by_its_reach():
+def test_an_unseen_sphere_and_every_sphere_s_near_steps_are_held_and_grown_by_their_reach():
     """With the margin on, a sphere unseen for g samples is where it was last measured, grown
-    at step j by (g + j) times the largest step it was measured at (uncapped); a seen one
-    keeps its forecast and capped margin; with the margin off neither changes."""
+    at step j by (g + j) times the largest step it was measured at (uncapped); a seen one is
+    held there too over its first `reach_steps` steps, grown by j times its own largest step,
+    and keeps its forecast and capped margin beyond; with the margin off nothing changes."""
     s = fresh(2)
     first = SCENE.obstacles.spheres.center[0, 0]
     step = jnp.array([0.01, -0.02, 0.0])  # per sample; the second sphere moves at half of it
     for k in range(4):
         seen = jnp.stack([first + k * step, first + 0.4 + 0.5 * k * step])
         s = controller.perceive(s, controller.Measurements(seen, SCENE.desired[0]), tracked=False)
-    last = jnp.stack([first + 3 * step, first + 0.4 + 1.5 * step])
     for _ in range(2):  # the first sphere unseen twice
         gone = jnp.stack([jnp.full(3, jnp.nan), first + 0.4 + 2.0 * step])
         s = controller.perceive(s, controller.Measurements(gone, SCENE.desired[0]),
                                 tracked=False)
+    last = jnp.stack([first + 3 * step, first + 0.4 + 2.0 * step])
     assert s.spheres.unseen.tolist() == [2, 0]
     world = controller.World(Obstacles.create([Sphere(np.zeros(3), 0.1),
                                                Sphere(np.zeros(3), 0.05)], max_boxes=1))
     desired = jnp.zeros((CONFIG.Np, 3))
-    on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
-                                          margin_cap=jnp.asarray(0.05)))
+    lead = np.arange(1, CONFIG.Np + 1)
+    size = float(jnp.linalg.norm(step))
     paths, _, plain = controller.horizon_obstacles(s, X, world, desired)
-    _, _, grown = controller.horizon_obstacles(on, X, world, desired)
     np.testing.assert_array_equal(plain.spheres.center, jnp.swapaxes(paths, 0, 1))
-    np.testing.assert_allclose(grown.spheres.center[:, 0], jnp.broadcast_to(last[0], (5, 3)),
+    for near in (2, 0, 5):
+        on = s._replace(config=CONFIG.replace(prediction_margin=jnp.asarray(1.0),
+                                              margin_cap=jnp.asarray(0.05), reach_steps=near))
+        _, _, grown = controller.horizon_obstacles(on, X, world, desired)
+        np.testing.assert_allclose(grown.spheres.center[:, 0],
+                                   jnp.broadcast_to(last[0], (5, 3)), atol=1e-15)
+        np.testing.assert_allclose(grown.spheres.radius[:, 0], 0.1 + (2 + lead) * size,
+                                   rtol=1e-12)
+        held = lead <= near
+        np.testing.assert_allclose(grown.spheres.center[held, 1],
+                                   jnp.broadcast_to(last[1], (int(held.sum()), 3)), atol=1e-15)
+        np.testing.assert_allclose(grown.spheres.radius[held, 1], 0.05 + lead[held] * size / 2,
+                                   rtol=1e-12)
+        np.testing.assert_array_equal(grown.spheres.center[~held, 1],
+                                      plain.spheres.center[~held, 1])
+        np.testing.assert_allclose(grown.spheres.radius[~held, 1],
+                                   0.05 + np.minimum(s.spheres.error[1], 0.05)[~held],
+                                   rtol=1e-15)
+
+
+def test_a_sphere_seen_once_is_grown_at_the_prior_speed():
+    """One measurement measures no speed: with the margin on, a sphere seen once and then
+    unseen for g samples is held there and grown at step j by (g + j) obstacle_speed T."""
+    s = fresh(1)
+    first = SCENE.obstacles.spheres.center[0, :1]
+    s = controller.perceive(s, controller.Measurements(first, SCENE.desired[0]), tracked=False)
+    for _ in range(2):
+        s = controller.perceive(s, controller.Measurements(jnp.full((1, 3), jnp.nan),
+                                                           SCENE.desired[0]), tracked=False)
+    world = controller.World(Obstacles.create([Sphere(np.zeros(3), 0.1)], max_boxes=1))
+    config = CONFIG.replace(prediction_margin=1.0, obstacle_speed=0.2)
+    _, _, grown = controller.horizon_obstacles(s._replace(config=config), X, world,
+                                               jnp.zeros((CONFIG.Np, 3)))
+    np.testing.assert_allclose(grown.spheres.center[:, 0], jnp.broadcast_to(first[0], (5, 3)),
                                atol=1e-15)
     lead = np.arange(1, CONFIG.Np + 1)
-    np.testing.assert_allclose(grown.spheres.radius[:, 0],
-                               0.1 + (2 + lead) * float(jnp.linalg.norm(step)), rtol=1e-12)
-    np.testing.assert_array_equal(grown.spheres.center[:, 1], plain.spheres.center[:, 1])
-    np.testing.assert_allclose(grown.spheres.radius[:, 1],
-                               0.05 + np.minimum(s.spheres.error[1], 0.05), rtol=1e-15)
+    np.testing.assert_allclose(grown.spheres.radius[:, 0], 0.1 + (2 + lead) * 0.2 * CONFIG.T,
+                               rtol=1e-12)

@@ -342,13 +342,14 @@ def _steady(history: jax.Array) -> jax.Array:
     return 2 * history[0] - history[1]
 
 
-def reach(state: PredictorState, horizon: int) -> jax.Array:
+def reach(state: PredictorState, horizon: int, unmeasured_step) -> jax.Array:
     """(horizon,) [m] how far the object may be from its last measurement at each of the next
-    `horizon` samples, while it is unseen: (unseen + j) times the largest step per sample it
-    was measured at, j = 1..horizon; zeros while it is seen (`unseen` = 0)."""
+    `horizon` samples: (unseen + j) times the largest step per sample it was measured at,
+    j = 1..horizon, or `unmeasured_step` () [m] per sample until two measurements have measured
+    a step (an object seen once says nothing of its speed)."""
     lead = jnp.arange(1, horizon + 1, dtype=state.largest_step.dtype)
-    return jnp.where(state.unseen > 0, (state.unseen.astype(lead.dtype) + lead)
-                     * state.largest_step, 0.0)
+    step = jnp.where(state.samples >= 2, state.largest_step, unmeasured_step)
+    return (state.unseen.astype(lead.dtype) + lead) * step
 
 
 def extrapolated(history: jax.Array, horizon: int) -> jax.Array:
