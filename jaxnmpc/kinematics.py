@@ -15,18 +15,10 @@ from jaxnmpc.params import ArmParams
 __all__ = ["forward_kinematics", "jacobian", "joint_positions", "link_segments", "manipulability"]
 
 
-def joint_positions(params: ArmParams, q: jax.Array) -> jax.Array:
-    """Shoulder, elbow, wrist and tip positions.
-
-    Args:
-      params: arm parameters.
-      q: (4,) joint angles [rad].
-
-    Returns:
-      (4, 3) positions [m]; row 3 (the tip) is exactly eq. (1).
-    """
+def _planar(params: ArmParams, q: jax.Array):
+    """The joints' and tip's horizontal reach rho and height z in the arm's vertical plane,
+    shoulder first: two lists of four () arrays [m]."""
     l = params.lengths
-    c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
     # absolute angles of links 2-4 from the horizontal; explicit sums, since cumsum lowers to a
     # reduce-window that is slow on CPU once nested inside autodiff
     phi2 = q[1]
@@ -39,9 +31,22 @@ def joint_positions(params: ArmParams, q: jax.Array) -> jax.Array:
     z2 = z1 + l[2] * jnp.sin(phi3)
     z3 = z2 + l[3] * jnp.sin(phi4)
     zero = jnp.zeros_like(rho1)
-    rho = jnp.stack([zero, rho1, rho2, rho3])
-    z = jnp.stack([zero, z1, z2, z3])
-    return jnp.stack([c1 * rho, s1 * rho, z], axis=1)
+    return [zero, rho1, rho2, rho3], [zero, z1, z2, z3]
+
+
+def joint_positions(params: ArmParams, q: jax.Array) -> jax.Array:
+    """Shoulder, elbow, wrist and tip positions.
+
+    Args:
+      params: arm parameters.
+      q: (4,) joint angles [rad].
+
+    Returns:
+      (4, 3) positions [m]; row 3 (the tip) is exactly eq. (1).
+    """
+    rho, z = _planar(params, q)
+    rho, z = jnp.stack(rho), jnp.stack(z)
+    return jnp.stack([jnp.cos(q[0]) * rho, jnp.sin(q[0]) * rho, z], axis=1)
 
 
 def link_segments(params: ArmParams, q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -62,8 +67,17 @@ def forward_kinematics(params: ArmParams, q: jax.Array) -> jax.Array:
 
 
 def jacobian(params: ArmParams, q: jax.Array) -> jax.Array:
-    """End-effector Jacobian d tip / d q, (3, 4), by forward-mode autodiff."""
-    return jax.jacfwd(forward_kinematics, argnums=1)(params, q)
+    """End-effector Jacobian d tip / d q, (3, 4) [m/rad], in closed form: joint 1 swings the
+    tip about the vertical axis; joint j = 2..4 turns the tip about its own horizontal axis,
+    moving it in the arm's plane by (-dz, drho), (drho, dz) the tip relative to joint j. Every
+    prediction and its derivatives carry it: two thirds of autodiff's operations (docs/cache.md);
+    tests/test_kinematics.py checks it against jax.jacfwd and central differences."""
+    rho, z = _planar(params, q)
+    c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
+    swing = jnp.stack([-s1 * rho[3], c1 * rho[3], jnp.zeros_like(rho[3])])
+    turns = [jnp.stack([-c1 * (z[3] - z[j]), -s1 * (z[3] - z[j]), rho[3] - rho[j]])
+             for j in range(3)]
+    return jnp.stack([swing, *turns], axis=1)
 
 
 def manipulability(params: ArmParams, q: jax.Array) -> jax.Array:

@@ -257,7 +257,11 @@ def pair_derivatives(params: ArmParams, states, problem: Problem):
         def gradient(q):
             return jax.jacfwd(lambda q: link_distances(
                 params, q, problem.obstacles.at(j)).reshape(-1))(q)
-        return jax.jacfwd(lambda q: (gradient(q), gradient(q)), has_aux=True)(q)
+        def with_aux(q):  # one call: two made two copies of the geometry's forward mode
+            g = gradient(q)
+            return g, g
+
+        return jax.jacfwd(with_aux, has_aux=True)(q)
 
     hess, grad = jax.vmap(at)(states[:, :4], jnp.arange(Np))
     return grad, hess
@@ -538,10 +542,14 @@ def _at_solution_jvp(primals, tangents):
         g, c = jax.jacfwd(lagrangian, has_aux=True)(U)
         return g.reshape(-1), c
 
-    # the data's tangents, and the KKT matrix's blocks (H the exact Hessian of L, J the
-    # constraints' Jacobian) by one more forward pass: one copy of the prediction each
-    _, (dg, dc) = jax.jvp(lambda data: grad_and_c(data, U), (data,), (ddata,))
-    H, J = jax.jacfwd(lambda U: grad_and_c(data, U))(U)
+    # the KKT matrix's blocks (H the exact Hessian of L, J the constraints' Jacobian) and, as
+    # the aux, the data's tangents: one second-order copy of the prediction for both (two
+    # compiled 30% longer; the unused third-order term XLA removes, and a vmap over ddata
+    # batches the tangents alone, not H: docs/cache.md)
+    def with_data_tangent(U):
+        return jax.jvp(lambda data: grad_and_c(data, U), (data,), (ddata,))
+
+    (H, J), (dg, dc) = jax.jacfwd(with_data_tangent, has_aux=True)(U)
     H, J = H.reshape(n, n), J.reshape(m, n)
     scales = problem_scales(data.config, U.dtype, lam.shape[-1])
     u = U.reshape(-1)

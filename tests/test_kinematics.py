@@ -41,6 +41,20 @@ def test_jacobian_against_finite_differences(paper_params):
     np.testing.assert_allclose(kinematics.jacobian(paper_params, q), fd, atol=1e-8)
 
 
+def test_closed_form_jacobian_is_autodiffs_and_so_is_its_derivative(paper_params):
+    """The closed form against jax.jacfwd of eq. (1) at random poses, and its own derivative
+    (the second derivatives a prediction's sensitivities carry) against jax.hessian of eq. (1)."""
+    autodiff = jax.jacfwd(kinematics.forward_kinematics, argnums=1)
+    for q in np.random.default_rng(3).uniform(-np.pi, np.pi, size=(8, 4)):
+        q = jnp.asarray(q)
+        np.testing.assert_allclose(kinematics.jacobian(paper_params, q), autodiff(paper_params, q),
+                                   rtol=0, atol=1e-14)
+        np.testing.assert_allclose(
+            jax.jacfwd(kinematics.jacobian, argnums=1)(paper_params, q),
+            jax.hessian(kinematics.forward_kinematics, argnums=1)(paper_params, q),
+            rtol=0, atol=1e-14)
+
+
 def test_manipulability_vanishes_when_stretched(paper_params):
     # Arm straight out: joints 2-4 all move the tip perpendicular to the arm, rank drops.
     assert float(kinematics.manipulability(paper_params, jnp.array([0.0, 0.0, 0.0, 0.0]))) < 1e-8
