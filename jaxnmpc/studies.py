@@ -216,29 +216,44 @@ def _spread(values) -> dict:
 MARGINS = ("off", "max", "conformal")  # `jaxnmpc monte-carlo --margin`
 
 
-def margin_config(config: NMPCConfig, margin: str) -> NMPCConfig:
-    """The controller with the prediction margin `margin` (`MARGINS`) on or off."""
+# the margin's own settings (NMPCConfig fields), which only a margin that is on uses
+MARGIN_SETTINGS = ("reach_steps", "obstacle_speed")
+
+
+def margin_config(config: NMPCConfig, margin: str, **settings) -> NMPCConfig:
+    """The controller with the prediction margin `margin` (`MARGINS`) on or off, and the
+    margin's `settings` (`MARGIN_SETTINGS`; the config's own where not given). Settings given
+    with the margin off are an error: they would change nothing."""
     if margin not in MARGINS:
         raise ValueError(f"margin: expected one of {MARGINS}, got {margin!r}")
+    unknown = sorted(set(settings) - set(MARGIN_SETTINGS))
+    if unknown:
+        raise ValueError(f"{', '.join(unknown)}: not a margin setting {MARGIN_SETTINGS}")
     if margin == "off":
+        if settings:
+            raise ValueError(f"{', '.join(sorted(settings))}: a setting of the prediction "
+                             f"margin, given with the margin off")
         return config.replace(prediction_margin=0.0)
-    return config.replace(prediction_margin=1.0, margin_rule=margin)
+    return config.replace(prediction_margin=1.0, margin_rule=margin, **settings)
 
 
 def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int = 0, chunk=None,
                       predictor_config=None, iterations: int = NMPCConfig.iterations,
                       motions: str = "random", margin: str = "off",
+                      margin_settings: dict | None = None,
                       log: Callable[[str], None] = print) -> dict:
     """Closed loop on n random scenes: collision rate and the tracking-error distribution.
     predictor_config: the predictors' settings (default `PredictorConfig()`). motions: the
     scene family (`scenarios.MOTIONS`); on the adversarial one each scene is also run by the
     oracle rung (the true future positions), so that a collision the scene forces on any
-    controller is told apart. margin: the prediction margin (`MARGINS`)."""
+    controller is told apart. margin: the prediction margin (`MARGINS`), margin_settings its
+    settings (`margin_config`)."""
     t0 = time.perf_counter()
     scenes, families = scenarios.motion_scenes(motions, seed, n, duration)
     gen_s = time.perf_counter() - t0
     log(f"[monte-carlo] {n} {motions} scenes of {duration:.0f} s generated in {gen_s:.1f} s ...")
-    config = margin_config(NMPCConfig.paper(iterations=iterations), margin)
+    config = margin_config(NMPCConfig.paper(iterations=iterations), margin,
+                           **(margin_settings or {}))
     with cache.watch() as w:
         traces, timing = sweep.monte_carlo(scenes, config, chunk=chunk,
                                            predictor_config=predictor_config)
@@ -268,6 +283,8 @@ def monte_carlo_study(out: Path, n: int = 256, duration: float = 30.0, seed: int
                                            default=np.nan)),
                  mean_iterations=float(np.mean([r["mean_iterations"] for r in rows])),
                  motions=motions, margin=margin,
+                 **({k: float(getattr(config, k)) for k in MARGIN_SETTINGS}
+                    if margin != "off" else {}),
                  steps_below_d_safe_fraction=float(np.mean(clear < float(config.d_safe))),
                  miscoverage_by_lead=(misses / np.maximum(forecasts, 1)).tolist(),
                  collisions_where_oracle_safe=(

@@ -75,6 +75,25 @@ def test_nc_above_np_rejected():
     assert cli.main(["simulate", "--Np", "2", "--Nc", "3"]) == 2
 
 
+def test_margin_settings_without_a_margin_rejected(capsys):
+    """--reach-steps and --obstacle-speed set the margin, which is off by default: given
+    without it they would change nothing, so the command refuses them, naming both."""
+    assert cli.main(["monte-carlo", "--reach-steps", "0", "--obstacle-speed", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "--reach-steps" in err and "--obstacle-speed" in err and err.count("\n") == 1
+    parse = cli.build_parser().parse_args
+    assert parse(["monte-carlo", "--margin", "max", "--reach-steps", "0"]).reach_steps == 0
+    with pytest.raises(SystemExit):
+        parse(["monte-carlo", "--margin", "max", "--obstacle-speed", "-0.1"])
+    # the library's entry point says the same, and applies them where the margin is on
+    from jaxnmpc import nmpc, studies
+
+    with pytest.raises(ValueError, match="reach_steps"):
+        studies.margin_config(nmpc.NMPCConfig.paper(), "off", reach_steps=1.0)
+    on = studies.margin_config(nmpc.NMPCConfig.paper(), "conformal", obstacle_speed=0.3)
+    assert (float(on.obstacle_speed), float(on.reach_steps)) == (0.3, 2.0)
+
+
 def test_plant_flag():
     assert cli.build_parser().parse_args(["simulate"]).plant == "builtin"
     assert cli.build_parser().parse_args(["simulate", "--plant", "mujoco"]).plant == "mujoco"

@@ -68,7 +68,8 @@ SHORTEST = {
     "sweep-weights": ["sweep", "weights", "--Q", "0.5,2", "--R", "0.05", "--duration", "0.5"],
     "sweep-horizons": ["sweep", "horizons", "--pairs", "3:2", "--duration", "0.5"],
     "monte-carlo": ["monte-carlo", "--scenes", "2", "--duration", "1.5", "--predictor", "rls",
-                    "--motions", "adversarial", "--margin", "conformal", "--alpha", "0.1"],
+                    "--motions", "adversarial", "--margin", "conformal", "--alpha", "0.1",
+                    "--reach-steps", "1", "--obstacle-speed", "0.2"],
     "sensitivity": ["sensitivity", "--objective", "safe_tracking", "--mode", "forward",
                     "--duration", "0.5"],
     "tune": ["tune", "--train", "1", "--held-out", "1", "--steps", "1", "--duration", "0.5"],
@@ -92,6 +93,7 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
         assert meta["rms_tracking_m"] == {"scenes": 0, "median": None, "p95": None, "max": None}
         assert meta["transient_s"] == 5.0
         assert (meta["motions"], meta["margin"]) == ("adversarial", "conformal")
+        assert (meta["reach_steps"], meta["obstacle_speed"]) == (1.0, 0.2)
         assert len(meta["miscoverage_by_lead"]) == 5 and meta["collisions_where_oracle_safe"] >= 0
         rows = files["monte_carlo.json"]["rows"]
         assert [r["motion"] for r in rows] == ["zigzag", "turns"]

@@ -135,6 +135,13 @@ def _add_monte_carlo(sub) -> None:
                          "conformal bound (docs/conformal.md)")
     mc.add_argument("--alpha", type=probability, default=None,
                     help="the conformal bound's miscoverage (default: the predictor's, 0.05)")
+    mc.add_argument("--reach-steps", type=nonneg_int, default=None,
+                    help="with a margin: the horizon steps bounded by each sphere's reach from "
+                         "its last measurement rather than its forecast (default 2; 0: the "
+                         "forecast's bound alone)")
+    mc.add_argument("--obstacle-speed", type=nonneg_float, default=None,
+                    help="with a margin: the speed [m/s] a sphere is assumed capable of until two "
+                         "measurements have measured its own (default 0.15)")
     mc.add_argument("--duration", type=duration, default=30.0)
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--chunk", type=positive(int), default=None)
@@ -229,6 +236,13 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
         print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
+        return 2
+    margin_flags = [f for f in ("reach_steps", "obstacle_speed")
+                    if getattr(args, f, None) is not None]
+    if margin_flags and args.margin == "off":
+        flags = ", ".join("--" + f.replace("_", "-") for f in margin_flags)
+        print(f"jaxnmpc: error: {flags}: a setting of the prediction margin, which is off; "
+              f"give --margin max or conformal", file=sys.stderr)
         return 2
     if args.no_cache:
         cache.disable_compilation_cache()

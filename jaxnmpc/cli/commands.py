@@ -139,11 +139,13 @@ def cmd_sensitivity(args):
 def cmd_monte_carlo(args):
     from jaxnmpc import studies
 
+    settings = {k: float(v) for k in studies.MARGIN_SETTINGS
+                if (v := getattr(args, k)) is not None}
     _join_distributed(args)
     studies.monte_carlo_study(args.out, args.scenes, args.duration, args.seed, args.chunk,
                               predictor_config=predictor_config(args),
                               iterations=args.iterations, motions=args.motions,
-                              margin=args.margin, log=log)
+                              margin=args.margin, margin_settings=settings, log=log)
 
 
 def cmd_tune(args):
