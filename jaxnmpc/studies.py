@@ -21,7 +21,8 @@ from jaxnmpc.nmpc import NMPCConfig
 from jaxnmpc.output import write_json
 from jaxnmpc.params import ArmParams
 
-__all__ = ["derivative_config", "horizons_study", "margin_config", "MARGINS", "MC_TRANSIENT",
+__all__ = ["derivative_config", "horizons_study", "margin_config", "MARGIN_SETTINGS", "MARGINS",
+           "MC_TRANSIENT",
            "monte_carlo_study", "oracle_study", "PAPER_TRANSIENT", "peak_rss_gb", "scene",
            "sensitivity_study", "tune_study", "weights_study"]
 

@@ -93,7 +93,9 @@ def test_shortest_run_of_each_command(name, quick_solver, tmp_path, capsys):
         assert meta["rms_tracking_m"] == {"scenes": 0, "median": None, "p95": None, "max": None}
         assert meta["transient_s"] == 5.0
         assert (meta["motions"], meta["margin"]) == ("adversarial", "conformal")
-        assert (meta["reach_steps"], meta["obstacle_speed"]) == (1.0, 0.2)
+        # as the float32 run held them
+        assert (meta["reach_steps"], meta["obstacle_speed"]) == pytest.approx((1.0, 0.2),
+                                                                               abs=1e-7)
         assert len(meta["miscoverage_by_lead"]) == 5 and meta["collisions_where_oracle_safe"] >= 0
         rows = files["monte_carlo.json"]["rows"]
         assert [r["motion"] for r in rows] == ["zigzag", "turns"]
