@@ -88,6 +88,7 @@ def test_margin_settings_without_a_margin_rejected(capsys):
     # the library's entry point says the same, and applies them where the margin is on
     from jaxnmpc import nmpc, studies
 
+    assert cli.MARGIN_SETTINGS == studies.MARGIN_SETTINGS
     with pytest.raises(ValueError, match="reach_steps"):
         studies.margin_config(nmpc.NMPCConfig.paper(), "off", reach_steps=1.0)
     on = studies.margin_config(nmpc.NMPCConfig.paper(), "conformal", obstacle_speed=0.3)

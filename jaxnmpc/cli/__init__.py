@@ -39,6 +39,10 @@ from jaxnmpc.cli.arguments import (
 
 __all__ = ["build_parser", "main"]
 
+# studies.MARGIN_SETTINGS, the flags a margin that is off refuses (studies is not imported here:
+# no backend may start before a multi-process run has joined; tests/test_cli.py checks the two)
+MARGIN_SETTINGS = ("reach_steps", "obstacle_speed")
+
 
 def _add_paper(sub) -> None:
     paper = sub.add_parser("paper", help="reproduce both experiments of the paper (Figs. 4-16)")
@@ -237,8 +241,7 @@ def main(argv=None) -> int:
     if getattr(args, "Nc", 1) > getattr(args, "Np", 1):
         print(f"jaxnmpc: error: --Nc {args.Nc} must be <= --Np {args.Np}", file=sys.stderr)
         return 2
-    margin_flags = [f for f in ("reach_steps", "obstacle_speed")
-                    if getattr(args, f, None) is not None]
+    margin_flags = [f for f in MARGIN_SETTINGS if getattr(args, f, None) is not None]
     if margin_flags and args.margin == "off":
         flags = ", ".join("--" + f.replace("_", "-") for f in margin_flags)
         print(f"jaxnmpc: error: {flags}: a setting of the prediction margin, which is off; "
