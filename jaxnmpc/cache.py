@@ -29,9 +29,12 @@ import functools
 import hashlib
 import os
 import pickle
+import sys
+import sysconfig
 import tempfile
 import threading
 import time
+import types
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -43,9 +46,9 @@ from jax import monitoring
 from jaxnmpc import compiler
 
 __all__ = ["CacheWarning", "clear_compiled", "COMPILE", "compiled", "default_dir",
-           "disable_compilation_cache",
-           "enable_compilation_cache", "ENV", "HIT", "lower", "LOWERED", "Lowered", "LOWERED_ENV",
-           "MIN_COMPILE_S", "origin_name", "TRACE_FLAGS", "Watch", "watch", "WRITE"]
+           "disable_compilation_cache", "enable_compilation_cache", "ENV", "HIT", "lower",
+           "LOWERED", "Lowered", "LOWERED_ENV", "MIN_COMPILE_S", "origin_name", "replaced_code",
+           "TRACE_FLAGS", "Watch", "watch", "WRITE"]
 
 ENV = "JAXNMPC_CACHE_DIR"
 LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
@@ -274,6 +277,62 @@ def origin_name(fn) -> str | None:
     return f"{module}.{name}"
 
 
+# Where installed code lives (the standard library, site-packages): code from there is keyed by
+# the versions in the key or is not traced; code from anywhere else (a script, a test) is not.
+_LIBRARY_DIRS = tuple({str(Path(sysconfig.get_path(k)).resolve()) + os.sep
+                       for k in ("stdlib", "platstdlib", "purelib", "platlib")})
+_PACKAGE_DIR = str(Path(__file__).resolve().parent) + os.sep
+_WALK_DEPTH = 4  # a module's tables: dict -> NamedTuple -> partial -> function
+
+
+@functools.cache
+def _resolved(path: str) -> str:
+    return str(Path(path).resolve())
+
+
+def _code_file(fn) -> str | None:
+    """The source file of a Python function (through jit, custom_jvp and other wrappers), or
+    None for a callable with no Python code."""
+    for _ in range(_WALK_DEPTH):
+        code = getattr(fn, "__code__", None)
+        if code is not None:
+            return _resolved(code.co_filename)
+        inner = getattr(fn, "__wrapped__", None) or getattr(fn, "fun", None)
+        if inner is None or inner is fn:
+            return None
+        fn = inner
+    return None
+
+
+def _holds_foreign(value, depth: int = _WALK_DEPTH) -> bool:
+    """Whether value is or holds (in tuples, lists, dicts, partials) a function from outside
+    this package and the installed libraries."""
+    if isinstance(value, functools.partial):
+        return any(_holds_foreign(v, depth) for v in (value.func, *value.args,
+                                                      *value.keywords.values()))
+    if isinstance(value, type | types.ModuleType):
+        return False
+    if callable(value):
+        path = _code_file(value)
+        return path is not None and not path.startswith((_PACKAGE_DIR, *_LIBRARY_DIRS))
+    if depth and isinstance(value, tuple | list):
+        return any(_holds_foreign(v, depth - 1) for v in value)
+    if depth and isinstance(value, dict):
+        return any(_holds_foreign(v, depth - 1) for v in value.values())
+    return False
+
+
+def replaced_code() -> list[str]:
+    """`module.name` of each attribute of this package's loaded modules that holds code from
+    outside it (a caller's replacement: a stand-in for the solve, a cost term appended to
+    `nmpc.COST_TERMS`); this module's own store is not looked at. No program is kept or
+    loaded (`lower`) while the list is not empty: the package's source would not key it."""
+    return [f"{name}.{attr}" for name, module in list(sys.modules.items())
+            if name.startswith(__package__ + ".") and name != __name__ and module is not None
+            for attr, value in list(vars(module).items())
+            if not attr.startswith("__") and _holds_foreign(value)]
+
+
 def _lowered_key(name: str, tree, leaves) -> str:
     avals = [jax.typeof(x) for x in leaves]
     parts = [_source_digest(), name, str(tree),
@@ -310,17 +369,18 @@ def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
 
     origin: the function of this package that `fn` is made of, which keys the entry with the
     package's source (default: fn itself): a module-level function, or a `functools.partial`
-    of one (`origin_name`). For anything else, or where `_lowered_dir()` is None, the program
-    is traced and nothing is kept. A later process with the same source, JAX version,
-    arguments' structure, shapes and dtypes loads the program (milliseconds) instead of
-    tracing it, and JAX's cache then loads its executable. An entry that cannot be read,
+    of one (`origin_name`). For anything else, where `_lowered_dir()` is None, or while the
+    package holds a caller's code (`replaced_code`), the program is traced and nothing is
+    kept. A later process with the same source, JAX version, arguments' structure, shapes and
+    dtypes loads the program (milliseconds) instead of tracing it, and JAX's cache then loads
+    its executable. An entry that cannot be read,
     written or exported gives one `CacheWarning`, and the program is traced as usual.
     """
     leaves, in_tree = jax.tree.flatten((args, kwargs or {}))
     flat = _flat(fn, in_tree)
     root = _lowered_dir()
     name = origin_name(fn if origin is None else origin)
-    if root is None or name is None:
+    if root is None or name is None or replaced_code():
         return _traced(flat, leaves, in_tree)
     path = root / f"{_lowered_key(name, in_tree, leaves)}.pkl"
     entry = _read(path) if path.exists() else None

@@ -1,4 +1,7 @@
+import contextlib
 import os
+import time
+from pathlib import Path
 
 # The suite compiles about a hundred programs and runs most of them for a few samples, so XLA's
 # compile time is most of its time: the machine code is generated without LLVM's optimisations
@@ -55,22 +58,54 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
+# The suite's compilation cache is kept between runs (docs/cache.md): compiling and tracing are
+# most of a cold run, and a later run of the same build loads what the first compiled and the
+# programs it lowered (`cache.lower`, as the CLI does). JAX keys an executable by its program,
+# compile options, XLA flags, versions and devices; a lowered program is keyed by the package's
+# source, and none is kept or loaded while a test's stand-in replaces part of the package
+# (`cache.replaced_code`). `JAXNMPC_TEST_CACHE_DIR=DIR` puts it elsewhere; `=0` gives each run
+# a cold cache of its own.
+SUITE_CACHE_ENV = "JAXNMPC_TEST_CACHE_DIR"
+SUITE_CACHE_BYTES = 2**30  # JAX evicts its least recently used executables above this
+# lowered programs of other builds are never read again: those not written for a week go
+SUITE_LOWERED_DAYS = 7
+
+
+def _suite_cache_dir(session_root: Path) -> Path:
+    chosen = os.environ.get(SUITE_CACHE_ENV)
+    if chosen == "0":
+        return session_root / "compilation-cache"
+    if chosen:
+        return Path(chosen).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME", "")  # as jaxnmpc.cache.default_dir reads it
+    return (Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache") / "jaxnmpc-tests"
+
+
+def _prune_lowered(path: Path) -> None:
+    from jaxnmpc import cache
+
+    stale = time.time() - SUITE_LOWERED_DAYS * 86400
+    for entry in (path / cache.LOWERED).glob("*.pkl"):
+        with contextlib.suppress(OSError):  # another worker removed it first
+            if entry.stat().st_mtime < stale:
+                entry.unlink()
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compilation_cache_dir(tmp_path_factory):
-    """JAX's persistent compilation cache (docs/cache.md), in a directory of this test session
-    that both test workers and every process they start share: a program one of them compiled
-    is loaded, not compiled again, by the others. Never the user's cache."""
+    """JAX's persistent compilation cache (docs/cache.md), shared by the test workers and every
+    process they start, and kept for the next run: a program one of them compiled is loaded,
+    not compiled again, by the others. Never the user's own cache."""
     from jaxnmpc import cache
 
     base = tmp_path_factory.getbasetemp()
     # under pytest-xdist each worker's base is a directory of the session's own
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    path = root / "compilation-cache"
+    path = _suite_cache_dir(base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base)
+    _prune_lowered(path)
     mp = pytest.MonkeyPatch()
     mp.setenv(cache.ENV, str(path))
-    # no lowered programs kept (cache.lower): some tests replace the solve by a stand-in, which
-    # the package's source cannot key; tests/test_cache.py turns them on for its own
-    mp.setenv(cache.LOWERED_ENV, "0")
+    mp.delenv(cache.LOWERED_ENV, raising=False)  # lowered programs kept, as the CLI keeps them
+    jax.config.update("jax_compilation_cache_max_size", SUITE_CACHE_BYTES)
     cache.enable_compilation_cache(path)
     yield path
     mp.undo()

@@ -240,10 +240,38 @@ def test_a_program_that_cannot_be_exported_warns_and_is_lowered_as_jit_lowers_it
     np.testing.assert_array_equal(plain.compile()(P, q), compiler.jit(kinematics.jacobian)(P, q))
 
 
+def test_nothing_is_kept_or_loaded_while_the_package_holds_a_caller_s_code(lowered_on,
+                                                                            monkeypatch):
+    """A stand-in for one of the package's functions is code its source cannot key: while it is
+    in place the program kept before is not loaded, nothing is written, and what runs is the
+    stand-in's program; once it is gone the kept program is loaded again."""
+    from jaxnmpc import kinematics
+    from jaxnmpc.params import ArmParams
+
+    def folded(params, q):  # every joint at the shoulder: the tip moves with no joint
+        zero = [jax.numpy.zeros((), q.dtype)] * 4
+        return zero, zero
+
+    assert cache.replaced_code() == []  # the package alone holds nothing from elsewhere
+    kept, q = _jacobian_lowered()
+    P = ArmParams.paper()
+    assert not kept.loaded and np.abs(kept.compile()(P, q)).max() > 0.1
+    with monkeypatch.context() as mp:
+        mp.setattr(kinematics, "_planar", folded)
+        mp.setattr(kinematics, "JOINTS", {"stand-in": (folded,)}, raising=False)
+        assert cache.replaced_code() == ["jaxnmpc.kinematics._planar",
+                                         "jaxnmpc.kinematics.JOINTS"]
+        stood_in, _ = _jacobian_lowered()
+        assert not stood_in.loaded
+        np.testing.assert_array_equal(stood_in.compile()(P, q), np.zeros((3, 4)))
+    assert len(list(lowered_on.glob("*.pkl"))) == 1
+    assert cache.replaced_code() == [] and _jacobian_lowered()[0].loaded
+
+
 def test_functions_from_elsewhere_and_the_switch_are_traced(lowered_on, monkeypatch):
     """Only this package's module-level functions (and partials of them) key an entry by its
-    source: anything else is lowered as jit lowers it; `JAXNMPC_LOWERED_CACHE=0` (the test
-    suite's setting, where solves are replaced by stand-ins) turns the whole store off."""
+    source: anything else is lowered as jit lowers it; `JAXNMPC_LOWERED_CACHE=0` turns the
+    whole store off."""
     import functools
 
     from jaxnmpc import kinematics, sensitivity
