@@ -53,8 +53,10 @@ __all__ = ["CacheWarning", "clear_compiled", "COMPILE", "compiled", "default_dir
 ENV = "JAXNMPC_CACHE_DIR"
 LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
 LOWERED = "lowered"  # the subdirectory of the cache directory that holds exported programs
-# JAX settings that change what tracing produces (dtypes, precision, promotion): in the key
-TRACE_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
+# JAX settings that change what tracing produces (dtypes, precision, promotion; a rank
+# promotion that "raise" refuses): in the key
+TRACE_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
+               "jax_numpy_rank_promotion")
 # Programs compiling faster than this are not written: the closed loop, the solver and the
 # sensitivities take seconds, while the many one-op programs of eager code take milliseconds
 # and would only fill the directory.

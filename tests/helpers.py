@@ -139,7 +139,7 @@ def line_scene(offset=0.0) -> Scenario:
 
 
 # (scenario, config, key, measurement) -> Trace: one jitted function shared by the test files, so
-# that its program is compiled once per process (and loaded from the session's cache elsewhere)
+# that its program is compiled once per process (and loaded from the suite's cache elsewhere)
 simulate = compiler.jit(lambda s, config, key, m: closed_loop.simulate(
     s, config, P, key, predictor_config=LOOP_PREDICTOR, measurement=m))
 

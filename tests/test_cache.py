@@ -198,7 +198,9 @@ def test_a_lowered_program_is_not_reused_by_other_source_or_shapes(lowered_on, m
     assert not _jacobian_lowered("float32")[0].loaded  # other dtypes: another program
     with jax.numpy_dtype_promotion("standard"):  # a setting that changes what tracing makes
         assert not _jacobian_lowered()[0].loaded
-    assert len(list(lowered_on.glob("*.pkl"))) == 4
+    with jax.numpy_rank_promotion("allow"):  # the suite's "raise" would refuse what it traces
+        assert not _jacobian_lowered()[0].loaded
+    assert len(list(lowered_on.glob("*.pkl"))) == 5
 
 
 def test_a_damaged_entry_warns_and_is_traced_again(lowered_on):
