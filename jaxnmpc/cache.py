@@ -279,8 +279,9 @@ def origin_name(fn) -> str | None:
     return f"{module}.{name}"
 
 
-# Where installed code lives (the standard library, site-packages): code from there is keyed by
-# the versions in the key or is not traced; code from anywhere else (a script, a test) is not.
+# Where installed code lives (the standard library, site-packages): what the package imports
+# from there is the same in every process of one environment; a function from anywhere else (a
+# script, a notebook, a test) held by one of the package's modules is a caller's replacement.
 _LIBRARY_DIRS = tuple({str(Path(sysconfig.get_path(k)).resolve()) + os.sep
                        for k in ("stdlib", "platstdlib", "purelib", "platlib")})
 _PACKAGE_DIR = str(Path(__file__).resolve().parent) + os.sep
@@ -375,8 +376,8 @@ def lower(fn: Callable, args: tuple, kwargs: dict | None = None, *,
     package holds a caller's code (`replaced_code`), the program is traced and nothing is
     kept. A later process with the same source, JAX version, arguments' structure, shapes and
     dtypes loads the program (milliseconds) instead of tracing it, and JAX's cache then loads
-    its executable. An entry that cannot be read,
-    written or exported gives one `CacheWarning`, and the program is traced as usual.
+    its executable. An entry that cannot be read, written or exported gives one
+    `CacheWarning`, and the program is traced as usual.
     """
     leaves, in_tree = jax.tree.flatten((args, kwargs or {}))
     flat = _flat(fn, in_tree)

@@ -104,7 +104,6 @@ def compilation_cache_dir(tmp_path_factory):
     _prune_lowered(path)
     mp = pytest.MonkeyPatch()
     mp.setenv(cache.ENV, str(path))
-    mp.delenv(cache.LOWERED_ENV, raising=False)  # lowered programs kept, as the CLI keeps them
     jax.config.update("jax_compilation_cache_max_size", SUITE_CACHE_BYTES)
     cache.enable_compilation_cache(path)
     yield path
