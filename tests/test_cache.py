@@ -1,8 +1,10 @@
 """The persistent compilation cache: a second process loads what the first compiled; a cache
 directory that cannot be used is one warning and no failure; --no-cache turns it off."""
 
+import importlib
 import json
 import os
+import pkgutil
 import re
 import subprocess
 import sys
@@ -12,6 +14,7 @@ import jax
 import numpy as np
 import pytest
 
+import jaxnmpc
 from jaxnmpc import cache, cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -254,7 +257,11 @@ def test_nothing_is_kept_or_loaded_while_the_package_holds_a_caller_s_code(lower
         zero = [jax.numpy.zeros((), q.dtype)] * 4
         return zero, zero
 
-    assert cache.replaced_code() == []  # the package alone holds nothing from elsewhere
+    for module in pkgutil.walk_packages(jaxnmpc.__path__, "jaxnmpc."):
+        if not module.name.endswith("__main__"):
+            importlib.import_module(module.name)
+    # the whole package, as a process imports it, holds nothing from elsewhere: the store is on
+    assert cache.replaced_code() == []
     kept, q = _jacobian_lowered()
     P = ArmParams.paper()
     assert not kept.loaded and np.abs(kept.compile()(P, q)).max() > 0.1
