@@ -48,7 +48,7 @@ from jaxnmpc import compiler
 __all__ = ["CacheWarning", "clear_compiled", "COMPILE", "compiled", "default_dir",
            "disable_compilation_cache", "enable_compilation_cache", "ENV", "HIT", "lower",
            "LOWERED", "Lowered", "LOWERED_ENV", "MIN_COMPILE_S", "origin_name", "replaced_code",
-           "TRACE_FLAGS", "Watch", "watch", "WRITE"]
+           "TRACE_FLAGS", "user_cache_home", "Watch", "watch", "WRITE"]
 
 ENV = "JAXNMPC_CACHE_DIR"
 LOWERED_ENV = "JAXNMPC_LOWERED_CACHE"  # "0": trace every program, even with the cache on
@@ -74,14 +74,18 @@ class CacheWarning(UserWarning):
     """The cache directory cannot be used; the run goes on compiling everything."""
 
 
+def user_cache_home() -> Path:
+    """$XDG_CACHE_HOME, else ~/.cache: where a user's caches live."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    # the XDG spec: a relative path is invalid and ignored
+    return Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
+
+
 def default_dir() -> Path:
     """$JAXNMPC_CACHE_DIR, else $XDG_CACHE_HOME/jaxnmpc, else ~/.cache/jaxnmpc."""
     if os.environ.get(ENV):
         return Path(os.environ[ENV]).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME", "")
-    # the XDG spec: a relative path is invalid and ignored
-    base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
-    return base / "jaxnmpc"
+    return user_cache_home() / "jaxnmpc"
 
 
 def _count(event: str, **kwargs) -> None:
@@ -286,6 +290,7 @@ _LIBRARY_DIRS = tuple({str(Path(sysconfig.get_path(k)).resolve()) + os.sep
                        for k in ("stdlib", "platstdlib", "purelib", "platlib")})
 _PACKAGE_DIR = str(Path(__file__).resolve().parent) + os.sep
 _WALK_DEPTH = 4  # a module's tables: dict -> NamedTuple -> partial -> function
+_WRAPPERS = 4  # layers around a function's code: jit of custom_jvp of a function, ...
 
 
 @functools.cache
@@ -296,7 +301,7 @@ def _resolved(path: str) -> str:
 def _code_file(fn) -> str | None:
     """The source file of a Python function (through jit, custom_jvp and other wrappers), or
     None for a callable with no Python code."""
-    for _ in range(_WALK_DEPTH):
+    for _ in range(_WRAPPERS):
         code = getattr(fn, "__code__", None)
         if code is not None:
             return _resolved(code.co_filename)

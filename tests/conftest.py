@@ -72,13 +72,12 @@ SUITE_LOWERED_DAYS = 7
 
 
 def _suite_cache_dir(session_root: Path) -> Path:
+    from jaxnmpc import cache
+
     chosen = os.environ.get(SUITE_CACHE_ENV)
     if chosen == "0":
         return session_root / "compilation-cache"
-    if chosen:
-        return Path(chosen).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME", "")  # as jaxnmpc.cache.default_dir reads it
-    return (Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache") / "jaxnmpc-tests"
+    return Path(chosen).expanduser() if chosen else cache.user_cache_home() / "jaxnmpc-tests"
 
 
 def _prune_lowered(path: Path) -> None:
