@@ -148,20 +148,23 @@ def _value_and_grad(shared, item, objective):
 
 def _value_and_jvp(shared, item, objective):
     """Forward mode: the run's value and its derivatives along the item's tangents
-    `item["tangent"]` (every group's shape with a leading axis of t tangents), vmapped: one
-    primal run, t tangent lanes (t = 1: a plain jvp); (), (t,), Diagnostics."""
+    `item["tangent"]` (the shapes of the groups it names, each with a leading axis of t
+    tangents), vmapped: one primal run, t tangent lanes (t = 1: a plain jvp); (), (t,),
+    Diagnostics. The groups it does not name are constants of the run: nothing of their
+    derivatives is computed (a zero tangent would be, lane by lane)."""
     theta, config, params, key, pcfg = shared
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
+    tangents = item["tangent"]
+    fixed = {k: v for k, v in full.items() if k not in tangents}
 
-    def f(theta):  # nothing to recompute in forward mode: no checkpoint
-        return _run(theta, item["scene"], config, params, key, objective, item["phase"],
-                    remat=False, predictor_config=pcfg)
+    def f(moved):  # nothing to recompute in forward mode: no checkpoint
+        return _run({**fixed, **moved}, item["scene"], config, params, key, objective,
+                    item["phase"], remat=False, predictor_config=pcfg)
 
     def push(tangent):
-        (J, diagnostics), (dJ, _) = jax.jvp(f, (full,), (tangent,))
+        (J, diagnostics), (dJ, _) = jax.jvp(f, ({k: full[k] for k in tangents},), (tangent,))
         return J, dJ, diagnostics
 
-    tangents = item["tangent"]
     if jax.tree.leaves(tangents)[0].shape[0] == 1:  # one tangent (tune's): no lane axis at all
         J, dJ, diagnostics = push(jax.tree.map(lambda t: t[0], tangents))
         return J, dJ[None], diagnostics
@@ -201,9 +204,9 @@ def items(scenes: Scenario, obstacle=None, phase=None) -> dict:
 
 def shared_theta(config: nmpc.NMPCConfig, params: ArmParams) -> dict:
     """Every shared group. Reverse mode always differentiates with respect to all of them (it
-    costs the same for one parameter or many), and forward mode's tangent has every group
-    (zero outside `wrt`), so that one compiled executable per mode serves every choice of
-    `wrt`."""
+    costs about the same for one parameter or many), so that one compiled executable serves
+    every choice of `wrt`; forward mode's tangents are those of the `wrt` groups alone (a lane
+    per number, so another choice is another program anyway)."""
     return {**{w: getattr(config, w) for w in nmpc.WEIGHTS}, "plant": params, "model": params}
 
 
@@ -300,12 +303,14 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
 
 def _forward(name, shared, one, batch, wrt, chunk, devices):
     """`value_and_grad` in forward mode: one call, vmapped over a tangent per number of the
-    `wrt` groups, each that number's unit vector (zero in every other group)."""
+    `wrt` groups, each that number's unit vector; the other groups have none."""
     flat, unravel = ravel_pytree({k: one[k] for k in wrt})
-    n, lanes = batch_size(batch), max(flat.size, 1)  # no numbers: one zero tangent, the value
-    units = jax.vmap(unravel)(np.eye(lanes, flat.size, dtype=flat.dtype))
-    tangents = {**jax.tree.map(lambda x: np.zeros((lanes, *np.shape(x)), np.asarray(x).dtype),
-                               one), **units}
+    n = batch_size(batch)
+    if flat.size:
+        tangents = jax.vmap(unravel)(np.eye(flat.size, dtype=flat.dtype))
+    else:  # no numbers: one zero tangent (of a weight), for the value
+        weight = nmpc.WEIGHTS[0]
+        tangents = {weight: np.zeros((1, *np.shape(one[weight])), np.asarray(one[weight]).dtype)}
     tiled = jax.tree.map(lambda t: np.broadcast_to(t, (n, *np.shape(t))), tangents)
     # the diagnostics are the primal run's: the same for every tangent
     (J, dJ, diagnostics), _ = map_batched(VALUE_AND_JVP[name], shared,
