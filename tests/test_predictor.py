@@ -554,6 +554,32 @@ def test_rls_covariance_stays_definite_and_bounded_over_20000_float32_updates():
     assert np.max(np.linalg.norm(pred - truth, axis=1)) < 0.01  # 1 cm over the 5 samples
 
 
+def test_window_fit_s_derivative_rules_equal_autodiff_and_finite_differences():
+    """The window fit's Gram product and linear solve carry their own forward-mode rules (one
+    product per tangent, docs/predictor.md): in both modes they equal autodiff of the plain
+    expressions (`jnp.linalg.solve` for the solve) and central differences (float64)."""
+    from jax.test_util import check_grads
+
+    from jaxnmpc.predictor import window
+
+    r = np.random.default_rng(3)
+    z = jnp.asarray(r.normal(size=(12, 5)))
+    A = z.T @ z + jnp.eye(5)  # positive definite, as the fit's systems are
+    B, dA, dB, dz = (jnp.asarray(r.normal(size=s)) for s in ((5, 3), (5, 5), (5, 3), (12, 5)))
+    for rule, plain, args, tangents in (
+            (window._solve, jnp.linalg.solve, (A, B), (dA, dB)),
+            (window._gram, lambda z: z.T @ z, (z,), (dz,))):
+        out, tangent = jax.jvp(rule, args, tangents)
+        ref, ref_tangent = jax.jvp(plain, args, tangents)
+        np.testing.assert_allclose(out, ref, rtol=1e-12)
+        np.testing.assert_allclose(tangent, ref_tangent, rtol=1e-10)
+        cotangent = jnp.ones_like(out)
+        for got, want in zip(jax.vjp(rule, *args)[1](cotangent),
+                             jax.vjp(plain, *args)[1](cotangent), strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-10)
+        check_grads(rule, args, order=2, modes=("fwd", "rev"), eps=1e-4)
+
+
 @METHODS
 def test_forecast_derivative_equals_central_differences(obstacle_path, cfg):
     """The closed loop differentiates through the online training: d(forecast)/d(motion

@@ -81,7 +81,7 @@ def _lm_solve(fit: Fit, X: jax.Array, valid: jax.Array):
     xt = jnp.concatenate([X, one], axis=1)  # (N, 10)
     u = ((m * (1 - h * h))[:, :, None] * xt[:, None, :]).reshape(N, n)
     z = jnp.concatenate([u, m * jnp.concatenate([h, one], axis=1)], axis=1)  # (N, n + H + 1)
-    gram = z.T @ z
+    gram = _gram(z)
     T, Q, G = gram[:n, :n], gram[:n, n:], gram[n:, n:]
     zr = z.T @ r  # (n + H + 1, 3): the hidden gradient needs only the output weights' mixing
     g_hidden = (zr[:n].reshape(H, 10, 3) * w.W2.T[:, None, :]).sum(-1).reshape(n)
@@ -106,6 +106,25 @@ def _diag(v: jax.Array) -> jax.Array:
     return jnp.eye(v.shape[0], dtype=v.dtype) * v[None, :]
 
 
+# The closed loop's forward-mode derivatives push many tangents through every update (one per
+# parameter: `jaxnmpc sensitivity`'s 108): the two rules below give each tangent the cost of a
+# product, where differentiating the product and the factorisation op by op costs two products
+# and a factorisation's derivative (O(n^3)) per tangent (docs/predictor.md).
+
+@jax.custom_jvp
+def _gram(z: jax.Array) -> jax.Array:
+    """z^T z (k, k) of z (N, k)."""
+    return z.T @ z
+
+
+@_gram.defjvp
+def _gram_jvp(primals, tangents):
+    (z,), (dz,) = primals, tangents
+    half = z.T @ dz  # d(z^T z) = dz^T z + z^T dz, the second the first's transpose
+    return z.T @ z, half + half.T
+
+
+@jax.custom_jvp
 def _solve(A: jax.Array, B: jax.Array) -> jax.Array:
     """A^-1 B for a positive definite A (n, n) and B (n, k), by LU with partial pivoting.
 
@@ -114,9 +133,23 @@ def _solve(A: jax.Array, B: jax.Array) -> jax.Array:
     whose wrapper adds a permutation loop and a custom linear solve of its own.
     """
     lu, _, perm = jax.lax.linalg.lu(A)
+    return _substitute(lu, perm, B)
+
+
+def _substitute(lu: jax.Array, perm: jax.Array, B: jax.Array) -> jax.Array:
+    """A^-1 B from A's LU factors and row permutation."""
     y = jax.lax.linalg.triangular_solve(lu, B[perm], left_side=True, lower=True,
                                         unit_diagonal=True)
     return jax.lax.linalg.triangular_solve(lu, y, left_side=True, lower=False)
+
+
+@_solve.defjvp
+def _solve_jvp(primals, tangents):
+    # d(A^-1 B) = A^-1 (dB - dA A^-1 B): the factors are the primal's, shared by every tangent
+    (A, B), (dA, dB) = primals, tangents
+    lu, _, perm = jax.lax.linalg.lu(A)
+    X = _substitute(lu, perm, B)
+    return X, _substitute(lu, perm, dB - dA @ X)
 
 
 def lm_iteration(fit: Fit, X: jax.Array, Y: jax.Array, valid: jax.Array) -> Fit:
