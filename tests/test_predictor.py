@@ -554,30 +554,30 @@ def test_rls_covariance_stays_definite_and_bounded_over_20000_float32_updates():
     assert np.max(np.linalg.norm(pred - truth, axis=1)) < 0.01  # 1 cm over the 5 samples
 
 
-def test_window_fit_s_derivative_rules_equal_autodiff_and_finite_differences():
-    """The window fit's Gram product and linear solve carry their own forward-mode rules (one
-    product per tangent, docs/predictor.md): in both modes they equal autodiff of the plain
-    expressions (`jnp.linalg.solve` for the solve) and central differences (float64)."""
-    from jax.test_util import check_grads
+def test_structured_step_s_derivatives_equal_the_dense_step_s(obstacle_path):
+    """The structured step differentiates by rules of its own for its Gram product and solves
+    (one product per tangent, docs/predictor.md): its derivatives in the window's pairs and the
+    weights, forward and reverse, equal autodiff's of the dense step (`jnp.linalg.solve`)."""
+    s = bookkept(CFG, obstacle_path, 60)._replace(damping=jnp.asarray(1e-2))
+    args = (s.inputs, s.targets, s.weights)
 
-    from jaxnmpc.predictor import window
+    def of_pairs_and_weights(step):
+        return lambda *a: flat(step(s._replace(inputs=a[0], targets=a[1], weights=a[2])))
 
-    r = np.random.default_rng(3)
-    z = jnp.asarray(r.normal(size=(12, 5)))
-    A = z.T @ z + jnp.eye(5)  # positive definite, as the fit's systems are
-    B, dA, dB, dz = (jnp.asarray(r.normal(size=s)) for s in ((5, 3), (5, 5), (5, 3), (12, 5)))
-    for rule, plain, args, tangents in (
-            (window._solve, jnp.linalg.solve, (A, B), (dA, dB)),
-            (window._gram, lambda z: z.T @ z, (z,), (dz,))):
-        out, tangent = jax.jvp(rule, args, tangents)
-        ref, ref_tangent = jax.jvp(plain, args, tangents)
-        np.testing.assert_allclose(out, ref, rtol=1e-12)
-        np.testing.assert_allclose(tangent, ref_tangent, rtol=1e-10)
-        cotangent = jnp.ones_like(out)
-        for got, want in zip(jax.vjp(rule, *args)[1](cotangent),
-                             jax.vjp(plain, *args)[1](cotangent), strict=True):
-            np.testing.assert_allclose(got, want, rtol=1e-10)
-        check_grads(rule, args, order=2, modes=("fwd", "rev"), eps=1e-4)
+    structured, reference = (of_pairs_and_weights(f) for f in (
+        predictor.lm_increment, lambda state: dense_lm_step(state, return_step=True)[1]))
+    r = np.random.default_rng(5)
+    tangents = jax.tree.map(lambda x: jnp.asarray(r.normal(size=np.shape(x))), args)
+    cotangent = jnp.asarray(r.normal(size=flat(s.weights).shape))
+
+    def both_modes(f):
+        return jax.jvp(f, args, tangents)[1], jax.vjp(f, *args)[1](cotangent)
+
+    got, want = (compiler.jit(lambda f=f: both_modes(f))() for f in (structured, reference))
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        size = float(jnp.max(jnp.abs(w)))
+        assert size > 1e-6
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-6 * size)
 
 
 @METHODS
