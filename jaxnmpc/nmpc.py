@@ -30,7 +30,7 @@ __all__ = ["avoid_term", "avoidance_value", "between_moves", "clearance", "const
            "VOLTAGE_BOUND", "voltage_change", "voltage_scale", "WEIGHTS"]
 
 MARGIN_RULES = ("max", "conformal")  # the prediction margin's bound (`controller`)
-DIFFERENTIATION = ("implicit", "unrolled")
+DIFFERENTIATION = ("implicit", "unrolled", "forward")
 SOFT_ONLY = dict(R=0.1, clearance_constraint=0.0, prediction_margin=0.0, self_motion_weight=0.0)
 VOLTAGE_BOUND = 24.0  # [V] |V| of eq. (7) in the paper
 VELOCITY_ROWS = 8  # per horizon step: the velocity bounds (8), upper then lower
@@ -54,8 +54,10 @@ class NMPCConfig:
       qp_iterations: interior-point iterations of each QP subproblem (jaxnmpc/qp.py).
       substeps: RK4 substeps of the prediction model per sampling period.
       differentiation: how derivatives pass through `solve`: "implicit" (the implicit-function
-        theorem at the returned solution; cheap to compile and to store) or "unrolled" (through
-        every iteration). docs/nmpc.md.
+        theorem at the returned solution; cheap to compile and to store), "unrolled" (through
+        every iteration, in either mode: fixed-length loops) or "forward" (the same iterations
+        and derivative as "unrolled", in while loops that stop with the solve: forward mode
+        only, `jax.jvp`, `jax.jacfwd`; reverse mode raises JAX's while-loop error). docs/nmpc.md.
       T: sampling period [s]; static, as the scene it must equal is sampled at it (one config
         per period; a change recompiles, and it is never traced, swept or differentiated).
       Q, R: weights of the tracking and obstacle terms of eq. (5).

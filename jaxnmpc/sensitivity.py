@@ -126,11 +126,20 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
         regularised=jnp.sum(trace.regularised.astype(jnp.int32)))
 
 
+def _without_reverse(config: nmpc.NMPCConfig) -> nmpc.NMPCConfig:
+    """The config a run that reverse mode does not pass takes: "unrolled" solves as "forward"
+    ones, the same iterations and derivative in while loops that stop with each solve, where
+    "unrolled"'s fixed-length loops (reverse mode's) run every pass of every scene in a batch
+    (the tuner's 8-scene gradient 3x faster, docs/sensitivity.md)."""
+    return config.replace(differentiation="forward") if (
+        config.differentiation == "unrolled") else config
+
+
 def _value(shared, item, objective):
     """One run whose every parameter group is the item's own (`item["theta"]`)."""
     config, params, key, pcfg = shared
-    return closed_loop_objective(item["theta"], item["scene"], config, params, key, objective,
-                                 item["phase"], predictor_config=pcfg)
+    return closed_loop_objective(item["theta"], item["scene"], _without_reverse(config), params,
+                                 key, objective, item["phase"], predictor_config=pcfg)
 
 
 def _value_and_grad(shared, item, objective):
@@ -153,6 +162,7 @@ def _value_and_jvp(shared, item, objective):
     Diagnostics. The groups it does not name are constants of the run: nothing of their
     derivatives is computed (a zero tangent would be, lane by lane)."""
     theta, config, params, key, pcfg = shared
+    config = _without_reverse(config)
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
     tangents = item["tangent"]
     fixed = {k: v for k, v in full.items() if k not in tangents}
@@ -255,7 +265,9 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     tangent per number in `wrt` vmapped: far less to compile and to hold in memory, a run
     that grows with the numbers), or "auto": forward mode for at most FORWARD_MAX numbers per
     scene, else reverse. The two are the same derivative (tests/test_cli_short_runs.py checks
-    them against each other).
+    them against each other). Forward mode runs an "unrolled" config's solves as "forward"
+    ones (the same iterations and derivative, in while loops: `nmpc.NMPCConfig`), and
+    reverse mode refuses a "forward" config.
 
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of
@@ -282,6 +294,10 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     one = {**theta, **{k: batch[k][0] for k in LOCAL if k in batch}}  # one scene's groups
     numbers = sum(np.size(x) for k in wrt for x in jax.tree.leaves(one[k]))
     forward = mode == "forward" or (mode == "auto" and numbers <= FORWARD_MAX)
+    if not forward and config.differentiation == "forward":
+        raise ValueError(f"config.differentiation: 'forward' passes forward mode only, and "
+                         f"mode {mode!r} takes reverse mode here ({numbers} numbers); use "
+                         f"'unrolled' (the same derivative) or mode 'forward'")
 
     def derivatives(batch, devices):
         if forward:

@@ -341,10 +341,11 @@ def qp_step(config: NMPCConfig, U, lin: Linearisation, scales: Scales, damping,
             penalty) -> _Step:
     """The SQP step: the GGN QP with the linearised constraints and the box (7), elastic in the
     constraints with the merit's penalty, and the merit decrease its l1 model predicts."""
-    # the implicit derivative never passes the QP's loop, so it may stop once held
+    # only reverse mode through the iterations needs the QP's fixed count: the implicit
+    # derivative never passes its loop, and forward mode passes a while loop
     sol = qp.solve(*qp_data(U, lin, scales, damping, penalty), config.qp_iterations,
                    *_kept(config, scales.constraint.size // config.Np),
-                   stop_when_held=config.differentiation == "implicit")
+                   stop_when_held=config.differentiation != "unrolled")
     model_violation = _priced_violation(lin.c + lin.jac_c @ sol.x, scales)
     quad = lin.grad @ sol.x + 0.5 * sol.x @ lin.hess @ sol.x
     decrease = penalty * (_priced_violation(lin.c, scales) - model_violation) - quad
@@ -416,7 +417,7 @@ def second_order_correction(config: NMPCConfig, params: ArmParams, problem: Prob
     H, g, G, _, lo, hi, nu = qp_data(ctx.U, ctx.lin, scales, ctx.damping, ctx.penalty)
     sol = qp.solve(H, g, G, -(c - ctx.lin.jac_c @ ctx.step.x), lo, hi, nu,
                    config.qp_iterations, *_kept(config, scales.constraint.size // config.Np),
-                   stop_when_held=config.differentiation == "implicit")
+                   stop_when_held=config.differentiation != "unrolled")
     return _trial(ctx, sol.x, scales), sol.z
 
 
@@ -665,10 +666,16 @@ def _converge_batched(axis_size, in_batched, data: _Data, ctx: Context):
 
 def _loop(data: _Data, ctx: Context) -> Context:
     """Iterate until a stationary point is recognised or `config.iterations` steps are tried.
-    A `while_loop` when nothing differentiates through it (`_converge`); a fixed-length loop
-    of skipped no-ops for reverse mode (under vmap it computes every pass for every instance)."""
+    A `while_loop` when nothing differentiates through it (`_converge`); a plain one for
+    forward mode through it ("forward": JAX 0.10's jvp of `_converge`'s batching rule fails
+    an internal assertion; under vmap it runs to the batch's slowest instance); a fixed-length
+    loop of skipped no-ops for reverse mode ("unrolled": under vmap it computes every pass
+    for every instance)."""
     if data.config.differentiation == "implicit":
         return _converge(data, ctx)
+    if data.config.differentiation == "forward":
+        return jax.lax.while_loop(functools.partial(_running, data.config),
+                                  functools.partial(_pass, data), ctx)
     return jax.lax.fori_loop(0, data.config.iterations + 1, lambda _, c: jax.lax.cond(
         c.status == RUNNING, functools.partial(_pass, data), lambda c: c, c), ctx)
 

@@ -4,7 +4,7 @@ which a second test worker then overlaps with the rest."""
 
 import jax.numpy as jnp
 import numpy as np
-from helpers import gradient_check
+from helpers import gradient_check, stack
 
 from jaxnmpc import geometry, nmpc
 from jaxnmpc.scenarios import random_problem as instance
@@ -20,3 +20,53 @@ def test_unrolled_gradient_matches_finite_differences():
     o = sphere.replace_stacked(spheres=sphere.spheres.replace_stacked(
         center=jnp.broadcast_to(jnp.array([0.5, 0.0, -0.1]), (5, 1, 3))))
     gradient_check(config, x0, d, o, rtol=1e-4)
+
+
+def test_forward_loops_take_unrolled_s_iterations_and_derivative():
+    """"forward" runs "unrolled"'s iterations in while loops that stop with each solve (under
+    vmap, with the batch's slowest): the same plans, iteration counts and forward-mode
+    derivative in Q, on a batch whose solves stop after different counts; reverse mode through
+    it is refused by the sensitivity front end by name."""
+    import jax
+    import pytest
+
+    from jaxnmpc import sensitivity, solver
+    from jaxnmpc.params import ArmParams
+
+    params = ArmParams.paper()
+    problems = stack([instance(seed) for seed in range(4)])
+
+    def run(differentiation):
+        config = nmpc.NMPCConfig.paper(iterations=6, qp_iterations=8,
+                                       differentiation=differentiation)
+
+        def plan(Q, x0, d, o):
+            res = solver.solve(config.replace(Q=Q), params, x0, d, o)
+            return res.U, res.iterations
+
+        def pushed(x0, d, o):
+            return jax.jvp(lambda Q: plan(Q, x0, d, o), (config.Q,), (jnp.ones_like(config.Q),))
+
+        (U, iterations), (dU, _) = jax.jit(jax.vmap(pushed))(*problems)
+        return U, iterations, dU
+
+    (U_f, it_f, dU_f), (U_u, it_u, dU_u) = run("forward"), run("unrolled")
+    assert len(set(np.asarray(it_u).tolist())) > 1  # the solves stop after different counts
+    np.testing.assert_array_equal(it_f, it_u)
+    np.testing.assert_allclose(U_f, U_u, rtol=0, atol=1e-9)  # [V]
+    assert np.max(np.abs(dU_u)) > 1e-3  # a derivative to compare [V per unit of Q]
+    np.testing.assert_allclose(dU_f, dU_u, rtol=1e-7, atol=1e-9 * np.max(np.abs(dU_u)))
+
+    scene = scenarios_rectangle()
+    with pytest.raises(ValueError, match="config.differentiation"):
+        sensitivity.value_and_grad(scene, nmpc.NMPCConfig.paper(differentiation="forward"),
+                                   params, jax.random.PRNGKey(0), wrt=("Q", "R"),
+                                   mode="reverse")
+
+
+def scenarios_rectangle():
+    import jax
+
+    from jaxnmpc import scenarios
+
+    return jax.tree.map(lambda x: x[None], scenarios.rectangle(duration=0.3))
