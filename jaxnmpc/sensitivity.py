@@ -126,11 +126,15 @@ def _run(theta: dict, scenario: Scenario, config: nmpc.NMPCConfig, params: ArmPa
         regularised=jnp.sum(trace.regularised.astype(jnp.int32)))
 
 
-def _without_reverse(config: nmpc.NMPCConfig) -> nmpc.NMPCConfig:
-    """The config a run that reverse mode does not pass takes: "unrolled" solves as "forward"
-    ones, the same iterations and derivative in while loops that stop with each solve, where
-    "unrolled"'s fixed-length loops (reverse mode's) run every pass of every scene in a batch
-    (the tuner's 8-scene gradient 3x faster, docs/sensitivity.md)."""
+def _without_reverse(config: nmpc.NMPCConfig, differentiated: bool) -> nmpc.NMPCConfig:
+    """The config of a run that reverse mode does not pass: the same iterations, in while loops
+    that stop with each solve, where "unrolled"'s fixed-length loops (reverse mode's) run every
+    pass of every scene in a batch. Pushed forward, "unrolled" solves run as "forward" ones
+    (the tuner's 8-scene gradient 3x faster); a run nothing differentiates takes the implicit
+    mode's loops, which under vmap pack the solves still running (25% faster there;
+    docs/sensitivity.md)."""
+    if not differentiated:
+        return config.replace(differentiation="implicit")
     return config.replace(differentiation="forward") if (
         config.differentiation == "unrolled") else config
 
@@ -138,8 +142,8 @@ def _without_reverse(config: nmpc.NMPCConfig) -> nmpc.NMPCConfig:
 def _value(shared, item, objective):
     """One run whose every parameter group is the item's own (`item["theta"]`)."""
     config, params, key, pcfg = shared
-    return closed_loop_objective(item["theta"], item["scene"], _without_reverse(config), params,
-                                 key, objective, item["phase"], predictor_config=pcfg)
+    return closed_loop_objective(item["theta"], item["scene"], _without_reverse(config, False),
+                                 params, key, objective, item["phase"], predictor_config=pcfg)
 
 
 def _value_and_grad(shared, item, objective):
@@ -162,7 +166,7 @@ def _value_and_jvp(shared, item, objective):
     Diagnostics. The groups it does not name are constants of the run: nothing of their
     derivatives is computed (a zero tangent would be, lane by lane)."""
     theta, config, params, key, pcfg = shared
-    config = _without_reverse(config)
+    config = _without_reverse(config, True)
     full = {**theta, **{k: item[k] for k in LOCAL if k in item}}
     tangents = item["tangent"]
     fixed = {k: v for k, v in full.items() if k not in tangents}
@@ -267,7 +271,8 @@ def value_and_grad(scenes: Scenario, config, params, key, objective="tracking",
     scene, else reverse. The two are the same derivative (tests/test_cli_short_runs.py checks
     them against each other). Forward mode runs an "unrolled" config's solves as "forward"
     ones (the same iterations and derivative, in while loops: `nmpc.NMPCConfig`), and
-    reverse mode refuses a "forward" config.
+    reverse mode refuses a "forward" config. (`evaluate`'s runs, which nothing
+    differentiates, take the implicit mode's loops whatever the config's.)
 
     The stationary fraction is the share of a run's solves that ended at a recognised
     stationary point (`solver.CONVERGED`); at the others the implicit derivative is that of

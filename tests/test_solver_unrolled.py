@@ -25,8 +25,9 @@ def test_unrolled_gradient_matches_finite_differences():
 def test_forward_loops_take_unrolled_s_iterations_and_derivative():
     """"forward" runs "unrolled"'s iterations in while loops that stop with each solve (under
     vmap, with the batch's slowest): the same plans, iteration counts and forward-mode
-    derivative in Q, on a batch whose solves stop after different counts; reverse mode through
-    it is refused by the sensitivity front end by name."""
+    derivative in Q, on a batch whose solves stop after different counts, and the implicit
+    mode's loops the same plans undifferentiated; reverse mode through "forward" is refused by
+    the sensitivity front end by name."""
     import jax
     import pytest
 
@@ -54,6 +55,12 @@ def test_forward_loops_take_unrolled_s_iterations_and_derivative():
     assert len(set(np.asarray(it_u).tolist())) > 1  # the solves stop after different counts
     np.testing.assert_array_equal(it_f, it_u)
     np.testing.assert_allclose(U_f, U_u, rtol=0, atol=1e-9)  # [V]
+    # what `sensitivity.evaluate`'s runs take: the implicit mode's packed loops, undifferentiated
+    implicit = nmpc.NMPCConfig.paper(iterations=6, qp_iterations=8)
+    packed = jax.jit(jax.vmap(lambda x0, d, o: solver.solve(implicit, params, x0, d, o)))(
+        *problems)
+    np.testing.assert_array_equal(packed.iterations, it_u)
+    np.testing.assert_allclose(packed.U, U_u, rtol=0, atol=1e-9)
     assert np.max(np.abs(dU_u)) > 1e-3  # a derivative to compare [V per unit of Q]
     np.testing.assert_allclose(dU_f, dU_u, rtol=1e-7, atol=1e-9 * np.max(np.abs(dU_u)))
 
