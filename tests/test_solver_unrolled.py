@@ -4,6 +4,7 @@ which a second test worker then overlaps with the rest."""
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from helpers import gradient_check, stack
 
 from jaxnmpc import geometry, nmpc
@@ -22,16 +23,16 @@ def test_unrolled_gradient_matches_finite_differences():
     gradient_check(config, x0, d, o, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_forward_loops_take_unrolled_s_iterations_and_derivative():
     """"forward" runs "unrolled"'s iterations in while loops that stop with each solve (under
     vmap, with the batch's slowest): the same plans, iteration counts and forward-mode
     derivative in Q, on a batch whose solves stop after different counts, and the implicit
-    mode's loops the same plans undifferentiated; reverse mode through "forward" is refused by
-    the sensitivity front end by name."""
+    mode's loops the same plans undifferentiated. (Under `-m slow`: tracing its three
+    programs takes ~50 s, warm cache or not.)"""
     import jax
-    import pytest
 
-    from jaxnmpc import sensitivity, solver
+    from jaxnmpc import solver
     from jaxnmpc.params import ArmParams
 
     params = ArmParams.paper()
@@ -64,16 +65,17 @@ def test_forward_loops_take_unrolled_s_iterations_and_derivative():
     assert np.max(np.abs(dU_u)) > 1e-3  # a derivative to compare [V per unit of Q]
     np.testing.assert_allclose(dU_f, dU_u, rtol=1e-7, atol=1e-9 * np.max(np.abs(dU_u)))
 
-    scene = scenarios_rectangle()
-    with pytest.raises(ValueError, match="config.differentiation"):
-        sensitivity.value_and_grad(scene, nmpc.NMPCConfig.paper(differentiation="forward"),
-                                   params, jax.random.PRNGKey(0), wrt=("Q", "R"),
-                                   mode="reverse")
 
-
-def scenarios_rectangle():
+def test_reverse_mode_through_forward_loops_is_refused_by_name():
+    """A "forward" config passes forward mode only: `value_and_grad` in reverse mode names the
+    field before anything compiles."""
     import jax
 
-    from jaxnmpc import scenarios
+    from jaxnmpc import scenarios, sensitivity
+    from jaxnmpc.params import ArmParams
 
-    return jax.tree.map(lambda x: x[None], scenarios.rectangle(duration=0.3))
+    scene = jax.tree.map(lambda x: x[None], scenarios.rectangle(duration=0.3))
+    with pytest.raises(ValueError, match="config.differentiation"):
+        sensitivity.value_and_grad(scene, nmpc.NMPCConfig.paper(differentiation="forward"),
+                                   ArmParams.paper(), jax.random.PRNGKey(0), wrt=("Q", "R"),
+                                   mode="reverse")
